@@ -1,0 +1,268 @@
+"""Configuration: pydantic models loaded from TOML, with environment overrides.
+
+Every field carries its unit in its name (``_kg``, ``_m``, ``_s``, ``_rad``, ``_radps``,
+``_mps``, ``_mps2``, ``_n``, ``_nm``, ``_npr`` = N/rad, ``_kgm2``) or, for dimensionless
+quantities, in its description, and a validated range. Unknown keys are errors: a typo
+never falls back silently to a default.
+
+The built-in defaults describe the EV18 test vehicle of the paper (``config/ev18.toml``
+states the same values with their sources), so ``Config()`` is a complete configuration.
+
+Environment overrides: ``PATHTRACKD_<SECTION>__<KEY>=VALUE`` (case-insensitive), the value
+parsed as a TOML value (``8``, ``0.5``, ``"lqr"``, ``true``); a bare word that is not valid
+TOML is taken as a string.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+ENV_PREFIX = "PATHTRACKD_"
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used. ``str()`` is one line naming key and reason."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class VehicleConfig(_Section):
+    """Vehicle parameters. Sign conventions: ISO 8855 (x forward, y left, z up)."""
+
+    id: str = Field("ev18", min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_\-]+$",
+                    description="vehicle identity, used in the Zenoh namespace and state files")
+    mass_unladen_kg: float = Field(3030.0, gt=500, le=20000, description="curb mass, no payload")
+    payload_max_kg: float = Field(1000.0, ge=0, le=20000, description="rated payload")
+    mass_min_kg: float = Field(2700.0, gt=0, le=40000, description="lowest plausible total mass")
+    mass_max_kg: float = Field(4400.0, gt=0, le=40000, description="highest plausible total mass")
+    yaw_inertia_kgm2: float = Field(4245.0, gt=0, le=200000, description="I_z about the CG")
+    cg_to_front_axle_m: float = Field(1.20, gt=0.1, le=10, description="l_f")
+    cg_to_rear_axle_m: float = Field(2.108, gt=0.1, le=10, description="l_r")
+    cornering_stiffness_front_npr: float = Field(
+        170000.0, gt=1000, le=2e6, description="C_f of ONE front tyre (N/rad); the axle has 2*C_f")
+    cornering_stiffness_rear_npr: float = Field(
+        170000.0, gt=1000, le=2e6, description="C_r of ONE rear tyre (N/rad); the axle has 2*C_r")
+    track_width_m: float = Field(1.75, gt=0.5, le=3.0, description="L_w, lateral wheel spacing")
+    steering_ratio: float = Field(22.0, gt=1, le=60, description="i_s, steering wheel / road wheel (-)")
+    wheel_radius_m: float = Field(0.36, gt=0.1, le=1.0, description="dynamic rolling radius r")
+    rolling_resistance: float = Field(0.010, ge=0, le=0.05, description="rolling resistance coefficient f (-)")
+    drag_coefficient: float = Field(0.7, ge=0, le=2.0, description="C_d (-)")
+    frontal_area_m2: float = Field(6.0, gt=0, le=15, description="A, windward area")
+    air_density_kgpm3: float = Field(1.206, gt=0.5, le=1.5, description="rho")
+    driveline_efficiency: float = Field(0.90, gt=0.3, le=1.0, description="eta, motor shaft to wheel (-)")
+    wheel_inertia_total_kgm2: float = Field(5.0, ge=0, le=200, description="sum of all wheel+tyre+hub inertias")
+    motor_inertia_kgm2: float = Field(0.05, ge=0, le=10, description="motor rotor inertia (at the motor shaft)")
+    unsprung_mass_kg: float = Field(450.0, ge=0, le=5000, description="total unsprung mass (axles, wheels)")
+    sprung_cg_height_unladen_m: float = Field(0.85, gt=0.1, le=4, description="H_s unladen, above ground")
+    sprung_cg_height_laden_m: float = Field(1.05, gt=0.1, le=4, description="H_s with the rated payload")
+    roll_arm_m: float = Field(0.55, gt=0, le=3, description="h_s, sprung CG above the roll axis")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "VehicleConfig":
+        if not self.mass_min_kg < self.mass_max_kg:
+            raise ValueError("mass_min_kg must be below mass_max_kg")
+        if not self.mass_min_kg <= self.mass_unladen_kg <= self.mass_max_kg:
+            raise ValueError("mass_unladen_kg must lie within [mass_min_kg, mass_max_kg]")
+        if self.unsprung_mass_kg >= self.mass_unladen_kg:
+            raise ValueError("unsprung_mass_kg must be below mass_unladen_kg")
+        return self
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.cg_to_front_axle_m + self.cg_to_rear_axle_m
+
+
+class SteeringConfig(_Section):
+    """Steering actuator limits (at the steering wheel) and the delay compensator."""
+
+    max_steering_wheel_angle_rad: float = Field(8.0, gt=0, le=20, description="|angle| limit at the wheel")
+    max_steering_wheel_rate_radps: float = Field(8.0, gt=0, le=50, description="|rate| limit at the wheel")
+    compensator_kp: float = Field(0.3, ge=0, le=2, description="K_a, proportional gain on e_delta (-)")
+    compensator_kd: float = Field(0.3, ge=0, le=5, description="K_b, gain on the change of e_delta (-)")
+    compensation_max_rad: float = Field(0.03, ge=0, le=0.2, description="|u_f| bound, front-wheel angle")
+    delay_propagation_s: float = Field(
+        0.0, ge=0, le=0.5,
+        description="actuator dead time the MPC's initial state is propagated through (0 = off)")
+
+
+class MpcConfig(_Section):
+    """Lateral MPC on the incremental error model (paper 3.2). Weights act on SI errors."""
+
+    prediction_horizon: int = Field(40, ge=1, le=400, description="N_p, steps of control_period_s")
+    control_horizon: int = Field(40, ge=1, le=400, description="N_c <= N_p; du = 0 beyond it")
+    q_lateral_error: float = Field(3.0, ge=0, le=1e6, description="weight on e_d (1/m^2)")
+    q_lateral_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_d ((s/m)^2)")
+    q_heading_error: float = Field(40.0, ge=0, le=1e6, description="weight on e_phi (1/rad^2)")
+    q_heading_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_phi ((s/rad)^2)")
+    q_wheel_angle: float = Field(10.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2)")
+    r_wheel_angle_increment: float = Field(8.0, gt=0, le=1e6, description="R on du per step (1/rad^2)")
+    reference: Literal["zero", "steady_state"] = Field(
+        "steady_state", description="state reference: 'zero' (paper) or the steady-cornering equilibrium "
+                            "(e_phi = -sideslip, wheel angle = feedforward) of the previewed curvature")
+    min_speed_mps: float = Field(1.0, gt=0.05, le=10, description="speed floor of the model")
+    max_iterations: int = Field(40, ge=5, le=500, description="PIQP iteration cap")
+    eps_abs: float = Field(1e-7, gt=0, le=1e-2, description="PIQP absolute tolerance")
+    eps_rel: float = Field(1e-7, gt=0, le=1e-2, description="PIQP relative tolerance")
+
+    @model_validator(mode="after")
+    def _horizons(self) -> "MpcConfig":
+        if self.control_horizon > self.prediction_horizon:
+            raise ValueError("control_horizon must not exceed prediction_horizon")
+        return self
+
+
+class EstimatorConfig(_Section):
+    """Online mass estimation (paper 3.1) with the gating the paper leaves out."""
+
+    method: Literal["mffrls", "rls"] = Field(
+        "mffrls", description="'mffrls' = forgetting + Huber M-estimation; 'rls' = plain RLS baseline")
+    forgetting_factor: float = Field(
+        0.998, gt=0.5, le=1.0, description="lambda per 10 ms sample (-); 0.998 = 5 s memory = 0.98 per 100 ms")
+    huber_threshold_n: float = Field(150.0, gt=0, le=1e5, description="h, Huber residual threshold")
+    initial_variance_kg2: float = Field(250000.0, gt=0, le=1e8, description="prior variance of the mass")
+    residual_std_n: float = Field(300.0, gt=0, le=1e5, description="assumed std of the force residual")
+    min_speed_mps: float = Field(1.5, ge=0, le=20, description="no update below this speed")
+    min_drive_torque_nm: float = Field(20.0, ge=0, le=3000, description="no update below this motor torque")
+    min_excitation_mps2: float = Field(0.3, ge=0, le=5, description="no update while a_x + g f is below")
+    max_steering_wheel_angle_rad: float = Field(1.0, gt=0, le=20, description="no update while steering more")
+    max_long_accel_mps2: float = Field(6.0, gt=0, le=15, description="no update above (implausible)")
+
+
+class LimiterConfig(_Section):
+    """Rollover-index (load-transfer ratio) limit on the front-wheel angle (paper 3.4)."""
+
+    enabled: bool = True
+    ltr_max: float = Field(0.7, gt=0, le=1.0, description="|LTR| allowed in steady cornering (-)")
+
+
+class GateConfig(_Section):
+    """The last output gate before the bus (angle and rate limits come from [steering])."""
+
+    max_lateral_accel_mps2: float = Field(6.0, gt=0, le=15, description="steady-state a_y the command may ask")
+
+
+class ControlConfig(_Section):
+    """Which controller runs, and its period."""
+
+    period_s: float = Field(0.01, gt=0.001, le=0.1, description="control period T_s")
+    controller: Literal["mffrls-mpc", "mpc", "lqr"] = Field(
+        "mffrls-mpc", description="'mffrls-mpc' (estimated mass), 'mpc' or 'lqr' (nominal mass)")
+    nominal_mass_kg: float = Field(3030.0, gt=0, le=40000, description="fixed mass of the baselines")
+
+
+class PathConfig(_Section):
+    """Reference path geometry and projection."""
+
+    curvature_smoothing_m: float = Field(1.0, ge=0, le=50, description="moving-average window on derived curvature")
+    search_behind_m: float = Field(3.0, gt=0, le=100, description="projection window behind the last station")
+    search_ahead_m: float = Field(15.0, gt=0, le=500, description="projection window ahead of the last station")
+    max_heading_mismatch_rad: float = Field(
+        1.57, gt=0, le=3.2, description="initial projection ignores segments heading further away than this")
+
+
+class Config(_Section):
+    vehicle: VehicleConfig = VehicleConfig()
+    steering: SteeringConfig = SteeringConfig()
+    mpc: MpcConfig = MpcConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
+    limiter: LimiterConfig = LimiterConfig()
+    gate: GateConfig = GateConfig()
+    control: ControlConfig = ControlConfig()
+    path: PathConfig = PathConfig()
+
+    @model_validator(mode="after")
+    def _cross_section(self) -> "Config":
+        v = self.vehicle
+        if not v.mass_min_kg <= self.control.nominal_mass_kg <= v.mass_max_kg:
+            raise ValueError("control.nominal_mass_kg must lie within the vehicle's mass range")
+        return self
+
+
+def _parse_env_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_env_overrides(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, Any]:
+    """Return a copy of ``data`` with every ``PATHTRACKD_<SECTION>__<KEY>`` applied."""
+    merged = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for name, raw in sorted(environ.items()):
+        if not name.upper().startswith(ENV_PREFIX):
+            continue
+        rest = name[len(ENV_PREFIX):].lower()
+        if "__" not in rest:
+            continue  # e.g. PATHTRACKD_CONFIG: not a key override
+        section, key = rest.split("__", 1)
+        if section not in Config.model_fields:
+            raise ConfigError(f"{name}: unknown config section '{section}'")
+        target = merged.setdefault(section, {})
+        if not isinstance(target, dict):
+            raise ConfigError(f"{name}: '{section}' is not a table")
+        target[key] = _parse_env_value(raw)
+    return merged
+
+
+def _format_validation_error(err: ValidationError) -> str:
+    first = err.errors()[0]
+    key = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    msg = first["msg"]
+    if first["type"] == "extra_forbidden":
+        msg = "unknown key"
+    more = len(err.errors()) - 1
+    return f"{key}: {msg}" + (f" (and {more} more)" if more else "")
+
+
+def config_from_dict(data: Mapping[str, Any], environ: Mapping[str, str] | None = None) -> Config:
+    """Validate a TOML-shaped dict (plus environment overrides) into a :class:`Config`."""
+    merged = apply_env_overrides(dict(data), os.environ if environ is None else environ)
+    try:
+        return Config.model_validate(merged)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err)) from None
+
+
+def load_config(path: str | Path | None, environ: Mapping[str, str] | None = None) -> Config:
+    """Load a TOML file (None = built-in defaults) and apply environment overrides."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        try:
+            with p.open("rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"{p}: file not found") from None
+        except OSError as err:
+            raise ConfigError(f"{p}: cannot read ({err.strerror})") from None
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+            raise ConfigError(f"{p}: not valid TOML ({err})") from None
+    return config_from_dict(data, environ)
+
+
+def dump_toml(cfg: Config) -> str:
+    """The effective configuration as TOML text (round-trips through :func:`load_config`)."""
+    lines: list[str] = []
+    for section, model in cfg:
+        lines.append(f"[{section}]")
+        for key, value in model.model_dump().items():
+            lines.append(f"{key} = {_toml_value(value)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    raise TypeError(f"cannot write {type(value).__name__} as TOML")

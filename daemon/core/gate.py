@@ -1,0 +1,55 @@
+"""The last output gate before anything reaches the bus (DESIGN.md §9).
+
+Checks every steering-wheel command, in this order: finite (else the previous command
+is held), angle limit, steady-state lateral-acceleration limit at the current speed,
+rate limit against the previous command. Each activation is counted by name.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .model import LateralParams
+
+CHECKS = ("non_finite", "angle", "lateral_accel", "rate")
+
+
+class OutputGate:
+    def __init__(self, steering_cfg, gate_cfg, vehicle, period_s: float):
+        self.max_angle = steering_cfg.max_steering_wheel_angle_rad
+        self.max_step = steering_cfg.max_steering_wheel_rate_radps * period_s
+        self.max_lat_accel = gate_cfg.max_lateral_accel_mps2
+        self.ratio = vehicle.steering_ratio
+        params = LateralParams.from_vehicle(vehicle)
+        self._wheelbase = params.wheelbase_m
+        # smallest plausible understeer gradient = the strictest (conservative) bound
+        self._k_us = params.understeer_gradient(vehicle.mass_min_kg)
+        self.counts = {name: 0 for name in CHECKS}
+
+    def lateral_accel_bound(self, speed_mps: float) -> float:
+        """|steering-wheel angle| (rad) whose steady-state a_y equals the gate's limit."""
+        v2 = max(speed_mps, 0.1) ** 2
+        lever = max(self._wheelbase + self._k_us * v2, 0.1 * self._wheelbase)
+        return self.ratio * self.max_lat_accel * lever / v2
+
+    def apply(self, request_rad: float, previous_rad: float, speed_mps: float) -> tuple[float, tuple[str, ...]]:
+        """Gated steering-wheel angle (rad) and the names of the checks that acted."""
+        acted: list[str] = []
+        out = request_rad
+        if not math.isfinite(out) or not math.isfinite(speed_mps):
+            acted.append("non_finite")
+            out = previous_rad
+        if abs(out) > self.max_angle:
+            acted.append("angle")
+            out = math.copysign(self.max_angle, out)
+        if math.isfinite(speed_mps):
+            bound = self.lateral_accel_bound(speed_mps)
+            if abs(out) > bound:
+                acted.append("lateral_accel")
+                out = math.copysign(bound, out)
+        if abs(out - previous_rad) > self.max_step:
+            acted.append("rate")
+            out = previous_rad + math.copysign(self.max_step, out - previous_rad)
+        for name in acted:
+            self.counts[name] += 1
+        return out, tuple(acted)

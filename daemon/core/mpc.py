@@ -1,0 +1,164 @@
+"""Lateral MPC on the incremental error model, solved with PIQP (DESIGN.md §3).
+
+Decision variable dU = [du(k) .. du(k+N_c-1)] (front-wheel angle increments, rad).
+Prediction over N_p steps: Xi = f + Theta dU, f the free response (initial state plus
+the previewed path yaw rate). Cost sum_j |xi_j - xi_ref_j|^2_Q + R sum du^2, as the
+PIQP problem  min 1/2 dU' P dU + c' dU  s.t.  x_l <= dU <= x_u (rate),
+h_l <= L dU <= h_u (angle, L lower-triangular ones).
+``piqp.DenseSolver`` is set up once and re-solved with ``update`` every cycle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import piqp
+
+from .model import NX, NXI, ErrorModel, steady_state_cornering
+
+
+@dataclass(frozen=True, slots=True)
+class LateralResult:
+    """One cycle's answer of a lateral controller (front-wheel angle increment, rad)."""
+
+    du: float
+    status: str          # "solved", a PIQP status name, or "lqr"
+    iterations: int
+    ok: bool             # False: must not be applied (the caller falls back)
+
+
+@dataclass(frozen=True, slots=True)
+class Bounds:
+    """Front-wheel angle bounds (rad) and the increment bound per step (rad)."""
+
+    u_min: float
+    u_max: float
+    du_max: float
+
+
+def _status_name(status) -> str:
+    name = getattr(status, "name", str(status))
+    return "solved" if name == "PIQP_SOLVED" else name.removeprefix("PIQP_").lower()
+
+
+class Prediction:
+    """Stacked prediction over the horizon for one :class:`ErrorModel`.
+
+    Theta (NXI*N_p x N_c) maps dU to xi(k+1..k+N_p); its blocks are A_k^(j-i) B_k.
+    """
+
+    def __init__(self, horizon: int, control_horizon: int):
+        self.n_p = horizon
+        self.n_c = control_horizon
+        self.theta = np.zeros((NXI * horizon, control_horizon))
+        self._impulse = np.zeros((horizon, NXI))
+        self._free = np.zeros((horizon, NXI))
+        self.model: ErrorModel | None = None
+
+    def build(self, model: ErrorModel) -> None:
+        self.model = model
+        imp = self._impulse
+        imp[0] = model.bk
+        for j in range(1, self.n_p):
+            np.matmul(model.ak, imp[j - 1], out=imp[j])
+        flat = imp.reshape(-1)
+        th = self.theta
+        for i in range(self.n_c):
+            th[NXI * i:, i] = flat[: NXI * (self.n_p - i)]
+
+    def free_response(self, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> np.ndarray:
+        """Stacked xi(k+1..k+N_p) with dU = 0; ``path_yaw_rate[j]`` drives step j -> j+1."""
+        ak, ck, out = self.model.ak, self.model.ck, self._free
+        x = xi0
+        for j in range(self.n_p):
+            x = ak @ x + ck * path_yaw_rate[j]
+            out[j] = x
+        return out.reshape(-1)
+
+
+class MpcController:
+    """MPC with PIQP; ``solve`` returns the first increment of the optimal sequence."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon)
+        q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
+                      cfg.q_heading_error_rate, cfg.q_wheel_angle])
+        self._q_stack = np.tile(q, cfg.prediction_horizon)
+        self._r = cfg.r_wheel_angle_increment
+        nc = cfg.control_horizon
+        self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
+        self._steps = np.arange(1, nc + 1, dtype=float)
+        self._solver: piqp.DenseSolver | None = None
+        self.last_du = np.zeros(nc)
+        # last problem, kept for diagnostics and tests
+        self.hessian = np.zeros((nc, nc), order="F")
+        self.gradient = np.zeros(nc)
+        self.h_l = np.zeros(nc)
+        self.h_u = np.zeros(nc)
+        self.x_l = np.zeros(nc)
+        self.x_u = np.zeros(nc)
+
+    def reference(self, model: ErrorModel, curvature: np.ndarray) -> np.ndarray:
+        """Stacked xi_ref(k+1..k+N_p) for curvatures at those steps (zeros in 'zero' mode)."""
+        ref = np.zeros((self.prediction.n_p, NXI))
+        if self.cfg.reference == "steady_state":
+            e_phi, delta = steady_state_cornering(model.a, model.b, model.e, model.speed_mps, curvature)
+            ref[:, 2] = e_phi
+            ref[:, NX] = delta
+        return ref.reshape(-1)
+
+    def build_qp(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> None:
+        """Fill P, c and the bounds of this cycle's QP.
+
+        ``curvature`` holds N_p + 1 values (1/m) at the stations of steps 0..N_p.
+        """
+        m = self.prediction
+        m.build(model)
+        curvature = np.asarray(curvature, dtype=float)
+        free = m.free_response(xi0, model.speed_mps * curvature[:-1])
+        dev = free - self.reference(model, curvature[1:])
+        qth = m.theta * self._q_stack[:, None]
+        h = self.hessian
+        np.matmul(qth.T, m.theta, out=h)
+        h[np.diag_indices_from(h)] += self._r
+        h *= 2.0
+        np.matmul(qth.T, dev, out=self.gradient)
+        self.gradient *= 2.0
+        # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
+        # (e.g. the rollover bound tightened), they relax to what the rate bound can
+        # reach, so the QP stays feasible and moves u back as fast as allowed.
+        u_prev = float(xi0[NX])
+        reach = bounds.du_max * self._steps
+        np.subtract(np.minimum(bounds.u_min, u_prev + reach), u_prev, out=self.h_l)
+        np.subtract(np.maximum(bounds.u_max, u_prev - reach), u_prev, out=self.h_u)
+        self.x_l.fill(-bounds.du_max)
+        self.x_u.fill(bounds.du_max)
+
+    def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> LateralResult:
+        """First increment of the optimal sequence; ``ok`` False on any non-solved status."""
+        self.build_qp(xi0, model, curvature, bounds)
+        if self._solver is None:
+            s = piqp.DenseSolver()
+            s.settings.max_iter = self.cfg.max_iterations
+            s.settings.eps_abs = self.cfg.eps_abs
+            s.settings.eps_rel = self.cfg.eps_rel
+            s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
+            self._solver = s
+        else:
+            self._solver.update(P=self.hessian, c=self.gradient, h_l=self.h_l, h_u=self.h_u,
+                                x_l=self.x_l, x_u=self.x_u)
+        status = self._solver.solve()
+        res = self._solver.result
+        name = _status_name(status)
+        ok = name == "solved" and bool(np.all(np.isfinite(res.x)))
+        if ok:
+            self.last_du[:] = res.x
+            return LateralResult(float(res.x[0]), name, int(res.info.iter), True)
+        self.reset()
+        return LateralResult(0.0, name, int(res.info.iter), False)
+
+    def reset(self) -> None:
+        """Drop the solver's internal state; the next solve sets it up afresh (Autoware)."""
+        self._solver = None

@@ -1,0 +1,157 @@
+"""One cycle of lateral control, composed: the object the daemon loop and the simulator drive.
+
+Per ``step``: mass estimate -> tracking errors -> error model at (mass, speed) ->
+[propagation through the not-yet-applied commands] -> MPC or LQR with the rollover and
+actuator bounds -> steering-delay compensation -> output gate -> steering-wheel command.
+Pure: no clock, no I/O, no threads; all state lives in this object.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+from ..config import Config
+from .compensator import SteerCompensator
+from .estimator import MassEstimator
+from .gate import OutputGate
+from .limiter import RolloverLimiter
+from .lqr import LqrController
+from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velocity
+from .mpc import Bounds, MpcController
+from .path import PathProjector, ReferencePath
+from .types import ChassisState, Diagnostics, SteerCommand
+
+
+class PathTracker:
+    """Lateral path-tracking controller of the paper (MFFRLS + MPC) and its baselines.
+
+    ``cfg.control.controller`` picks ``mffrls-mpc`` (model and rollover bound follow the
+    estimated mass), ``mpc`` or ``lqr`` (both at ``nominal_mass_kg``). The estimator runs
+    in every mode so its estimate is always reported.
+    """
+
+    def __init__(self, cfg: Config):
+        self.cfg = cfg
+        v = cfg.vehicle
+        self.period_s = cfg.control.period_s
+        self.params = LateralParams.from_vehicle(v)
+        self.model = ErrorModel(self.params, self.period_s)
+        self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
+        if cfg.control.controller == "lqr":
+            self.controller = LqrController(self.params, cfg.mpc, self.period_s)
+        else:
+            self.controller = MpcController(cfg.mpc)
+        self.uses_estimate = cfg.control.controller == "mffrls-mpc"
+        st = cfg.steering
+        self.compensator = SteerCompensator(st.compensator_kp, st.compensator_kd, st.compensation_max_rad)
+        self.limiter = RolloverLimiter(v, cfg.limiter.ltr_max)
+        self.gate = OutputGate(st, cfg.gate, v, self.period_s)
+        self.ratio = v.steering_ratio
+        self.actuator_bound_rad = st.max_steering_wheel_angle_rad / self.ratio
+        self.du_max_rad = st.max_steering_wheel_rate_radps / self.ratio * self.period_s
+        self.delay_steps = int(round(st.delay_propagation_s / self.period_s))
+        # wheel-angle decisions sent but not yet applied by the actuator (oldest first)
+        self._pending: deque[float] = deque(maxlen=max(self.delay_steps, 1))
+        self._xi = np.zeros(NXI)
+        self.projector: PathProjector | None = None
+        self.u_prev_rad = 0.0          # controller's wheel-angle decision u(k-1), no u_f
+        self.sw_prev_rad = 0.0         # last gated steering-wheel command
+        self.fallbacks = 0
+
+    # ----------------------------------------------------------------- inputs
+    def set_path(self, path: ReferencePath) -> None:
+        """Follow a new path; its projection starts with a global, heading-aware search."""
+        pc = self.cfg.path
+        self.projector = PathProjector(path, pc.search_behind_m, pc.search_ahead_m, pc.max_heading_mismatch_rad)
+
+    def engage(self, state: ChassisState) -> None:
+        """Start (or restart) control from the measured steering: no step at engagement."""
+        delta_meas = state.steering_wheel_angle_rad / self.ratio
+        self.u_prev_rad = delta_meas
+        self.sw_prev_rad = state.steering_wheel_angle_rad
+        self._pending.clear()
+        self._pending.extend([delta_meas] * self.delay_steps)
+        self.compensator.reset()
+        self.controller.reset()
+
+    def observe(self, state: ChassisState) -> bool:
+        """Feed the estimator only (while not in control). True if it updated."""
+        return self.estimator.update(state)
+
+    @property
+    def mass_used_kg(self) -> float:
+        return self.estimator.mass_kg if self.uses_estimate else self.cfg.control.nominal_mass_kg
+
+    def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
+        """The tighter of the actuator's and (if enabled) the rollover bound, rad."""
+        if not self.cfg.limiter.enabled:
+            return self.actuator_bound_rad
+        return min(self.actuator_bound_rad, self.limiter.front_wheel_bound(mass_kg, speed_mps))
+
+    # ------------------------------------------------------------------- step
+    def step(self, state: ChassisState) -> tuple[SteerCommand, Diagnostics]:
+        """One control cycle. Requires a path (``set_path``) and a prior ``engage``."""
+        if self.projector is None:
+            raise RuntimeError("PathTracker.step called before set_path")
+        updated = self.estimator.update(state)
+        mass = self.mass_used_kg
+        speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
+        v_y = steady_state_lateral_velocity(self.params, mass, state.speed_mps, state.yaw_rate_radps)
+        err = self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
+                                    state.speed_mps, state.yaw_rate_radps, v_y)
+        model = self.model.build(mass, speed)
+        horizon = self.cfg.mpc.prediction_horizon
+        d = self.delay_steps
+        curvature = self.projector.curvature_preview(err.station_m, speed, self.period_s, horizon + 1 + d)
+
+        xi = self._xi
+        xi[0], xi[1] = err.lateral_error_m, err.lateral_error_rate_mps
+        xi[2], xi[3] = err.heading_error_rad, err.heading_error_rate_radps
+        if d:  # the wheel will first see this cycle's decision after d periods
+            xi[:NX] = model.propagate(xi[:NX], np.fromiter(self._pending, float, d), speed * curvature[:d])
+        xi[NX] = self.u_prev_rad
+
+        bound = self.front_wheel_bound(mass, speed)
+        res = self.controller.solve(xi, model, curvature[d:], Bounds(-bound, bound, self.du_max_rad))
+        fallback = not res.ok
+        if fallback:                       # hold the previous decision (Autoware)
+            self.fallbacks += 1
+            du = 0.0
+        else:
+            du = res.du
+        u = self.u_prev_rad + du
+
+        delta_meas = state.steering_wheel_angle_rad / self.ratio
+        u_f = self.compensator.update(self.u_prev_rad, delta_meas)
+        request = self.ratio * (u + u_f)
+        sw, acted = self.gate.apply(request, self.sw_prev_rad, state.speed_mps)
+        front = sw / self.ratio
+        if acted:                          # keep the model's u(k-1) what was really sent
+            u = front - u_f if math.isfinite(u_f) else front
+        if not math.isfinite(u):
+            u = front
+        self.u_prev_rad = u
+        self.sw_prev_rad = sw
+        if d:
+            self._pending.append(u)
+
+        diag = Diagnostics(
+            lateral_error=err.lateral_error_m,
+            heading_error=err.heading_error_rad,
+            front_wheel_angle_cmd=front,
+            compensation=u_f,
+            mass_estimate=self.estimator.mass_kg,
+            mass_variance=self.estimator.variance_kg2,
+            mass_used=mass,
+            front_wheel_angle_limit=bound,
+            speed=state.speed_mps,
+            qp_status=res.status,
+            qp_iterations=res.iterations,
+            solver_fallback=fallback,
+            estimator_updated=updated,
+            gate_activations=acted,
+        )
+        return SteerCommand(sw, front), diag

@@ -1,0 +1,105 @@
+"""Configuration: shipped files, defaults, overrides, and one-line errors."""
+
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from daemon.config import Config, ConfigError, config_from_dict, dump_toml, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted((ROOT / "config").glob("*.toml"))
+
+
+def test_both_vehicle_files_are_shipped_and_complete():
+    assert {p.name for p in SHIPPED} >= {"ev18.toml", "euro_van.toml"}
+    for p in SHIPPED:
+        data = tomllib.loads(p.read_text())
+        cfg = load_config(p, environ={})
+        # complete: every key of every section is written in the file (nothing left to defaults)
+        for section, model in cfg:
+            assert set(data[section]) == set(type(model).model_fields), (p.name, section)
+
+
+def test_defaults_are_the_ev18_file():
+    assert load_config(ROOT / "config" / "ev18.toml", environ={}) == Config()
+
+
+def test_paper_values_in_ev18():
+    cfg = load_config(ROOT / "config" / "ev18.toml", environ={})
+    v, m = cfg.vehicle, cfg.mpc
+    assert (v.mass_unladen_kg, v.yaw_inertia_kgm2, v.cg_to_front_axle_m, v.cg_to_rear_axle_m) == (3030, 4245, 1.2, 2.108)
+    assert (v.cornering_stiffness_front_npr, v.steering_ratio, cfg.control.period_s) == (170000, 22, 0.01)
+    assert (m.prediction_horizon, m.control_horizon, m.q_lateral_error, m.q_heading_error, m.q_wheel_angle,
+            m.r_wheel_angle_increment) == (40, 40, 3, 40, 10, 8)
+
+
+def test_dump_round_trips(tmp_path):
+    cfg = config_from_dict({"mpc": {"r_wheel_angle_increment": 12.5}, "control": {"controller": "lqr"}}, environ={})
+    f = tmp_path / "c.toml"
+    f.write_text(dump_toml(cfg))
+    assert load_config(f, environ={}) == cfg
+
+
+def test_env_overrides_apply_and_are_validated():
+    env = {"PATHTRACKD_MPC__PREDICTION_HORIZON": "20", "PATHTRACKD_MPC__CONTROL_HORIZON": "10",
+           "PATHTRACKD_CONTROL__CONTROLLER": "lqr", "pathtrackd_limiter__enabled": "false", "HOME": "/root"}
+    cfg = config_from_dict({}, environ=env)
+    assert (cfg.mpc.prediction_horizon, cfg.mpc.control_horizon) == (20, 10)
+    assert cfg.control.controller == "lqr" and cfg.limiter.enabled is False
+    with pytest.raises(ConfigError, match=r"^mpc.r_wheel_angle_increment: Input should be greater than 0$"):
+        config_from_dict({}, environ={"PATHTRACKD_MPC__R_WHEEL_ANGLE_INCREMENT": "-1"})
+    with pytest.raises(ConfigError, match="PATHTRACKD_MPCC__R: unknown config section 'mpcc'"):
+        config_from_dict({}, environ={"PATHTRACKD_MPCC__R": "1"})
+
+
+@pytest.mark.parametrize("data,message", [
+    ({"mpc": {"horizon": 3}}, "mpc.horizon: unknown key"),
+    ({"vehicel": {}}, "vehicel: unknown key"),
+    ({"mpc": {"prediction_horizon": 10, "control_horizon": 20}}, "mpc: Value error, control_horizon must not exceed"),
+    ({"vehicle": {"mass_min_kg": 5000.0}}, "vehicle: Value error, mass_min_kg must be below mass_max_kg"),
+    ({"estimator": {"method": "kalman"}}, "estimator.method: Input should be 'mffrls' or 'rls'"),
+    ({"vehicle": {"steering_ratio": "22"}}, None),       # strings that are numbers are accepted by pydantic
+])
+def test_bad_values_name_the_key(data, message):
+    if message is None:
+        assert config_from_dict(data, environ={}).vehicle.steering_ratio == 22.0
+        return
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(data, environ={})
+    assert str(info.value).startswith(message)
+    assert "\n" not in str(info.value)
+
+
+def cli(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "daemon.cli", *args], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=60)
+
+
+def test_check_config_prints_effective_config():
+    out = cli("check-config", "config/euro_van.toml", env={"PATHTRACKD_MPC__R_WHEEL_ANGLE_INCREMENT": "9"})
+    assert out.returncode == 0, out.stderr
+    data = tomllib.loads(out.stdout)
+    assert data["vehicle"]["id"] == "euro_van" and data["mpc"]["r_wheel_angle_increment"] == 9.0
+
+
+@pytest.mark.parametrize("content,needle", [
+    ("[mpc]\nhorizon = 3\n", "mpc.horizon: unknown key"),
+    ("[mpc\n", "not valid TOML"),
+    ("[gate]\nmax_lateral_accel_mps2 = -1\n", "gate.max_lateral_accel_mps2: Input should be greater than 0"),
+])
+def test_check_config_bad_file_exits_2_with_one_line(tmp_path, content, needle):
+    f = tmp_path / "bad.toml"
+    f.write_text(content)
+    out = cli("check-config", str(f), env={})
+    assert out.returncode == 2
+    assert out.stdout == ""
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0]
+
+
+def test_check_config_missing_file_exits_2():
+    out = cli("check-config", "/nonexistent/x.toml", env={})
+    assert out.returncode == 2 and "file not found" in out.stderr

@@ -1,0 +1,90 @@
+"""Mass estimator (MFFRLS) and the plain-RLS baseline on synthetic longitudinal data."""
+
+import numpy as np
+import pytest
+
+from daemon.config import Config, EstimatorConfig
+from daemon.core.estimator import MassEstimator
+from helpers import chassis, longitudinal_drive
+
+VEH = Config().vehicle
+PRIOR = 3030.0
+
+
+def run(mass, method="mffrls", **drive):
+    est = MassEstimator(VEH, EstimatorConfig(method=method), PRIOR)
+    trace = np.array([(est.update(s), est.mass_kg)[1] for s in longitudinal_drive(VEH, mass, **drive)])
+    return est, np.abs(trace / mass - 1.0)
+
+
+@pytest.mark.parametrize("load", [0.0, 500.0, 1000.0])
+def test_converges_within_one_percent_with_gaussian_noise(load):
+    _, err = run(PRIOR + load, seconds=20.0, seed=int(load))
+    assert err[1500:].max() < 0.01          # within 1 % from 15 s on
+    assert err[-1] < 0.005
+
+
+def test_rotating_inertia_is_not_mistaken_for_mass():
+    # an estimator that ignores rotating inertia converges to m + m_rot (2.4 % high)
+    naive_vehicle = VEH.model_copy(update={"wheel_inertia_total_kgm2": 0.0, "motor_inertia_kgm2": 0.0})
+    est = MassEstimator(naive_vehicle, EstimatorConfig(), PRIOR)
+    for s in longitudinal_drive(VEH, 4030.0, seconds=20.0, accel_noise=0.0, torque_noise_nm=0.0):
+        est.update(s)
+    assert est.mass_kg / 4030.0 - 1.0 > 0.015
+    _, err = run(4030.0, accel_noise=0.0, torque_noise_nm=0.0)
+    assert err[-1] < 1e-3
+
+
+def test_outliers_mffrls_within_two_percent_rls_not():
+    worst_m, worst_r = 0.0, 0.0
+    for seed in range(3):
+        _, err_m = run(4030.0, "mffrls", seed=seed, outlier_fraction=0.05)
+        _, err_r = run(4030.0, "rls", seed=seed, outlier_fraction=0.05)
+        worst_m, worst_r = max(worst_m, err_m[1000:].max()), max(worst_r, err_r[1000:].max())
+    assert worst_m < 0.02
+    assert worst_r > 0.02
+
+
+@pytest.mark.parametrize("sample", [
+    chassis(speed_mps=10.0, long_accel_mps2=-3.0, motor_torque_nm=0.0, brake_active=True),
+    chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, brake_active=True),   # brake + torque
+    chassis(speed_mps=0.0, long_accel_mps2=0.5, motor_torque_nm=300.0),                      # standing
+    chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, gear_ratio=0.0),     # neutral
+    chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, steering_wheel_angle_rad=3.0),
+    chassis(speed_mps=10.0, long_accel_mps2=-0.5, motor_torque_nm=30.0),                     # coasting
+    chassis(speed_mps=10.0, long_accel_mps2=float("nan"), motor_torque_nm=400.0),
+])
+def test_does_not_move_without_valid_excitation(sample):
+    est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
+    for _ in range(1000):
+        assert est.update(sample) is False
+    assert est.mass_kg == PRIOR and est.updates == 0
+    assert est.variance_kg2 == pytest.approx(EstimatorConfig().initial_variance_kg2)
+
+
+def test_variance_bounded_over_ten_minutes_without_excitation():
+    est, _ = run(4030.0, seconds=15.0)
+    var_converged = est.variance_kg2
+    assert var_converged < 0.01 * EstimatorConfig().initial_variance_kg2
+    cruise = chassis(speed_mps=15.0, long_accel_mps2=0.0, motor_torque_nm=60.0)   # a_x + g f = 0.1 < 0.3
+    for _ in range(60000):                                                      # 10 min at 100 Hz
+        est.update(cruise)
+    assert est.variance_kg2 == var_converged
+    # even with gating defeated (weak excitation admitted), forgetting cannot wind P up past the prior
+    loose = MassEstimator(VEH, EstimatorConfig(min_excitation_mps2=0.0), PRIOR)
+    for _ in range(60000):
+        loose.update(cruise)
+        assert loose.variance_kg2 <= EstimatorConfig().initial_variance_kg2
+    assert np.isfinite(loose.mass_kg)
+
+
+def test_clamped_to_physical_range_and_restore():
+    est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
+    huge = chassis(speed_mps=10.0, long_accel_mps2=0.4, motor_torque_nm=2900.0)   # implies ~14 t
+    for _ in range(3000):
+        est.update(huge)
+    assert est.mass_kg == VEH.mass_max_kg
+    est.restore(1.0e6, -5.0)
+    assert est.mass_kg == VEH.mass_max_kg and est.variance_kg2 == 0.0
+    est.restore(3500.0, 1e12)
+    assert est.mass_kg == 3500.0 and est.variance_kg2 == EstimatorConfig().initial_variance_kg2

@@ -1,0 +1,42 @@
+"""LQR baseline against scipy's Riccati solver."""
+
+import numpy as np
+import pytest
+from scipy.linalg import solve_discrete_are
+
+from daemon.config import Config
+from daemon.core.lqr import LqrController, lqr_gain, solve_dare
+from daemon.core.model import ErrorModel, LateralParams
+from daemon.core.mpc import Bounds
+
+CFG = Config()
+PARAMS = LateralParams.from_vehicle(CFG.vehicle)
+
+
+@pytest.mark.parametrize("speed", [1.0, 5.56, 13.89, 30.0])
+def test_gain_equals_scipy(speed):
+    ctrl = LqrController(PARAMS, CFG.mpc, 0.01)
+    m = ErrorModel(PARAMS, 0.01).build(3030.0, speed)
+    x = solve_discrete_are(m.ak, m.bk[:, None], ctrl.q, ctrl.r)
+    k_ref = np.linalg.solve(ctrl.r + m.bk[None, :] @ x @ m.bk[:, None], m.bk[None, :] @ x @ m.ak)
+    np.testing.assert_allclose(solve_dare(m.ak, m.bk[:, None], ctrl.q, ctrl.r), x, rtol=1e-8)
+    np.testing.assert_allclose(ctrl.gain(3030.0, speed), k_ref, rtol=1e-8, atol=1e-12)
+    # closed loop is stable
+    assert np.abs(np.linalg.eigvals(m.ak - np.outer(m.bk, k_ref))).max() < 1.0
+
+
+def test_solve_clips_to_rate_and_angle():
+    ctrl = LqrController(PARAMS, CFG.mpc, 0.01)
+    m = ErrorModel(PARAMS, 0.01).build(3030.0, 10.0)
+    big = np.array([5.0, 0.0, 0.5, 0.0, 0.0])
+    res = ctrl.solve(big, m, np.zeros(41), Bounds(-0.3, 0.3, 0.002))
+    assert abs(res.du) == pytest.approx(0.002)
+    res = ctrl.solve(np.array([5.0, 0, 0.5, 0, 0.299]), m, np.zeros(41), Bounds(-0.3, 0.3, 0.002))
+    assert 0.299 + res.du <= 0.3 + 1e-15
+
+
+def test_lqr_gain_scalar_hand_case():
+    # x+ = x + u, q = 1, r = 1: X^2 - X - 1 = 0 -> X = golden ratio, K = X / (1 + X)
+    k = lqr_gain(np.array([[1.0]]), np.array([[1.0]]), np.eye(1), np.eye(1))
+    phi = (1 + 5 ** 0.5) / 2
+    assert k[0, 0] == pytest.approx(phi / (1 + phi), rel=1e-12)

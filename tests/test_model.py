@@ -1,0 +1,74 @@
+"""Error model and its discretisation against independent references (scipy, Rajamani)."""
+
+import numpy as np
+import pytest
+from scipy.signal import cont2discrete, dlsim
+
+from daemon.config import Config
+from daemon.core.model import (ErrorModel, LateralParams, augment, continuous_error_model, discretize_bilinear,
+                               steady_state_cornering, steady_state_lateral_velocity)
+
+PARAMS = LateralParams.from_vehicle(Config().vehicle)
+
+
+@pytest.mark.parametrize("mass,speed", [(3030.0, 1.0), (3030.0, 13.89), (4030.0, 5.56), (4400.0, 40.0)])
+def test_bilinear_equals_scipy(mass, speed):
+    a, b, e = continuous_error_model(PARAMS, mass, speed)
+    ad, bd, ed = discretize_bilinear(a, b, e, 0.01)
+    sad, sbd, _, _, _ = cont2discrete((a, np.column_stack([b, e]), np.eye(4), np.zeros((4, 2))), 0.01,
+                                      method="bilinear")
+    np.testing.assert_allclose(ad, sad, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(bd, sbd[:, 0], rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(ed, sbd[:, 1], rtol=1e-12, atol=1e-16)
+
+
+def test_error_model_entries_hand_computed():
+    # Rajamani (2.45) at m = 3030 kg, V = 10 m/s, Caf = Car = 340000 N/rad, lf 1.2, lr 2.108, Iz 4245
+    a, b, e = continuous_error_model(PARAMS, 3030.0, 10.0)
+    assert a[1, 1] == pytest.approx(-680000 / 30300)
+    assert a[1, 2] == pytest.approx(680000 / 3030)
+    assert a[1, 3] == pytest.approx((-1.2 * 340000 + 2.108 * 340000) / 30300)
+    assert a[3, 3] == pytest.approx(-(1.44 * 340000 + 2.108 ** 2 * 340000) / 42450)
+    assert b[3] == pytest.approx(1.2 * 340000 / 4245)
+    assert e[1] == pytest.approx(-(1.2 - 2.108) * 340000 / 30300 - 10.0)
+
+
+def test_augmented_model_structure():
+    a, b, e = continuous_error_model(PARAMS, 3500.0, 8.0)
+    ad, bd, ed = discretize_bilinear(a, b, e, 0.01)
+    ak, bk, ck = augment(ad, bd, ed)
+    xi = np.array([0.3, -0.1, 0.05, 0.01, 0.02])
+    du, w = 0.004, 0.2
+    nxt = ak @ xi + bk * du + ck * w
+    u = xi[4] + du
+    np.testing.assert_allclose(nxt[:4], ad @ xi[:4] + bd * u + ed * w, rtol=1e-13)
+    assert nxt[4] == pytest.approx(u)
+
+
+@pytest.mark.parametrize("mass", [3030.0, 4030.0])
+def test_steady_state_cornering_matches_understeer_formula(mass):
+    speed, kappa = 12.0, np.array([1 / 40.0, -1 / 80.0])
+    a, b, e = continuous_error_model(PARAMS, mass, speed)
+    e_phi, delta = steady_state_cornering(a, b, e, speed, kappa)
+    for i in range(2):
+        x = np.array([0.0, 0.0, e_phi[i], 0.0])
+        np.testing.assert_allclose(a @ x + b * delta[i] + e * speed * kappa[i], 0.0, atol=1e-10)
+    # Rajamani (3.12): delta_ss = (L + K_us V^2) kappa and e_phi_ss = -lr kappa + lf m V^2 kappa / (Car L)
+    L = PARAMS.wheelbase_m
+    np.testing.assert_allclose(delta, (L + PARAMS.understeer_gradient(mass) * speed ** 2) * kappa, rtol=1e-10)
+    np.testing.assert_allclose(e_phi, -PARAMS.lr_m * kappa + PARAMS.lf_m * mass * speed ** 2 * kappa
+                               / (PARAMS.car_npr * L), rtol=1e-10)
+    # and minus the sideslip: v_y = -V e_phi at the steady yaw rate V kappa
+    v_y = steady_state_lateral_velocity(PARAMS, mass, speed, speed * kappa)
+    np.testing.assert_allclose(v_y, -speed * e_phi, rtol=1e-10)
+
+
+def test_propagate_equals_scipy_dlsim():
+    m = ErrorModel(PARAMS, 0.01).build(3800.0, 9.0)
+    u = np.array([0.01, 0.015, 0.02, 0.02, 0.018, 0.01])
+    w = np.full(6, 0.3)
+    x0 = np.array([0.2, 0.05, -0.03, 0.01])
+    _, _, xs = dlsim((m.ad, np.column_stack([m.bd, m.ed]), np.eye(4), np.zeros((4, 2)), 0.01),
+                     np.column_stack([u, w]), x0=x0)
+    final = m.ad @ xs[-1] + m.bd * u[-1] + m.ed * w[-1]
+    np.testing.assert_allclose(m.propagate(x0, u, w), final, rtol=1e-12, atol=1e-14)

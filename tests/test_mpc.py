@@ -1,0 +1,146 @@
+"""MPC QP: prediction, closed form, KKT conditions, and a second solver (OSQP)."""
+
+import numpy as np
+import osqp
+import pytest
+from scipy import sparse
+
+from daemon.config import Config, MpcConfig
+from daemon.core.model import NXI, ErrorModel, LateralParams
+from daemon.core.mpc import Bounds, MpcController
+
+CFG = Config()
+PARAMS = LateralParams.from_vehicle(CFG.vehicle)
+WIDE = Bounds(-10.0, 10.0, 10.0)
+
+
+def make(mass=3030.0, speed=13.89, **mpc):
+    cfg = MpcConfig(**mpc)
+    return MpcController(cfg), ErrorModel(PARAMS, 0.01).build(mass, speed), cfg
+
+
+def test_prediction_equals_rollout():
+    ctrl, model, cfg = make()
+    xi0 = np.array([0.4, -0.1, 0.05, 0.02, 0.01])
+    kappa = np.linspace(0.0, 0.02, cfg.prediction_horizon + 1)
+    ctrl.build_qp(xi0, model, kappa, WIDE)
+    rng = np.random.default_rng(3)
+    du = rng.normal(0, 0.002, cfg.control_horizon)
+    pred = ctrl.prediction
+    stacked = pred.free_response(xi0, model.speed_mps * kappa[:-1]) + pred.theta @ du
+    x = xi0.copy()
+    for j in range(cfg.prediction_horizon):
+        x = model.ak @ x + model.bk * (du[j] if j < cfg.control_horizon else 0.0) + model.ck * model.speed_mps * kappa[j]
+        np.testing.assert_allclose(stacked[NXI * j:NXI * (j + 1)], x, rtol=1e-10, atol=1e-13)
+
+
+def cost(ctrl, model, xi0, kappa, du):
+    """The MPC objective evaluated directly by rollout (independent of the QP matrices)."""
+    cfg = ctrl.cfg
+    q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
+                  cfg.q_heading_error_rate, cfg.q_wheel_angle])
+    ref = ctrl.reference(model, kappa[1:]).reshape(-1, NXI)
+    x, j = xi0.copy(), 0.0
+    for k in range(cfg.prediction_horizon):
+        d = du[k] if k < cfg.control_horizon else 0.0
+        x = model.ak @ x + model.bk * d + model.ck * model.speed_mps * kappa[k]
+        j += np.sum(q * (x - ref[k]) ** 2) + cfg.r_wheel_angle_increment * d * d
+    return j
+
+
+@pytest.mark.parametrize("reference", ["zero", "steady_state"])
+def test_unconstrained_equals_closed_form(reference):
+    ctrl, model, cfg = make(speed=8.0, reference=reference)
+    xi0 = np.array([0.2, 0.0, -0.03, 0.0, 0.0])
+    kappa = np.full(cfg.prediction_horizon + 1, 1 / 30.0)
+    res = ctrl.solve(xi0, model, kappa, WIDE)
+    assert res.ok and res.status == "solved"
+    closed = -np.linalg.solve(ctrl.hessian, ctrl.gradient)
+    np.testing.assert_allclose(ctrl.last_du, closed, atol=1e-7)
+    # the QP's objective is the rollout cost (up to a constant): compare differences
+    rng = np.random.default_rng(0)
+    pert = closed + rng.normal(0, 1e-3, closed.size)
+    j_qp = lambda d: 0.5 * d @ ctrl.hessian @ d + ctrl.gradient @ d
+    assert cost(ctrl, model, xi0, kappa, pert) - cost(ctrl, model, xi0, kappa, closed) == pytest.approx(
+        j_qp(pert) - j_qp(closed), rel=1e-6)
+
+
+def kkt_residuals(ctrl, res):
+    r = ctrl._solver.result
+    x = r.x
+    g = ctrl._tril
+    stat = ctrl.hessian @ x + ctrl.gradient + g.T @ (r.z_u - r.z_l) + (r.z_bu - r.z_bl)
+    gx = g @ x
+    comp = np.concatenate([r.z_l * (gx - ctrl.h_l), r.z_u * (ctrl.h_u - gx),
+                           r.z_bl * (x - ctrl.x_l), r.z_bu * (ctrl.x_u - x)])
+    primal = np.concatenate([ctrl.h_l - gx, gx - ctrl.h_u, ctrl.x_l - x, x - ctrl.x_u])
+    duals = np.concatenate([r.z_l, r.z_u, r.z_bl, r.z_bu])
+    return np.abs(stat).max(), np.abs(comp).max(), primal.max(), duals.min()
+
+
+def osqp_solution(ctrl):
+    n = ctrl.hessian.shape[0]
+    a = sparse.vstack([sparse.csc_matrix(ctrl._tril), sparse.eye(n)]).tocsc()
+    lo = np.concatenate([ctrl.h_l, ctrl.x_l])
+    hi = np.concatenate([ctrl.h_u, ctrl.x_u])
+    solver = osqp.OSQP()
+    solver.setup(sparse.triu(sparse.csc_matrix(ctrl.hessian)).tocsc(), ctrl.gradient, a, lo, hi,
+                 eps_abs=1e-10, eps_rel=1e-10, max_iter=200000, polishing=True, verbose=False)
+    out = solver.solve(raise_error=True)
+    assert out.info.status == "solved"
+    return out.x
+
+
+CASES = {
+    # name: (xi0, curvature, bounds, which constraint kinds must be active)
+    "inactive": (np.array([0.005, 0.0, 0.0, 0.0, 0.0]), 0.0, Bounds(-0.36, 0.36, 0.0036), set()),
+    "rate_active": (np.array([2.0, 0.0, 0.2, 0.0, 0.0]), 0.0, Bounds(-0.36, 0.36, 0.0036), {"rate"}),
+    "angle_active": (np.array([0.0, 0.0, 0.0, 0.0, 0.02]), 1 / 25.0, Bounds(-0.03, 0.03, 0.05), {"angle"}),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_kkt_and_second_solver(case):
+    xi0, kappa, bounds, active = CASES[case]
+    ctrl, model, cfg = make(speed=13.89)
+    res = ctrl.solve(xi0, model, np.full(cfg.prediction_horizon + 1, kappa), bounds)
+    assert res.ok, res.status
+    stat, comp, primal, dual_min = kkt_residuals(ctrl, res)
+    assert stat < 1e-6 and comp < 1e-7 and primal < 1e-8 and dual_min >= -1e-9
+    x = ctrl.last_du
+    u = xi0[4] + np.cumsum(x)
+    rate_hit = np.isclose(np.abs(x), bounds.du_max, atol=1e-7).any()
+    angle_hit = np.isclose(np.abs(u), bounds.u_max, atol=1e-7).any()
+    assert {k for k, hit in (("rate", rate_hit), ("angle", angle_hit)) if hit} == active
+    np.testing.assert_allclose(x, osqp_solution(ctrl), atol=2e-6)
+
+
+def test_infeasible_start_relaxes_to_rate_reachable_bounds():
+    # u(k-1) = 0.1 rad already outside a 0.05 rad bound (the rollover limit tightened)
+    ctrl, model, cfg = make()
+    res = ctrl.solve(np.array([0.0, 0, 0, 0, 0.1]), model, np.zeros(cfg.prediction_horizon + 1),
+                     Bounds(-0.05, 0.05, 0.002))
+    assert res.ok
+    u = 0.1 + np.cumsum(ctrl.last_du)
+    assert u[0] == pytest.approx(0.098, abs=1e-7)       # back at the rate limit
+    assert np.all(u[25:] <= 0.05 + 1e-7)                # inside once reachable
+
+
+def test_iteration_cap_gives_flagged_failure():
+    ctrl, model, cfg = make(max_iterations=5, eps_abs=1e-12, eps_rel=1e-12)
+    res = ctrl.solve(np.array([2.0, 0.5, 0.3, 0.1, 0.0]), model, np.full(cfg.prediction_horizon + 1, 0.05),
+                     Bounds(-0.02, 0.02, 0.0005))
+    assert not res.ok and res.status == "max_iter_reached"
+    assert ctrl._solver is None                          # reset: next cycle sets up afresh
+
+
+def test_resolve_with_update_matches_fresh_setup():
+    a, model, cfg = make()
+    b, _, _ = make()
+    kappa = np.full(cfg.prediction_horizon + 1, 0.01)
+    a.solve(np.array([1.0, 0, 0.1, 0, 0]), model, kappa, Bounds(-0.3, 0.3, 0.003))
+    xi = np.array([0.3, -0.2, 0.02, 0.01, 0.05])
+    ra = a.solve(xi, model, kappa, Bounds(-0.3, 0.3, 0.003))      # via update()
+    rb = b.solve(xi, model, kappa, Bounds(-0.3, 0.3, 0.003))      # via setup()
+    assert ra.ok and rb.ok
+    np.testing.assert_allclose(a.last_du, b.last_du, atol=1e-8)

@@ -1,0 +1,118 @@
+"""The composed control step, closed loop on a linear single-track plant (tests/helpers.py)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from daemon.config import config_from_dict
+from daemon.core.model import LateralParams
+from daemon.core.path import ReferencePath
+from daemon.core.tracker import PathTracker
+from helpers import LinearSingleTrack, chassis, straight_then_arc
+
+
+def closed_loop(overrides=None, seconds=25.0, speed=8.0, mass=3030.0, y0=0.3, dead_time_steps=0, lag_s=0.0, radius=30.0,
+                steer=True):
+    cfg = config_from_dict(overrides or {}, environ={})
+    tracker = PathTracker(cfg)
+    tracker.set_path(ReferencePath(*straight_then_arc(radius_m=radius, straight_m=50.0, arc_m=300.0)))
+    plant = LinearSingleTrack(LateralParams.from_vehicle(cfg.vehicle), mass, speed,
+                              dead_time_steps=dead_time_steps, lag_s=lag_s, y=y0)
+    ratio = cfg.vehicle.steering_ratio
+    tracker.engage(plant.state(ratio))
+    e_d, diags = [], []
+    for _ in range(int(seconds / 0.01)):
+        cmd, d = tracker.step(plant.state(ratio))
+        plant.advance(cmd.front_wheel_angle_rad if steer else 0.0)
+        e_d.append(d.lateral_error)
+        diags.append(d)
+    return np.array(e_d), diags, tracker
+
+
+def test_mpc_tracks_a_curve_and_zero_steering_does_not():
+    e_d, diags, _ = closed_loop()
+    assert all(d.qp_status == "solved" for d in diags)
+    assert np.abs(e_d[1000:]).max() < 0.06          # through the curve entry at t = 6.25 s and on the arc
+    assert np.abs(e_d[-500:]).max() < 0.01          # steady on the arc
+    e_free, _, _ = closed_loop(steer=False, seconds=12.0)
+    assert np.abs(e_free).max() > 1.0               # the same harness does fail an inert controller
+
+
+def test_reference_choice_on_a_steady_curve():
+    # DESIGN §3 note, measured: the absolute-angle weight with a zero reference leaves a
+    # steady offset on the arc; the steady-cornering reference removes it.
+    e_zero, _, _ = closed_loop({"mpc": {"reference": "zero"}})
+    e_ss, _, _ = closed_loop({"mpc": {"reference": "steady_state"}})
+    assert abs(e_zero[-500:].mean()) > 0.1
+    assert abs(e_ss[-500:].mean()) < 0.01
+
+
+def test_lqr_baseline_stabilises_and_keeps_offset_in_the_curve():
+    # measured at 13.89 m/s on R = 60 m: LQR offset 0.041 m on the arc, MPC 0.0007 m
+    e_d, diags, _ = closed_loop({"control": {"controller": "lqr"}}, speed=13.89, radius=60.0)
+    assert all(d.qp_status == "lqr" for d in diags)
+    assert np.abs(e_d[250:360]).max() < 0.02        # converged on the straight
+    e_mpc, _, _ = closed_loop({"control": {"controller": "mpc"}}, speed=13.89, radius=60.0)
+    assert abs(e_d[-500:].mean()) > 0.02            # no curvature preview: steady offset on the arc
+    assert abs(e_mpc[-500:].mean()) < 0.005
+
+
+def test_delay_propagation_against_actuator_dead_time():
+    # plant actuator: 60 ms dead time + 80 ms lag; measured max |e_d| after 3 s:
+    # 0.46 m with the PD compensator alone, 0.10 m with propagation through 60 ms
+    kw = dict(speed=13.89, radius=60.0, dead_time_steps=6, lag_s=0.08)
+    e_pd, _, _ = closed_loop({"steering": {"delay_propagation_s": 0.0}}, **kw)
+    e_prop, _, _ = closed_loop({"steering": {"delay_propagation_s": 0.06}}, **kw)
+    assert np.abs(e_prop[300:]).max() < 0.5 * np.abs(e_pd[300:]).max()
+    assert np.abs(e_prop[-500:]).max() < 0.02
+
+
+def test_mass_source_per_controller():
+    for controller, uses_estimate in (("mffrls-mpc", True), ("mpc", False), ("lqr", False)):
+        cfg = config_from_dict({"control": {"controller": controller, "nominal_mass_kg": 3030.0}}, environ={})
+        t = PathTracker(cfg)
+        t.estimator.restore(4000.0, 100.0)
+        t.set_path(ReferencePath(*straight_then_arc()))
+        t.engage(chassis())
+        _, d = t.step(chassis())
+        assert d.mass_used == (4000.0 if uses_estimate else 3030.0)
+        assert d.mass_estimate == 4000.0
+
+
+def test_engage_without_step_and_output_within_rate():
+    cfg = config_from_dict({}, environ={})
+    t = PathTracker(cfg)
+    t.set_path(ReferencePath(*straight_then_arc()))
+    s = chassis(steering_wheel_angle_rad=1.0, pos_y_m=0.5)
+    t.engage(s)
+    cmd, _ = t.step(s)
+    assert abs(cmd.steering_wheel_angle_rad - 1.0) <= 8.0 * 0.01 + 1e-12
+
+
+def test_solver_failure_holds_previous_command_flagged_and_counted():
+    cfg = config_from_dict({}, environ={})
+    t = PathTracker(cfg)
+    t.set_path(ReferencePath(*straight_then_arc()))
+    t.engage(chassis(pos_y_m=0.3))
+    prev, _ = t.step(chassis(pos_y_m=0.3))
+    bad = chassis(pos_y_m=0.3, heading_rad=float("nan"))        # a non-finite input poisons the QP
+    cmd, d = t.step(bad)
+    assert d.solver_fallback and t.fallbacks == 1 and d.qp_status != "solved"
+    assert math.isfinite(cmd.steering_wheel_angle_rad)
+    assert abs(cmd.steering_wheel_angle_rad - prev.steering_wheel_angle_rad) <= 8.0 * 0.01 + 1e-12
+    cmd, d = t.step(chassis(pos_y_m=0.3))                       # recovers on good data
+    assert not d.solver_fallback and d.qp_status == "solved"
+
+
+def test_rollover_bound_follows_estimated_mass():
+    cfg = config_from_dict({}, environ={})
+    t = PathTracker(cfg)
+    t.set_path(ReferencePath(*straight_then_arc()))
+    s = chassis(speed_mps=20.0)
+    t.engage(s)
+    t.estimator.restore(3030.0, 100.0)
+    _, light = t.step(s)
+    t.estimator.restore(4030.0, 100.0)
+    _, heavy = t.step(s)
+    assert heavy.front_wheel_angle_limit < light.front_wheel_angle_limit < 8.0 / 22.0
