@@ -6,6 +6,7 @@ Exit codes: 0 success, 2 bad configuration / resource (one line on stderr naming
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from .config import ConfigError, dump_toml, load_config
@@ -19,12 +20,71 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    try:
+        from sim.runner import RunOptions, run
+    except ImportError as err:  # pragma: no cover - the sim ships with the package
+        print(f"pathtrackd: sim unavailable ({err})", file=sys.stderr)
+        return 1
+    base = load_config(args.vehicle)
+    if args.scenario == "all":
+        from sim.report import markdown_table, run_all
+        results = run_all(args.plot, seed=args.seed, progress=not args.json)
+        if args.json:
+            json.dump([m for _, m in results], sys.stdout)
+            sys.stdout.write("\n")
+        else:
+            sys.stdout.write(markdown_table(results))
+            if args.plot:
+                print(f"table and figures written to {args.plot}/")
+        return 0
+    opts = RunOptions(args.scenario, controller=args.controller, estimator=args.estimator, load_kg=args.load,
+                      mu=args.mu, speed_kmh=args.speed, delay_ms=args.delay_ms, seed=args.seed, shape=args.shape,
+                      outlier_probability=args.outliers)
+    result = run(opts, base)
+    if args.plot:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+        from pathlib import Path
+
+        from sim.report import _plot_tracking
+        Path(args.plot).mkdir(parents=True, exist_ok=True)
+        _plot_tracking(plt, [(args.controller, result.traces)], result.scenario.name,
+                       (result.scenario.path.x, result.scenario.path.y), Path(args.plot) / f"{result.scenario.name}.png")
+    if args.json:
+        json.dump(result.metrics, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        width = max(len(k) for k in result.metrics)
+        for key, value in result.metrics.items():
+            print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pathtrackd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("check-config", help="validate a config file and print the effective config")
     p.add_argument("file", help="vehicle TOML file")
     p.set_defaults(func=_cmd_check_config)
+
+    p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments")
+    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "all"])
+    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: built-in EV18)")
+    p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc"], default="mffrls-mpc")
+    p.add_argument("--estimator", choices=["mffrls", "rls"], default="mffrls")
+    p.add_argument("--load", type=float, metavar="KG", help="payload (default per scenario)")
+    p.add_argument("--mu", type=float, help="road friction coefficient (default per scenario)")
+    p.add_argument("--speed", type=float, metavar="KMH", help="target speed (default per scenario)")
+    p.add_argument("--delay-ms", type=float, default=60.0, metavar="MS", help="plant actuator dead time (default 60); the controller keeps steering.delay_propagation_s of the vehicle file")
+    p.add_argument("--shape", choices=["iso", "falcone"], default="iso", help="dlc reference path")
+    p.add_argument("--outliers", type=float, default=0.01, metavar="P",
+                   help="probability of a gross outlier per sample on accel and torque (default 0.01)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.add_argument("--plot", metavar="DIR", help="write figures (and for 'all' the table) to DIR")
+    p.set_defaults(func=_cmd_sim)
     return parser
 
 

@@ -84,12 +84,13 @@ class SteeringConfig(_Section):
 
     max_steering_wheel_angle_rad: float = Field(8.0, gt=0, le=20, description="|angle| limit at the wheel")
     max_steering_wheel_rate_radps: float = Field(8.0, gt=0, le=50, description="|rate| limit at the wheel")
-    compensator_kp: float = Field(0.3, ge=0, le=2, description="K_a, proportional gain on e_delta (-)")
-    compensator_kd: float = Field(0.3, ge=0, le=5, description="K_b, gain on the change of e_delta (-)")
+    compensator_kp: float = Field(0.2, ge=0, le=2, description="K_a, proportional gain on e_delta (-)")
+    compensator_kd: float = Field(0.0, ge=0, le=5, description="K_b, gain on the change of e_delta (-)")
     compensation_max_rad: float = Field(0.03, ge=0, le=0.2, description="|u_f| bound, front-wheel angle")
     delay_propagation_s: float = Field(
-        0.0, ge=0, le=0.5,
-        description="actuator dead time the MPC's initial state is propagated through (0 = off)")
+        0.14, ge=0, le=0.5,
+        description="delay the MPC's initial state is propagated through: the actuator's dead time "
+                    "plus its lag time constant (0 = off)")
 
 
 class MpcConfig(_Section):

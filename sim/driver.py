@@ -1,0 +1,58 @@
+"""Longitudinal driver model: follows a speed profile with motor torque and brake (like TruckSim's driver).
+
+PI on speed plus feedforward of the profile's acceleration, for a vehicle of the
+unladen mass; the integral absorbs the payload. Negative force requests go to the
+service brake (no regeneration modelled).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class SpeedProfile:
+    """Ramp from ``start_mps`` at ``accel_mps2`` to ``target_mps``, then hold; or, with
+    ``low_mps``, brake at ``accel_mps2`` back to ``low_mps`` and repeat (a sawtooth)."""
+
+    start_mps: float
+    target_mps: float
+    accel_mps2: float
+    low_mps: float | None = None
+
+    def at(self, t: float) -> tuple[float, float]:
+        """(reference speed m/s, reference acceleration m/s^2) at time t."""
+        a = self.accel_mps2
+        t_up = (self.target_mps - self.start_mps) / a
+        if t < t_up:
+            return self.start_mps + a * t, a
+        if self.low_mps is None:
+            return self.target_mps, 0.0
+        span = (self.target_mps - self.low_mps) / a
+        phase = (t - t_up) % (2.0 * span)
+        if phase < span:
+            return self.target_mps - a * phase, -a
+        return self.low_mps + a * (phase - span), a
+
+
+class SpeedDriver:
+    def __init__(self, params, profile: SpeedProfile, kp: float = 1.0, ki: float = 0.3):
+        self.p = params
+        self.profile = profile
+        self.kp, self.ki = kp, ki
+        self._integral = 0.0
+
+    def command(self, t: float, speed_mps: float, period_s: float) -> tuple[float, float, bool]:
+        """(motor torque Nm, brake force N, brake active) for this period."""
+        p = self.p
+        v_ref, a_ref = self.profile.at(t)
+        err = v_ref - speed_mps
+        self._integral = max(-6.0, min(6.0, self._integral + err * period_s))
+        a_cmd = a_ref + self.kp * err + self.ki * self._integral
+        resist = (0.5 * p.air_density * p.drag_area_m2 * speed_mps ** 2
+                  + p.rolling_resistance * p.mass_unladen_kg * 9.80665)
+        force = (p.mass_unladen_kg + p.rot_mass_kg) * a_cmd + resist
+        if force >= 0.0:
+            torque = min(force * p.wheel_radius_m / (p.drive_ratio * p.efficiency), p.max_motor_torque_nm)
+            return torque, 0.0, False
+        return 0.0, -force, True

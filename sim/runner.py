@@ -1,0 +1,151 @@
+"""Closed-loop runs: the control core (the daemon's own PathTracker) against the plant.
+
+The errors reported are the TRUE ones (plant pose against the reference path), not
+the controller's view through the noisy sensors.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from daemon.config import Config, config_from_dict
+from daemon.core.path import PathProjector
+from daemon.core.tracker import PathTracker
+
+from .driver import SpeedDriver
+from .plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from .scenarios import Scenario, make_scenario
+from .sensors import SensorParams, Sensors
+
+CONTROLLERS = ("lqr", "mpc", "mffrls-mpc")
+MASS_TOLERANCE = 0.02          # mass_converged_s: first time after which the error stays within 2 %
+
+
+@dataclass
+class RunOptions:
+    scenario: str
+    controller: str = "mffrls-mpc"
+    estimator: str = "mffrls"
+    load_kg: float | None = None
+    mu: float | None = None
+    speed_kmh: float | None = None
+    delay_ms: float = 60.0             # actuator dead time
+    lag_ms: float = 80.0
+    seed: int = 0
+    shape: str = "iso"
+    outlier_probability: float = 0.01
+    overrides: dict = field(default_factory=dict)   # config overrides, TOML-shaped
+
+
+@dataclass
+class RunResult:
+    metrics: dict
+    traces: dict
+    scenario: Scenario
+
+
+def _config(base: Config, opts: RunOptions) -> Config:
+    data = {section: model.model_dump() for section, model in base}
+    data["control"]["controller"] = opts.controller
+    data["control"]["nominal_mass_kg"] = base.vehicle.mass_unladen_kg
+    data["estimator"]["method"] = opts.estimator
+    for section, values in opts.overrides.items():
+        data.setdefault(section, {}).update(values)
+    return config_from_dict(data, environ={})
+
+
+def mass_converged_time(t: np.ndarray, estimate: np.ndarray, true_mass: float) -> float | None:
+    """First time after which |estimate / true - 1| stays within MASS_TOLERANCE (None: never)."""
+    bad = np.nonzero(np.abs(estimate / true_mass - 1.0) > MASS_TOLERANCE)[0]
+    if bad.size == 0:
+        return float(t[0])
+    if bad[-1] == t.size - 1:
+        return None
+    return float(t[bad[-1] + 1])
+
+
+def run(opts: RunOptions, base: Config | None = None) -> RunResult:
+    base = base or Config()
+    cfg = _config(base, opts)
+    sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape)
+    load = sc.default_load_kg if opts.load_kg is None else opts.load_kg
+    mu = sc.default_mu if opts.mu is None else opts.mu
+    period = cfg.control.period_s
+    act = ActuatorParams(dead_time_s=opts.delay_ms / 1000.0, lag_s=opts.lag_ms / 1000.0,
+                         max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
+                         max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
+    pp = plant_params(cfg.vehicle, load, mu, act)
+    path = sc.path
+    start = PlantState(x=float(path.x[0]), y=float(path.y[0]), psi=float(path.heading[0]), vx=sc.profile.start_mps)
+    plant = VehiclePlant(pp, period, state=start)
+    sensors = Sensors(SensorParams(outlier_probability=opts.outlier_probability), opts.seed, period)
+    driver = SpeedDriver(pp, sc.profile)
+    tracker = PathTracker(cfg)
+    tracker.set_path(path)
+    truth = PathProjector(path, cfg.path.search_behind_m, cfg.path.search_ahead_m)
+
+    n = int(round(sc.duration_s / period))
+    tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
+                                   "ltr", "speed", "compute_s", "compensation", "limit")}
+    torque, brake, braking = 0.0, 0.0, False
+    wall0 = time.perf_counter()
+    fallbacks = 0
+    for k in range(n):
+        t = k * period
+        meas = sensors.measure(plant, torque, braking, pp.drive_ratio)
+        if k == 0:
+            tracker.engage(meas)
+        c0 = time.perf_counter()
+        cmd, diag = tracker.step(meas)
+        tr["compute_s"][k] = time.perf_counter() - c0
+        fallbacks += diag.solver_fallback
+        s = plant.s
+        err = truth.errors(s.x, s.y, s.psi, s.vx, s.r, s.vy)
+        tr["t"][k], tr["x"][k], tr["y"][k], tr["station"][k] = t, s.x, s.y, err.station_m
+        tr["e_d"][k], tr["e_phi"][k] = err.lateral_error_m, err.heading_error_rad
+        tr["sw_cmd"][k], tr["sw_meas"][k] = cmd.steering_wheel_angle_rad, s.sw_angle
+        tr["mass"][k], tr["ltr"][k], tr["speed"][k] = diag.mass_estimate, s.ltr, s.vx
+        tr["compensation"][k], tr["limit"][k] = diag.compensation, diag.front_wheel_angle_limit
+        torque, brake, braking = driver.command(t, s.vx, period)
+        plant.step(cmd.steering_wheel_angle_rad, torque, brake)
+    wall = time.perf_counter() - wall0
+
+    win = (tr["station"] >= sc.metric_from_m) & (tr["station"] <= sc.metric_to_m)
+    if not win.any():
+        win[:] = True
+    rate = np.diff(tr["sw_meas"]) / period
+    kappa = np.abs(path.curvature_at(tr["station"][win]))
+    true_mass = pp.mass_kg
+    est = tr["mass"][-1]
+    metrics = {
+        "scenario": sc.name,
+        "controller": opts.controller,
+        "estimator": opts.estimator,
+        "load_kg": load,
+        "mu": mu,
+        "speed_kmh": round(sc.profile.target_mps / (1 / 3.6), 3),
+        "delay_ms": opts.delay_ms,
+        "max_lateral_error_m": float(np.abs(tr["e_d"][win]).max()),
+        "rms_lateral_error_m": float(np.sqrt(np.mean(tr["e_d"][win] ** 2))),
+        "max_heading_error_rad": float(np.abs(tr["e_phi"][win]).max()),
+        "path_peak_lat_accel_mps2": float(sc.profile.target_mps ** 2 * np.abs(path.curvature).max()),
+        "friction_limit_mps2": float(mu * 9.80665),
+        "max_ltr": float(np.abs(tr["ltr"]).max()),
+        "steering_rate_rms": float(np.sqrt(np.mean(rate[win[1:]] ** 2))),
+        "mass_true_kg": float(true_mass),
+        "mass_estimate_kg": float(est),
+        "mass_error_pct": float(100.0 * (est / true_mass - 1.0)),
+        "mass_converged_s": mass_converged_time(tr["t"], tr["mass"], true_mass),
+        "solver_fallbacks": int(fallbacks),
+        "compute_time_p99_ms": float(np.percentile(tr["compute_s"], 99) * 1e3),
+        "sim_time_s": float(n * period),
+        "wall_time_s": float(wall),
+        "seed": opts.seed,
+    }
+    if not math.isfinite(metrics["max_lateral_error_m"]):
+        raise ArithmeticError("simulation produced a non-finite lateral error")
+    return RunResult(metrics, tr, sc)

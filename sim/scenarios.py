@@ -1,0 +1,128 @@
+"""The paper's experiments as scenarios: mass estimation run, double lane change, roundabout."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from daemon.core.path import ReferencePath
+
+from .driver import SpeedProfile
+
+KMH = 1.0 / 3.6
+
+# ISO 3888-1 double lane change, cone layout (sections along x, m) for a vehicle of width w:
+# 1: 0..15, lane width 1.1 w + 0.25; 2: 15..45 (transition); 3: 45..70, lane w + 1,
+# its right edge 1 m left of lane 1's left edge; 4: 70..95; 5: 95..110, lane 1.3 w + 0.25.
+ISO_SECTIONS = (15.0, 45.0, 70.0, 95.0, 110.0)
+
+
+def iso3888_lanes(vehicle_width_m: float):
+    """[(x_from, x_to, y_centre, half_width)] of the gated sections of ISO 3888-1."""
+    w = vehicle_width_m
+    w1, w3, w5 = 1.1 * w + 0.25, w + 1.0, 1.3 * w + 0.25
+    y3 = w1 / 2 + 1.0 + w3 / 2
+    return [(0.0, 15.0, 0.0, w1 / 2), (45.0, 70.0, y3, w3 / 2), (95.0, 110.0, 0.0, w5 / 2)]
+
+
+def iso3888_offset(x_rel: np.ndarray, offset_m: float = 3.5, transition_m: float = 30.0) -> np.ndarray:
+    """Lateral offset (m) of the default DLC reference: raised-cosine transitions of
+    ``transition_m`` centred on sections 2 and 4 (so each starts 2.5 m inside the gate
+    before it), a hold of ``offset_m`` through section 3."""
+    out_start = 30.0 - transition_m / 2
+    back_start = 82.5 - transition_m / 2
+    u1 = np.clip((x_rel - out_start) / transition_m, 0.0, 1.0)
+    u2 = np.clip((x_rel - back_start) / transition_m, 0.0, 1.0)
+    return offset_m * 0.5 * (1.0 - np.cos(np.pi * u1)) - offset_m * 0.5 * (1.0 - np.cos(np.pi * u2))
+
+
+def falcone_offset(x_rel: np.ndarray) -> np.ndarray:
+    """The tanh double lane change of Falcone et al. (2007), a stress case at 50 km/h."""
+    z1 = 2.4 / 25.0 * (x_rel - 27.19) - 1.2
+    z2 = 2.4 / 21.95 * (x_rel - 56.46) - 1.2
+    return 4.05 / 2.0 * (1.0 + np.tanh(z1)) - 5.7 / 2.0 * (1.0 + np.tanh(z2))
+
+
+def turtle(segments, spacing_m: float = 0.25, x0=0.0, y0=0.0, psi0=0.0):
+    """Points of a path of segments (length m, curvature at start, curvature at end), curvature linear."""
+    xs, ys, ks = [x0], [y0], []
+    x, y, psi = x0, y0, psi0
+    for length, k0, k1 in segments:
+        n = max(1, int(round(length / spacing_m)))
+        h = length / n
+        for i in range(n):
+            ka = k0 + (k1 - k0) * (i + 0.5) / n
+            psi_mid = psi + 0.5 * h * ka
+            x += h * math.cos(psi_mid)
+            y += h * math.sin(psi_mid)
+            psi += h * ka
+            xs.append(x)
+            ys.append(y)
+    return np.array(xs), np.array(ys)
+
+
+@dataclass
+class Scenario:
+    name: str
+    path: ReferencePath
+    profile: SpeedProfile
+    duration_s: float
+    metric_from_m: float = 0.0                 # station window of the reported errors
+    metric_to_m: float = math.inf
+    default_load_kg: float = 0.0
+    default_mu: float = 1.0
+    notes: dict = field(default_factory=dict)
+
+
+def mass_scenario(speed_kmh: float | None = None) -> Scenario:
+    """Level straight road, 3 m/s^2 (paper 4.1.1), 20 s: accelerate from 3 m/s to 24 m/s
+    (or ``speed_kmh``), brake at 3 m/s^2 to 8 m/s, accelerate again. A van cannot hold
+    3 m/s^2 for 20 s (that would be 63 m/s); the estimator learns in the driving phases
+    and holds while braking."""
+    x = np.arange(0.0, 600.0, 1.0)
+    target = (speed_kmh * KMH) if speed_kmh else 24.0
+    return Scenario("mass", ReferencePath(x, np.zeros_like(x)), SpeedProfile(3.0, target, 3.0, low_mps=8.0), 20.0)
+
+
+def dlc_scenario(speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18) -> Scenario:
+    """ISO 3888-1 double lane change after a run-up at 1.5 m/s^2 (within the wet road's traction,
+    so the estimator sees honest data)."""
+    v = (speed_kmh or 50.0) * KMH
+    run_up = 120.0
+    x = np.arange(0.0, run_up + 180.0, 0.25)
+    rel = x - run_up
+    y = iso3888_offset(rel) if shape == "iso" else falcone_offset(rel)
+    path = ReferencePath(x, y)
+    duration = (run_up + 150.0) / v + 6.0
+    return Scenario("dlc" if shape == "iso" else "dlc-falcone", path, SpeedProfile(1.0, v, 1.5), duration,
+                    metric_from_m=run_up, metric_to_m=run_up + 140.0, default_load_kg=1000.0, default_mu=0.5,
+                    notes={"run_up_m": run_up, "shape": shape, "lanes": iso3888_lanes(vehicle_width_m)})
+
+
+def roundabout_scenario(speed_kmh: float | None = None) -> Scenario:
+    """Straight road into a roundabout (right-hand traffic, counter-clockwise), leaving at the
+    third exit (a net left turn of 90 deg): entry flare R 12 m, circle R 18 m, exit flare R 12 m,
+    joined by 6 m clothoids."""
+    v = (speed_kmh or 20.0) * KMH
+    ke, kc = -1.0 / 12.0, 1.0 / 18.0
+    turn_flares = 2 * (ke * 3.0 + ke * 6.0 + (ke + kc) / 2 * 6.0)
+    circle = (math.pi / 2 - turn_flares) / kc
+    segs = [(60.0, 0, 0), (6.0, 0, ke), (6.0, ke, ke), (6.0, ke, kc), (circle, kc, kc),
+            (6.0, kc, ke), (6.0, ke, ke), (6.0, ke, 0), (60.0, 0, 0)]
+    x, y = turtle(segs)
+    path = ReferencePath(x, y)
+    return Scenario("roundabout", path, SpeedProfile(1.0, v, 1.5), path.length_m / v - 6.0,
+                    metric_from_m=20.0, default_load_kg=1000.0, default_mu=1.0,
+                    notes={"circle_length_m": circle})
+
+
+def make_scenario(name: str, speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18):
+    if name == "mass":
+        return mass_scenario(speed_kmh)
+    if name == "dlc":
+        return dlc_scenario(speed_kmh, shape, vehicle_width_m)
+    if name == "roundabout":
+        return roundabout_scenario(speed_kmh)
+    raise ValueError(f"unknown scenario '{name}' (mass, dlc, roundabout)")

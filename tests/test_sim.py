@@ -1,0 +1,161 @@
+"""Simulator: plant physics checks, scenario geometry, and closed-loop smoke tests.
+
+The smoke bounds are loose on purpose (several times the measured values in the
+README) but tight enough that a broken controller fails them.
+"""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sim.runner as runner
+from daemon.config import Config
+from daemon.core.types import SteerCommand
+from sim.plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from sim.runner import RunOptions, mass_converged_time, run
+from sim.scenarios import ISO_SECTIONS, dlc_scenario, falcone_offset, iso3888_lanes, iso3888_offset
+
+VEH = Config().vehicle
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def drive(plant, seconds, sw=0.0, torque=0.0, brake=0.0):
+    for _ in range(int(round(seconds / plant.period_s))):
+        plant.step(sw, torque, brake)
+    return plant.s
+
+
+def test_halved_step_converges():
+    def final(substeps):
+        p = VehiclePlant(plant_params(VEH, 1000.0, 0.5), substeps=substeps, state=PlantState(vx=14.0))
+        for k in range(400):
+            p.step(1.5 * math.sin(2 * math.pi * 0.5 * k * 0.01), 150.0, 0.0)
+        return np.array([p.s.x, p.s.y, p.s.psi, p.s.vy, p.s.r, p.s.roll])
+    # first order in the step (load transfer and the actuator use the previous substep's
+    # values): 1 ms -> 0.5 ms changes the state by 1.6e-4, 0.5 -> 0.25 ms by half that
+    ref, half = final(10), final(20)
+    assert np.abs(half - ref).max() < 1e-3
+    assert np.abs(final(40) - half).max() < 0.6 * np.abs(half - ref).max()
+
+
+def test_steady_circle_matches_linear_theory_at_small_lateral_accel():
+    # small a_y: tyres linear, so the yaw rate gain equals V / (L + K_us V^2) with the
+    # plant's own (load-scaled) stiffness; here payload 0 -> table stiffness
+    pp = plant_params(VEH, 0.0, 1.0, ActuatorParams(dead_time_s=0.0, lag_s=0.0))
+    plant = VehiclePlant(pp, state=PlantState(vx=10.0))
+    sw = 0.4                                           # 0.018 rad at the road wheel
+    s = drive(plant, 8.0, sw=sw, torque=40.0)
+    from daemon.core.model import LateralParams
+    lp = LateralParams.from_vehicle(VEH)
+    delta = sw / VEH.steering_ratio
+    expected = s.vx * delta / (lp.wheelbase_m + lp.understeer_gradient(pp.mass_kg) * s.vx ** 2)
+    assert s.r == pytest.approx(expected, rel=0.05)
+    assert s.ltr > 0 and s.roll > 0                    # left turn loads the right side, rolls right side down
+
+
+def test_coasting_energy_and_braking_hold():
+    pp = plant_params(VEH, 500.0, 1.0)
+    plant = VehiclePlant(pp, state=PlantState(vx=20.0))
+    s = drive(plant, 2.0)
+    # coasting deceleration = (drag + rolling) / (m + m_rot)
+    decel_expected = (0.5 * pp.air_density * pp.drag_area_m2 * 19.5 ** 2 + pp.rolling_resistance * pp.mass_kg * 9.80665) \
+        / (pp.mass_kg + pp.rot_mass_kg)
+    assert (20.0 - s.vx) / 2.0 == pytest.approx(decel_expected, rel=0.03)
+    s = drive(plant, 10.0, brake=8000.0)
+    assert s.vx == 0.0                                 # the brake stops it, it does not reverse
+
+
+def test_actuator_dead_time_lag_and_rate():
+    act = ActuatorParams(dead_time_s=0.06, lag_s=0.08, max_rate_radps=8.0)
+    plant = VehiclePlant(plant_params(VEH, 0.0, 1.0, act), state=PlantState(vx=10.0))
+    seen = []
+    for _ in range(60):
+        plant.step(1.0, 0.0, 0.0)
+        seen.append(plant.s.sw_angle)
+    assert seen[5] == 0.0 and seen[6] > 0.0            # 60 ms dead time
+    assert max(np.diff(seen)) <= 8.0 * 0.01 + 1e-12   # rate limit
+    assert seen[-1] == pytest.approx(1.0, abs=0.01)    # first-order lag settles
+
+
+def test_dlc_reference_respects_iso_cones_and_is_trackable():
+    rel = np.arange(-10.0, 120.0, 0.1)
+    y = iso3888_offset(rel)
+    half_vehicle = 2.18 / 2
+    for x0, x1, yc, half in iso3888_lanes(2.18):
+        inside = (rel >= x0) & (rel <= x1)
+        assert np.all(np.abs(y[inside] - yc) <= half - half_vehicle + 0.6), (x0, x1)
+    sc = dlc_scenario()
+    peak = sc.profile.target_mps ** 2 * np.abs(sc.path.curvature).max()
+    assert 3.4 < peak < 0.8 * 0.5 * 9.80665            # ~3.7 m/s^2, well below mu g at mu 0.5
+    falcone = dlc_scenario(shape="falcone")
+    assert falcone.profile.target_mps ** 2 * np.abs(falcone.path.curvature).max() > 0.9 * 0.5 * 9.80665
+    assert ISO_SECTIONS[-1] == 110.0 and abs(falcone_offset(np.array([200.0]))[0] + 1.65) < 1e-3
+
+
+def test_mass_converged_time():
+    t = np.arange(5) * 1.0
+    assert mass_converged_time(t, np.array([3000, 3950, 4000, 4050, 4010.0]), 4000.0) == 1.0
+    assert mass_converged_time(t, np.array([3000, 3900, 4000, 4100, 4010.0]), 4000.0) == 4.0
+    assert mass_converged_time(t, np.array([3000, 4000, 3000, 4000, 4010.0]), 4000.0) == 3.0
+    assert mass_converged_time(t, np.array([3000, 4000, 4000, 4000, 3000.0]), 4000.0) is None
+
+
+def test_smoke_dlc_and_deterministic():
+    a = run(RunOptions("dlc", seed=3)).metrics
+    assert a["max_lateral_error_m"] < 0.15 and a["max_heading_error_rad"] < 0.1
+    assert abs(a["mass_error_pct"]) < 2.0 and a["solver_fallbacks"] == 0
+    assert a["wall_time_s"] < a["sim_time_s"]          # faster than real time
+    b = run(RunOptions("dlc", seed=3)).metrics
+    assert {k: v for k, v in a.items() if "time" not in k} == {k: v for k, v in b.items() if "time" not in k}
+
+
+def test_smoke_roundabout():
+    m = run(RunOptions("roundabout")).metrics
+    assert m["max_lateral_error_m"] < 0.3
+
+
+def test_zero_steering_controller_fails_the_smoke_bounds(monkeypatch):
+    class ZeroSteering(runner.PathTracker):
+        def step(self, state):
+            _, diag = super().step(state)
+            return SteerCommand(0.0, 0.0), diag
+    monkeypatch.setattr(runner, "PathTracker", ZeroSteering)
+    assert run(RunOptions("dlc")).metrics["max_lateral_error_m"] > 1.0
+    assert run(RunOptions("roundabout")).metrics["max_lateral_error_m"] > 1.0
+
+
+def test_delay_compensation_reduces_lateral_error_with_default_actuator():
+    # default actuator: 60 ms dead time + 80 ms lag. Measured (seed 0): none 1.07 m,
+    # PD + propagation 0.048 m (README table).
+    none = {"steering": {"compensator_kp": 0.0, "compensator_kd": 0.0, "delay_propagation_s": 0.0}}
+    off = run(RunOptions("dlc", overrides=none)).metrics["max_lateral_error_m"]
+    on = run(RunOptions("dlc")).metrics["max_lateral_error_m"]
+    assert on < 0.25 * off
+    prop_only = {"steering": {"compensator_kp": 0.0, "compensator_kd": 0.0}}
+    rms_prop = run(RunOptions("dlc", overrides=prop_only, seed=1)).metrics["rms_lateral_error_m"]
+    rms_both = run(RunOptions("dlc", seed=1)).metrics["rms_lateral_error_m"]
+    assert rms_both < rms_prop                          # the paper's PD term adds on top of propagation
+
+
+def test_mass_scenario_mffrls_beats_rls_with_outliers():
+    m = run(RunOptions("mass", load_kg=1000.0, estimator="mffrls", outlier_probability=0.05)).metrics
+    r = run(RunOptions("mass", load_kg=1000.0, estimator="rls", outlier_probability=0.05)).metrics
+    assert abs(m["mass_error_pct"]) < 1.0 and m["mass_converged_s"] is not None and m["mass_converged_s"] < 15
+    assert abs(r["mass_error_pct"]) > 2 * abs(m["mass_error_pct"])
+
+
+def test_cli_sim_json_prints_only_json():
+    out = subprocess.run([sys.executable, "-m", "daemon.cli", "sim", "roundabout", "--json", "--controller", "lqr",
+                          "--load", "500", "--speed", "15"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert out.returncode == 0, out.stderr
+    data = json.loads(out.stdout)
+    for key in ("scenario", "controller", "load_kg", "mu", "speed_kmh", "max_lateral_error_m", "rms_lateral_error_m",
+                "max_heading_error_rad", "path_peak_lat_accel_mps2", "max_ltr", "steering_rate_rms", "mass_true_kg",
+                "mass_estimate_kg", "mass_error_pct", "mass_converged_s", "compute_time_p99_ms", "wall_time_s"):
+        assert key in data
+    assert data["controller"] == "lqr" and data["load_kg"] == 500.0 and data["speed_kmh"] == pytest.approx(15.0)
