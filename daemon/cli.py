@@ -9,9 +9,55 @@ import argparse
 import json
 import sys
 
-from .config import ConfigError, dump_toml, load_config
+from .config import Config, ConfigError, config_from_dict, dump_toml, load_config
 
 EXIT_CONFIG = 2
+
+
+def parse_can_options(items: list[str]) -> dict:
+    """``KEY=VALUE`` pairs for can.Bus; VALUE parsed as a TOML value (``43113``, ``true``), else a string."""
+    import tomllib
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--can-option {item!r}: expected KEY=VALUE")
+        try:
+            out[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = value
+    return out
+
+
+def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
+    """Apply the command-line overrides of ``run`` (INTERFACES.md §3) and re-validate."""
+    data = {section: model.model_dump() for section, model in cfg}
+    if args.can_interface:
+        data["can"]["interface"] = args.can_interface
+    if args.can_channel:
+        data["can"]["channel"] = args.can_channel
+    if args.can_option:
+        data["can"]["options"] = {**data["can"]["options"], **parse_can_options(args.can_option)}
+    if args.namespace:
+        data["zenoh"]["namespace"] = args.namespace
+    if args.zenoh_mode:
+        data["zenoh"]["mode"] = args.zenoh_mode
+    if args.zenoh_connect:
+        data["zenoh"]["connect"] = args.zenoh_connect
+    if args.zenoh_listen:
+        data["zenoh"]["listen"] = args.zenoh_listen
+    return config_from_dict(data, environ={})
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .daemon import run_daemon
+    cfg = _with_overrides(load_config(args.config), args)
+    return run_daemon(cfg)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import run_demo
+    return run_demo(plot_path=args.plot, quiet=args.quiet)
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
@@ -68,6 +114,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("check-config", help="validate a config file and print the effective config")
     p.add_argument("file", help="vehicle TOML file")
     p.set_defaults(func=_cmd_check_config)
+
+    p = sub.add_parser("run", help="the daemon: 100 Hz control loop on CAN and Zenoh (what systemd starts)")
+    p.add_argument("--config", required=True, metavar="FILE", help="vehicle TOML file")
+    p.add_argument("--can-interface")
+    p.add_argument("--can-channel")
+    p.add_argument("--can-option", action="append", default=[], metavar="KEY=VALUE", help="passed to can.Bus")
+    p.add_argument("--namespace", help="Zenoh key prefix (default pathtrack/<vehicle.id>)")
+    p.add_argument("--zenoh-mode", choices=["peer", "client"])
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    p.set_defaults(func=_cmd_run)
+
+    p = sub.add_parser("demo", help="daemon + virtual vehicle + path publisher on embedded defaults")
+    p.add_argument("--plot", default="out/demo.png", metavar="FILE", help="summary figure (default out/demo.png)")
+    p.add_argument("--quiet", action="store_true", help="no live progress lines")
+    p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments")
     p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "all"])

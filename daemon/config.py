@@ -168,6 +168,50 @@ class PathConfig(_Section):
         1.57, gt=0, le=3.2, description="initial projection ignores segments heading further away than this")
 
 
+class CanConfig(_Section):
+    """CAN bus (any python-can interface). The DBC defines every frame (INTERFACES.md §1)."""
+
+    interface: str = Field("socketcan", min_length=1, description="python-can interface: socketcan, virtual, udp_multicast, ...")
+    channel: str = Field("can0", min_length=1, description="interface channel (can0, vcan0, a multicast group, ...)")
+    options: dict[str, str | int | float | bool] = Field(
+        default_factory=dict, description="extra keyword arguments for can.Bus (e.g. port, bitrate)")
+    dbc_file: str = Field("", description="DBC path; empty = the DBC shipped with pathtrackd")
+    input_timeout_s: float = Field(0.05, gt=0, le=1.0, description="freshness timeout of every input frame")
+
+
+class ZenohConfig(_Section):
+    """Zenoh session: planner in, telemetry out (INTERFACES.md §2)."""
+
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = Field(default_factory=list, description="endpoints to connect to, e.g. tcp/10.0.0.1:7447")
+    listen: list[str] = Field(default_factory=list, description="endpoints to listen on, e.g. tcp/127.0.0.1:7447")
+    multicast_scouting: bool = Field(True, description="Zenoh multicast scouting (off for loopback-only setups)")
+    namespace: str = Field("", pattern=r"^$|^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$",
+                           description="key prefix; empty = pathtrack/<vehicle.id>")
+    telemetry_every_n_cycles: int = Field(10, ge=1, le=1000, description="telemetry decimation (1 = every cycle)")
+    path_max_bytes: int = Field(2 * 1024 * 1024, ge=1024, le=16 * 1024 * 1024, description="largest path payload")
+
+
+class ModesConfig(_Section):
+    """Mode machine thresholds (INTERFACES.md §5)."""
+
+    path_stale_s: float = Field(1.0, gt=0, le=10, description="a path older than this is stale")
+    engage_max_lateral_error_m: float = Field(1.0, gt=0, le=5, description="STANDBY -> ACTIVE only this close")
+    engage_max_heading_error_rad: float = Field(0.5, gt=0, le=1.6, description="STANDBY -> ACTIVE only this aligned")
+    degraded_inputs_s: float = Field(0.2, gt=0, le=5, description="DEGRADED -> STANDBY after inputs stale this long")
+    degraded_path_s: float = Field(3.0, gt=0, le=30, description="DEGRADED -> STANDBY after the path stale this long")
+    handback_lateral_error_m: float = Field(2.0, gt=0, le=10, description="hand back at once above this |e_d|")
+
+
+class DaemonConfig(_Section):
+    """The loop's real-time hygiene and status output."""
+
+    rt_priority: int = Field(50, ge=0, le=99, description="SCHED_FIFO priority (0 = leave the scheduler alone)")
+    cpu_affinity: list[int] = Field(default_factory=list, description="CPUs to pin the loop to ([] = any)")
+    lock_memory: bool = Field(True, description="mlockall the process")
+    status_period_s: float = Field(0.1, gt=0, le=5, description="CONTROLLER_STATUS period")
+
+
 class Config(_Section):
     vehicle: VehicleConfig = VehicleConfig()
     steering: SteeringConfig = SteeringConfig()
@@ -177,6 +221,15 @@ class Config(_Section):
     gate: GateConfig = GateConfig()
     control: ControlConfig = ControlConfig()
     path: PathConfig = PathConfig()
+    can: CanConfig = CanConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    modes: ModesConfig = ModesConfig()
+    daemon: DaemonConfig = DaemonConfig()
+
+    @property
+    def namespace(self) -> str:
+        """Zenoh key prefix: ``zenoh.namespace`` or ``pathtrack/<vehicle.id>``."""
+        return self.zenoh.namespace or f"pathtrack/{self.vehicle.id}"
 
     @model_validator(mode="after")
     def _cross_section(self) -> "Config":
@@ -260,6 +313,10 @@ def dump_toml(cfg: Config) -> str:
 
 
 def _toml_value(value: Any) -> str:
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):

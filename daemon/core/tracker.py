@@ -22,7 +22,7 @@ from .lqr import LqrController
 from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velocity
 from .mpc import Bounds, MpcController
 from .path import PathProjector, ReferencePath
-from .types import ChassisState, Diagnostics, SteerCommand
+from .types import ChassisState, Diagnostics, SteerCommand, TrackingErrors
 
 
 class PathTracker:
@@ -92,16 +92,23 @@ class PathTracker:
         return min(self.actuator_bound_rad, self.limiter.front_wheel_bound(mass_kg, speed_mps))
 
     # ------------------------------------------------------------------- step
-    def step(self, state: ChassisState) -> tuple[SteerCommand, Diagnostics]:
-        """One control cycle. Requires a path (``set_path``) and a prior ``engage``."""
+    def measure(self, state: ChassisState) -> TrackingErrors:
+        """Tracking errors of this state against the path (advances the path progress)."""
         if self.projector is None:
-            raise RuntimeError("PathTracker.step called before set_path")
+            raise RuntimeError("PathTracker.measure called before set_path")
+        v_y = steady_state_lateral_velocity(self.params, self.mass_used_kg, state.speed_mps, state.yaw_rate_radps)
+        return self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
+                                     state.speed_mps, state.yaw_rate_radps, v_y)
+
+    def step(self, state: ChassisState) -> tuple[SteerCommand, Diagnostics]:
+        """One control cycle: :meth:`measure` then :meth:`control`. Requires ``set_path`` and ``engage``."""
+        return self.control(state, self.measure(state))
+
+    def control(self, state: ChassisState, err: TrackingErrors) -> tuple[SteerCommand, Diagnostics]:
+        """One control cycle from this cycle's state and its tracking errors."""
         updated = self.estimator.update(state)
         mass = self.mass_used_kg
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
-        v_y = steady_state_lateral_velocity(self.params, mass, state.speed_mps, state.yaw_rate_radps)
-        err = self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
-                                    state.speed_mps, state.yaw_rate_radps, v_y)
         model = self.model.build(mass, speed)
         horizon = self.cfg.mpc.prediction_horizon
         d = self.delay_steps

@@ -1,0 +1,71 @@
+"""``pathtrackd run``: open the bus and the Zenoh session, then run the loop until SIGTERM/SIGINT.
+
+Exit codes: 0 after a clean stop; 2 when the config, the DBC, the CAN interface or
+Zenoh cannot be used (one line on stderr naming it, before any frame is sent).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+
+from drivers.can_codec import load_dbc
+from drivers.chassis_can import BusUnavailable, ChassisCan, open_bus
+from drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
+
+from .config import Config
+from .loop import ControlLoop
+from .realtime import Notifier, apply_realtime
+
+log = logging.getLogger("pathtrackd")
+
+
+def _fail(what: str) -> int:
+    print(f"pathtrackd: {what}", file=sys.stderr)
+    return 2
+
+
+def run_daemon(cfg: Config) -> int:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
+    try:
+        db = load_dbc(cfg.can.dbc_file)
+    except (OSError, ValueError) as err:
+        return _fail(f"can.dbc_file: {err}")
+    try:
+        bus = open_bus(cfg.can.interface, cfg.can.channel, cfg.can.options)
+    except BusUnavailable as err:
+        return _fail(str(err))
+    try:
+        session = open_session(cfg.zenoh)
+    except ZenohUnavailable as err:
+        bus.shutdown()
+        return _fail(str(err))
+    can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
+    link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m)
+    notifier = Notifier()
+    loop = ControlLoop(cfg, can_link, link, notifier)
+
+    def stop(signum, _frame):
+        loop.stop_requested = True
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
+    log.info("ready: can %s/%s, zenoh %s %s, namespace %s", cfg.can.interface, cfg.can.channel,
+             cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace)
+    notifier.ready(f"controlling {cfg.vehicle.id}")
+    try:
+        loop.run()
+    finally:
+        notifier.stopping()
+        loop.shutdown()
+        summary = {**loop.stats.summary(), "deadline_misses": loop.deadline_misses,
+                   "telemetry_skipped": loop.telemetry_skipped, "mode": loop.modes.mode,
+                   "modes": [m for _, m, _ in loop.mode_log], "rejected_frames": dict(can_link.codec.rejected),
+                   "rejected_paths": link.rejected_counts(), "lost_frames": can_link.codec.lost,
+                   "mass_estimate_kg": loop.tracker.estimator.mass_kg}
+        print(json.dumps(summary), flush=True)
+        link.close()
+        can_link.close()
+    return 0

@@ -1,0 +1,236 @@
+"""The 100 Hz control loop: CAN in, mode machine, control step, CAN out, telemetry.
+
+One thread. Absolute deadlines on the monotonic clock (``next += period``, no drift);
+a cycle that ends after its deadline is a deadline miss and the schedule skips the
+lost periods. Per cycle it measures its compute time and its wake-up lateness.
+Telemetry is the first thing dropped when a cycle runs late; control never is.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import time
+from collections import deque
+
+import numpy as np
+
+from .config import Config
+from .core.tracker import PathTracker
+from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, ModeInputs, ModeMachine
+
+log = logging.getLogger("pathtrackd")
+
+STATS_WINDOW = 6000            # cycles kept for percentiles (60 s at 100 Hz)
+
+
+class CycleStats:
+    """Compute time and lateness of the recent cycles, in seconds (preallocated ring)."""
+
+    def __init__(self, size: int = STATS_WINDOW):
+        self.compute = np.zeros(size)
+        self.lateness = np.zeros(size)
+        self.n = 0
+        self.recent_max = deque(maxlen=100)   # last second, for CycleLoad
+
+    def add(self, compute_s: float, lateness_s: float) -> None:
+        i = self.n % self.compute.size
+        self.compute[i] = compute_s
+        self.lateness[i] = lateness_s
+        self.n += 1
+        self.recent_max.append(compute_s)
+
+    def summary(self) -> dict:
+        k = min(self.n, self.compute.size)
+        if k == 0:
+            return {}
+        c, l = self.compute[:k], self.lateness[:k]
+        return {"cycles": self.n, "compute_p50_ms": float(np.percentile(c, 50) * 1e3),
+                "compute_p99_ms": float(np.percentile(c, 99) * 1e3), "compute_max_ms": float(c.max() * 1e3),
+                "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3)}
+
+
+class ControlLoop:
+    def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time):
+        self.cfg = cfg
+        self.can = can_link
+        self.zenoh = zenoh_link
+        self.notifier = notifier
+        self.clock = clock
+        self.wall = wall
+        self.period = cfg.control.period_s
+        self.tracker = PathTracker(cfg)
+        self.modes = ModeMachine(cfg.modes)
+        self.stats = CycleStats()
+        self.cycle_index = 0
+        self.deadline_misses = 0
+        self.telemetry_skipped = 0
+        self.path_arrival: float | None = None
+        self.path_seq: int | None = None
+        self.sw_out = 0.0                 # last steering-wheel angle sent (rad)
+        self.request = False
+        self.diag = None
+        self.faults: set[str] = set()
+        self.mode_log: list[tuple[float, str, str]] = []
+        self._status_every = max(1, int(round(cfg.daemon.status_period_s / self.period)))
+        self._watchdog_every = 10
+        self._last_e2e = 0
+        self._recent_rejects = deque(maxlen=100)
+        self.stop_requested = False
+
+    # ------------------------------------------------------------------ one cycle
+    def cycle(self, now: float, lateness_s: float = 0.0) -> None:
+        """One cycle at time ``now`` (s, the schedule's clock; inputs are stamped with it)."""
+        t_start = self.clock()
+        cfg = self.cfg
+        self.can.poll(now)
+        item = self.zenoh.take_path() if self.zenoh is not None else None
+        if item is not None:
+            self.path_seq, path, self.path_arrival = item
+            self.tracker.set_path(path)
+        inputs = self.can.inputs
+        stale = inputs.stale(now)
+        state = inputs.state()
+        path_age = None if self.path_arrival is None else now - self.path_arrival
+        err = None
+        if state is not None and self.tracker.projector is not None:
+            err = self.tracker.measure(state)
+        prev = self.modes.mode
+        internal = False
+        mode = self.modes.update(ModeInputs(
+            now=now, inputs_fresh=not stale, seen_all_inputs=inputs.seen_all(), path_age_s=path_age,
+            autonomy_enabled=bool(state and state.autonomy_enabled), driver_override=bool(state and state.driver_override),
+            lateral_error_m=err.lateral_error_m if err else None,
+            heading_error_rad=err.heading_error_rad if err else None,
+            solver_fallback=bool(self.diag and self.diag.solver_fallback and prev in IN_CONTROL)))
+        if mode != prev:
+            self.mode_log.append((now, mode, self.modes.reason))
+            log.info("mode %s -> %s (%s)", prev, mode, self.modes.reason)
+            if mode == ACTIVE and prev == STANDBY:
+                self.tracker.engage(state)
+
+        measured = state.steering_wheel_angle_rad if state is not None else self.sw_out
+        if mode in IN_CONTROL and state is not None and err is not None:
+            cmd, self.diag = self.tracker.control(state, err)
+            angle, request = cmd.steering_wheel_angle_rad, True
+        else:
+            if state is not None and not stale:
+                self.tracker.observe(state)
+            self.diag = None
+            # not in control: SteerRequest = 0 and the angle ramps to the measured one (no step)
+            step = cfg.steering.max_steering_wheel_rate_radps * self.period
+            angle = self.sw_out + max(-step, min(step, measured - self.sw_out))
+            request = False
+        if not math.isfinite(angle):                # the last guard before the bus
+            internal = True
+            angle, request = (measured if math.isfinite(measured) else 0.0), False
+        if internal:
+            self.modes.fault("internal_error")
+            self.mode_log.append((now, FAULT, "internal_error"))
+            log.error("output guard: non-finite command, FAULT")
+        self.sw_out, self.request = angle, request
+        self.can.send_command(angle, request)
+
+        self.faults = self._faults(stale, path_age, state)
+        if self.cycle_index % self._status_every == 0:
+            load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
+            self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load)
+        compute = self.clock() - t_start
+        if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
+            if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
+                self.telemetry_skipped += 1
+            else:
+                self.zenoh.publish_telemetry(self.telemetry(compute, err))
+        if self.cycle_index % self._watchdog_every == 0:
+            self.notifier.watchdog()
+        self.stats.add(self.clock() - t_start, lateness_s)
+        self.cycle_index += 1
+
+    def _faults(self, stale, path_age, state) -> set[str]:
+        f = set()
+        if stale:
+            f.add("input_timeout")
+        e2e = sum(self.can.codec.rejected.values())
+        self._recent_rejects.append(e2e - self._last_e2e)
+        self._last_e2e = e2e
+        if any(self._recent_rejects):
+            f.add("e2e_errors")
+        if path_age is None or path_age > self.cfg.modes.path_stale_s:
+            f.add("path_invalid")
+        if self.diag is not None and self.diag.solver_fallback:
+            f.add("solver_fallback")
+        if self.deadline_misses and self.stats.n and any(c > self.period for c in self.stats.recent_max):
+            f.add("deadline_misses")
+        est = self.tracker.estimator
+        v = self.cfg.vehicle
+        if not (v.mass_min_kg < est.mass_kg < v.mass_max_kg):
+            f.add("estimator_invalid")
+        if state is not None and state.driver_override:
+            f.add("driver_override")
+        if self.modes.mode == FAULT:
+            f.add("internal_error")
+        return f
+
+    def telemetry(self, compute_s: float, err) -> dict:
+        d = self.diag
+        st = self.can.inputs.state()
+        est = self.tracker.estimator
+        zero = lambda v: float(v) if v is not None and math.isfinite(v) else 0.0
+        return {
+            "schema": "pathtrack.telemetry/1",
+            "stamp": self.wall(),
+            "cycle": self.cycle_index,
+            "mode": self.modes.mode,
+            "lateral_error": zero(err.lateral_error_m if err else None),
+            "heading_error": zero(err.heading_error_rad if err else None),
+            "front_wheel_angle_cmd": zero(self.sw_out / self.cfg.vehicle.steering_ratio),
+            "steering_wheel_angle_cmd": zero(self.sw_out),
+            "steering_wheel_angle_meas": zero(st.steering_wheel_angle_rad if st else None),
+            "compensation": zero(d.compensation if d else 0.0),
+            "mass_estimate": zero(est.mass_kg),
+            "mass_variance": zero(est.variance_kg2),
+            "front_wheel_angle_limit": zero(d.front_wheel_angle_limit if d else None),
+            "speed": zero(st.speed_mps if st else None),
+            "compute_time": compute_s,
+            "qp_status": d.qp_status if d else "idle",
+            "qp_iterations": d.qp_iterations if d else 0,
+            "faults": sorted(self.faults),
+            "rejected_frames": dict(self.can.codec.rejected),
+            "rejected_paths": self.zenoh.rejected_counts() if self.zenoh is not None else {},
+            "lost_frames": self.can.codec.lost,
+            "deadline_misses": self.deadline_misses,
+            "steer_request": self.request,
+            "path_seq": self.path_seq,
+            "telemetry_skipped": self.telemetry_skipped,
+            "solver_fallbacks": self.tracker.fallbacks,
+        }
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, max_cycles: int | None = None) -> None:
+        """Cycle at the fixed rate until ``stop_requested`` (or ``max_cycles``)."""
+        period = self.period
+        next_t = self.clock()
+        n = 0
+        while not self.stop_requested and (max_cycles is None or n < max_cycles):
+            now = self.clock()
+            self.cycle(now, max(0.0, now - next_t))
+            n += 1
+            next_t += period
+            done = self.clock()
+            if done > next_t:                    # this cycle overran its deadline
+                missed = int((done - next_t) / period) + 1
+                self.deadline_misses += missed
+                next_t += missed * period
+                continue
+            if next_t - done > 0.004 and gc.get_count()[0] > 500:
+                gc.collect(0)                    # slack time: young generation only
+            delay = next_t - self.clock()
+            if delay > 0:
+                time.sleep(delay)
+
+    def shutdown(self) -> None:
+        """Final STEER_COMMAND with SteerRequest = 0 at the measured angle."""
+        st = self.can.inputs.state()
+        angle = st.steering_wheel_angle_rad if st is not None else self.sw_out
+        self.can.send_command(angle if math.isfinite(angle) else 0.0, False)

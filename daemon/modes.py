@@ -1,0 +1,103 @@
+"""Mode machine of the daemon (INTERFACES.md §5). Pure: the caller passes the time.
+
+INIT -> STANDBY   every input has been fresh once.
+STANDBY -> ACTIVE autonomy enabled, no driver override, all inputs fresh, a path not
+                  older than path_stale_s, vehicle within engage_max_lateral_error_m and
+                  engage_max_heading_error_rad of it.
+ACTIVE -> DEGRADED an input stale, the path stale, or a solver fallback. DEGRADED keeps
+                  steering on the last good data, and returns to ACTIVE when the cause clears.
+DEGRADED -> STANDBY the cause lasted degraded_inputs_s (inputs, solver) or degraded_path_s
+                  (path).
+ACTIVE|DEGRADED -> STANDBY at once on driver override, autonomy disabled, |e_d| above
+                  handback_lateral_error_m.
+any -> FAULT      on an internal error (e.g. the output guard caught a non-finite value);
+                  stays until restart.
+Leaving ACTIVE/DEGRADED hands the wheel back: SteerRequest = 0, the commanded angle
+ramps to the measured one (the loop does the ramp).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+INIT, STANDBY, ACTIVE, DEGRADED, FAULT = "INIT", "STANDBY", "ACTIVE", "DEGRADED", "FAULT"
+IN_CONTROL = (ACTIVE, DEGRADED)
+
+
+@dataclass(frozen=True, slots=True)
+class ModeInputs:
+    now: float                       # s, monotonic
+    inputs_fresh: bool               # every input frame within its timeout
+    seen_all_inputs: bool            # every input frame has arrived at least once
+    path_age_s: float | None         # None: no valid path yet
+    autonomy_enabled: bool
+    driver_override: bool
+    lateral_error_m: float | None    # None: no path or no state
+    heading_error_rad: float | None
+    solver_fallback: bool = False
+
+
+class ModeMachine:
+    def __init__(self, cfg):
+        self.cfg = cfg                 # a ModesConfig
+        self.mode = INIT
+        self.reason = "start"
+        self._degraded_since: float | None = None
+        self.transitions = 0
+
+    def _go(self, mode: str, reason: str) -> None:
+        if mode != self.mode:
+            self.mode, self.reason = mode, reason
+            self.transitions += 1
+
+    def fault(self, reason: str = "internal_error") -> None:
+        """Enter FAULT (hand back) and stay there until restart."""
+        self._go(FAULT, reason)
+
+    def update(self, i: ModeInputs) -> str:
+        c = self.cfg
+        if self.mode == FAULT:
+            return self.mode
+        path_fresh = i.path_age_s is not None and i.path_age_s <= c.path_stale_s
+        if self.mode == INIT:
+            if i.seen_all_inputs and i.inputs_fresh:
+                self._go(STANDBY, "inputs_fresh")
+            return self.mode
+        if self.mode in IN_CONTROL:
+            if i.driver_override:
+                self._go(STANDBY, "driver_override")
+            elif not i.autonomy_enabled:
+                self._go(STANDBY, "autonomy_disabled")
+            elif i.lateral_error_m is not None and abs(i.lateral_error_m) > c.handback_lateral_error_m:
+                self._go(STANDBY, "lateral_error")
+        if self.mode == ACTIVE:
+            cause = self._degraded_cause(i, path_fresh)
+            if cause:
+                self._degraded_since = i.now
+                self._go(DEGRADED, cause)
+        elif self.mode == DEGRADED:
+            cause = self._degraded_cause(i, path_fresh)
+            if not cause:
+                self._degraded_since = None
+                self._go(ACTIVE, "recovered")
+            else:
+                limit = c.degraded_path_s if cause == "path_stale" else c.degraded_inputs_s
+                if i.now - self._degraded_since >= limit - 1e-9:
+                    self._go(STANDBY, cause)
+        elif self.mode == STANDBY:
+            if (i.autonomy_enabled and not i.driver_override and i.inputs_fresh and path_fresh
+                    and i.lateral_error_m is not None and abs(i.lateral_error_m) <= c.engage_max_lateral_error_m
+                    and i.heading_error_rad is not None
+                    and abs(i.heading_error_rad) <= c.engage_max_heading_error_rad):
+                self._go(ACTIVE, "engaged")
+        return self.mode
+
+    @staticmethod
+    def _degraded_cause(i: ModeInputs, path_fresh: bool) -> str | None:
+        if not i.inputs_fresh:
+            return "input_timeout"
+        if not path_fresh:
+            return "path_stale"
+        if i.solver_fallback:
+            return "solver_fallback"
+        return None

@@ -1,0 +1,78 @@
+"""Process-level real-time hygiene and systemd notification (Linux). Each step logs
+what it did or why it could not, and never stops the daemon."""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+import socket
+
+log = logging.getLogger("pathtrackd")
+
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+def apply_realtime(priority: int, cpus: list[int], lock_memory: bool) -> dict[str, str]:
+    """SCHED_FIFO, CPU affinity, mlockall, and gc frozen out of the cycle. Returns what happened."""
+    done: dict[str, str] = {}
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            done["sched"] = f"SCHED_FIFO {priority}"
+        except (PermissionError, OSError) as err:
+            done["sched"] = f"not set ({err.strerror or err}); running SCHED_OTHER"
+    if cpus:
+        try:
+            os.sched_setaffinity(0, set(cpus))
+            done["affinity"] = f"cpus {sorted(cpus)}"
+        except OSError as err:
+            done["affinity"] = f"not set ({err.strerror or err})"
+    if lock_memory:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            done["mlock"] = "mlockall(MCL_CURRENT|MCL_FUTURE)"
+        else:
+            done["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())})"
+    gc.collect()
+    gc.freeze()          # everything allocated at start-up is never scanned again
+    gc.disable()         # the loop collects generation 0 in its slack time
+    done["gc"] = "frozen after start-up; collected in slack time"
+    for key, what in done.items():
+        log.info("realtime %s: %s", key, what)
+    return done
+
+
+class Notifier:
+    """sd_notify(3) over $NOTIFY_SOCKET; a no-op when not started by systemd."""
+
+    def __init__(self, address: str | None = None):
+        addr = address if address is not None else os.environ.get("NOTIFY_SOCKET", "")
+        self._sock = None
+        if addr:
+            if addr.startswith("@"):
+                addr = "\0" + addr[1:]
+            self._addr = addr
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+
+    @property
+    def enabled(self) -> bool:
+        return self._sock is not None
+
+    def notify(self, text: str) -> None:
+        if self._sock is not None:
+            try:
+                self._sock.sendto(text.encode(), self._addr)
+            except OSError:
+                pass
+
+    def ready(self, status: str = "") -> None:
+        self.notify("READY=1" + (f"\nSTATUS={status}" if status else ""))
+
+    def watchdog(self) -> None:
+        self.notify("WATCHDOG=1")
+
+    def stopping(self) -> None:
+        self.notify("STOPPING=1")

@@ -1,0 +1,132 @@
+"""CAN frames through the DBC (cantools) with the E2E protection of INTERFACES.md §1.
+
+No I/O here: bytes in, values out, and the reverse. Both sides of the bus use it
+(the daemon and the virtual vehicle), each with its own receive and transmit names.
+
+E2E: byte 0 = CRC-8/AUTOSAR over bytes 1..7 plus the frame's data ID (the DBC's
+``E2EDataID`` attribute), byte 1 bits 0..3 = alive counter. Receiver rules per id:
+length != 8 -> ``length``; CRC mismatch -> ``crc``; first frame (or after a resync)
+accepted; delta 0 -> ``counter`` (repeat); delta 1..3 accepted, delta - 1 counted lost;
+delta >= 4 -> ``counter`` and the next frame resyncs; decoded value outside the DBC
+range -> ``range``; an id not in the DBC -> ``unknown_id``.
+"""
+
+from __future__ import annotations
+
+import importlib.resources
+from collections import Counter
+from pathlib import Path
+
+import cantools
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+FRAME_LENGTH = 8
+REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode")
+
+INPUT_FRAMES = ("CHASSIS_MOTION", "CHASSIS_STEER", "CHASSIS_POWERTRAIN", "INS_POSITION", "INS_ATTITUDE")
+OUTPUT_FRAMES = ("STEER_COMMAND", "CONTROLLER_STATUS")
+E2E_SIGNALS = ("CRC", "AliveCounter")
+
+
+class FrameRejected(ValueError):
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+
+
+def shipped_dbc() -> Path:
+    """The DBC installed with pathtrackd (``config/pathtrackd.dbc``)."""
+    return Path(str(importlib.resources.files("pathtrackd_config").joinpath("pathtrackd.dbc")))
+
+
+def load_dbc(path: str | Path | None = None):
+    """Load the DBC (``None`` or empty = the shipped one). Raises OSError / ValueError."""
+    p = Path(path) if path else shipped_dbc()
+    if not p.is_file():
+        raise FileNotFoundError(f"DBC not found: {p}")
+    return cantools.database.load_file(str(p), strict=True)
+
+
+class _Frame:
+    __slots__ = ("message", "data_id", "name", "frame_id", "ranges", "counter")
+
+    def __init__(self, message):
+        self.message = message
+        self.name = message.name
+        self.frame_id = message.frame_id
+        self.data_id = int(message.dbc.attributes["E2EDataID"].value)
+        self.ranges = {s.name: (s.minimum, s.maximum) for s in message.signals
+                       if s.name not in E2E_SIGNALS and s.minimum is not None}
+        self.counter = 0
+
+
+class E2ECodec:
+    """Encode ``tx`` frames (counter and CRC filled in) and decode ``rx`` frames (checked)."""
+
+    def __init__(self, db, rx: tuple[str, ...], tx: tuple[str, ...]):
+        self.db = db
+        self._rx = {f.frame_id: f for f in (_Frame(db.get_message_by_name(n)) for n in rx)}
+        self._tx = {n: _Frame(db.get_message_by_name(n)) for n in tx}
+        self._last_counter: dict[int, int | None] = {fid: None for fid in self._rx}
+        self.rejected: Counter[str] = Counter()
+        self.lost = 0
+
+    def rx_name(self, frame_id: int) -> str | None:
+        f = self._rx.get(frame_id)
+        return f.name if f else None
+
+    def resync(self, frame_id: int | None = None) -> None:
+        """Accept the next frame of ``frame_id`` (all ids when None) whatever its counter."""
+        for fid in ([frame_id] if frame_id is not None else list(self._last_counter)):
+            self._last_counter[fid] = None
+
+    def decode(self, frame_id: int, data: bytes) -> tuple[str, dict]:
+        """Checked decode of a received frame: ``(name, physical signals)``; raises FrameRejected
+        (and counts it). Any id this side does not receive counts as ``unknown_id``."""
+        try:
+            return self._decode(frame_id, bytes(data))
+        except FrameRejected as err:
+            self.rejected[err.reason] += 1
+            raise
+
+    def _decode(self, frame_id: int, data: bytes) -> tuple[str, dict]:
+        f = self._rx.get(frame_id)
+        if f is None:
+            raise FrameRejected("unknown_id", hex(frame_id))
+        if len(data) != FRAME_LENGTH:
+            raise FrameRejected("length", f"{f.name} has {len(data)} bytes")
+        if compute_profile2_crc(data, f.data_id) != data[0]:
+            raise FrameRejected("crc", f.name)
+        counter = data[1] & 0x0F
+        last = self._last_counter[frame_id]
+        if last is not None:
+            delta = (counter - last) % 16
+            if delta == 0:
+                raise FrameRejected("counter", f"{f.name} repeated {counter}")
+            if delta >= 4:
+                self._last_counter[frame_id] = None   # the next frame resyncs
+                raise FrameRejected("counter", f"{f.name} jumped {last} -> {counter}")
+            self.lost += delta - 1
+        try:
+            values = f.message.decode(data, decode_choices=False, scaling=True)
+        except Exception as err:  # cantools raises several types on malformed data
+            raise FrameRejected("decode", f"{f.name}: {err}") from None
+        for name, (lo, hi) in f.ranges.items():
+            v = values[name]
+            if not lo - 1e-9 <= v <= hi + 1e-9:
+                # counter consumed: the frame arrived intact, its content is implausible
+                self._last_counter[frame_id] = counter
+                raise FrameRejected("range", f"{f.name}.{name} = {v}")
+        self._last_counter[frame_id] = counter
+        return f.name, values
+
+    def encode(self, name: str, signals: dict) -> tuple[int, bytes]:
+        """``(frame id, 8 bytes)`` of a transmitted frame; the alive counter advances."""
+        f = self._tx[name]
+        values = dict(signals)
+        values["CRC"] = 0
+        values["AliveCounter"] = f.counter
+        data = bytearray(f.message.encode(values, scaling=True, strict=True))
+        data[0] = compute_profile2_crc(bytes(data), f.data_id)
+        f.counter = (f.counter + 1) % 16
+        return f.frame_id, bytes(data)

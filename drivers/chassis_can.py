@@ -1,0 +1,132 @@
+"""The controller's side of the CAN bus: open any python-can interface, drain and decode
+the five input frames, keep the last good value of each with its arrival time, send
+STEER_COMMAND and CONTROLLER_STATUS.
+
+Times are the caller's monotonic clock (seconds); this module never reads a clock.
+"""
+
+from __future__ import annotations
+
+import math
+
+import can
+
+from daemon.core.types import ChassisState
+
+from .can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
+
+MODE_CODES = {"INIT": 0, "STANDBY": 1, "ACTIVE": 2, "DEGRADED": 3, "FAULT": 4}
+FAULT_BITS = {"input_timeout": 0, "e2e_errors": 1, "path_invalid": 2, "solver_fallback": 3,
+              "deadline_misses": 4, "estimator_invalid": 5, "driver_override": 6, "internal_error": 7}
+
+
+class BusUnavailable(RuntimeError):
+    """The configured CAN interface cannot be opened."""
+
+
+def open_bus(interface: str, channel: str, options: dict | None = None) -> can.BusABC:
+    try:
+        return can.Bus(interface=interface, channel=channel, **(options or {}))
+    except Exception as err:  # python-can raises many types here
+        raise BusUnavailable(f"can.interface={interface} channel={channel}: {err}") from None
+
+
+class ChassisInputs:
+    """Last good value of each input frame and when it arrived."""
+
+    def __init__(self, timeout_s: float):
+        self.timeout_s = timeout_s
+        self.values: dict[str, dict] = {}
+        self.arrival: dict[str, float] = {}
+
+    def update(self, name: str, values: dict, now: float) -> None:
+        self.values[name] = values
+        self.arrival[name] = now
+
+    def seen_all(self) -> bool:
+        return len(self.values) == len(INPUT_FRAMES)
+
+    def stale(self, now: float) -> list[str]:
+        """Names of inputs older than the timeout (or never received)."""
+        return [n for n in INPUT_FRAMES if now - self.arrival.get(n, -math.inf) > self.timeout_s]
+
+    def state(self) -> ChassisState | None:
+        """The ChassisState of the last good values (None until every frame arrived once)."""
+        if not self.seen_all():
+            return None
+        m, s, p = self.values["CHASSIS_MOTION"], self.values["CHASSIS_STEER"], self.values["CHASSIS_POWERTRAIN"]
+        pos, att = self.values["INS_POSITION"], self.values["INS_ATTITUDE"]
+        return ChassisState(
+            speed_mps=m["VehicleSpeed"], long_accel_mps2=m["LongAccel"], yaw_rate_radps=m["YawRate"],
+            steering_wheel_angle_rad=s["SteeringWheelAngle"], steering_wheel_rate_radps=s["SteeringWheelRate"],
+            lat_accel_mps2=s["LatAccel"], motor_torque_nm=p["MotorTorque"], gear_ratio=p["GearRatio"],
+            brake_active=bool(p["BrakeActive"]), driver_override=bool(p["DriverOverride"]),
+            autonomy_enabled=bool(p["AutonomyEnabled"]), pos_x_m=pos["PosX"], pos_y_m=pos["PosY"],
+            heading_rad=att["Heading"], roll_rad=att["RollAngle"], pitch_rad=att["PitchAngle"])
+
+
+class ChassisCan:
+    """Controller side: ``poll`` drains the receive queue, ``send_*`` writes our frames."""
+
+    def __init__(self, bus: can.BusABC, db, timeout_s: float):
+        self.bus = bus
+        self.codec = E2ECodec(db, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
+        self.inputs = ChassisInputs(timeout_s)
+        self._own_ids = {db.get_message_by_name(n).frame_id for n in OUTPUT_FRAMES}
+        self.bus_errors = 0
+        self.send_errors = 0
+
+    @classmethod
+    def from_config(cls, can_cfg) -> "ChassisCan":
+        db = load_dbc(can_cfg.dbc_file)
+        return cls(open_bus(can_cfg.interface, can_cfg.channel, can_cfg.options), db, can_cfg.input_timeout_s)
+
+    def poll(self, now: float, max_frames: int = 1000) -> int:
+        """Drain up to ``max_frames`` waiting frames; returns how many were accepted."""
+        accepted = 0
+        for _ in range(max_frames):
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError:
+                self.bus_errors += 1
+                break
+            if msg is None:
+                break
+            if msg.is_error_frame or msg.is_remote_frame:
+                self.bus_errors += 1
+                continue
+            if msg.arbitration_id in self._own_ids:
+                continue
+            try:
+                name, values = self.codec.decode(msg.arbitration_id, msg.data)
+            except FrameRejected:
+                continue
+            self.inputs.update(name, values, now)
+            accepted += 1
+        return accepted
+
+    def _send(self, name: str, signals: dict) -> bool:
+        frame_id, data = self.codec.encode(name, signals)
+        try:
+            self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), timeout=0.002)
+            return True
+        except can.CanError:
+            self.send_errors += 1
+            return False
+
+    def send_command(self, steering_wheel_angle_rad: float, request: bool) -> bool:
+        return self._send("STEER_COMMAND", {"SteeringWheelAngleCmd": steering_wheel_angle_rad,
+                                            "SteerRequest": int(request)})
+
+    def send_status(self, mass_kg: float, mode: str, faults: set[str], cycle_load_pct: float) -> bool:
+        flags = sum(1 << FAULT_BITS[f] for f in faults if f in FAULT_BITS)
+        mass = min(max(round(mass_kg), 0), 65535) if math.isfinite(mass_kg) else 0
+        load = min(max(round(cycle_load_pct), 0), 255) if math.isfinite(cycle_load_pct) else 255
+        return self._send("CONTROLLER_STATUS", {"MassEstimate": mass, "Mode": MODE_CODES[mode],
+                                                "FaultFlags": flags, "CycleLoad": load})
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        except Exception:
+            pass

@@ -1,0 +1,74 @@
+"""A planner stand-in: publishes a scenario's reference path on ``<ns>/plan/path`` at a fixed rate.
+
+``python -m drivers.path_publisher --scenario dlc --connect tcp/127.0.0.1:7447 --namespace pathtrack/ev18``
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+
+from sim.scenarios import make_scenario
+
+from .path_message import path_to_message
+from .zenoh_link import zenoh_config
+
+import zenoh
+
+
+class PathPublisher:
+    """Publishes one path repeatedly with increasing ``seq`` until stopped."""
+
+    def __init__(self, session, namespace: str, path_x, path_y, rate_hz: float = 10.0, speed: float | None = None):
+        self._pub = session.declare_publisher(f"{namespace}/plan/path")
+        self.x, self.y, self.speed = path_x, path_y, speed
+        self.period = 1.0 / rate_hz
+        self.seq = 0
+        self.stop = threading.Event()
+
+    def set_path(self, path_x, path_y, speed=None) -> None:
+        self.x, self.y, self.speed = path_x, path_y, speed
+
+    def publish_once(self) -> None:
+        self._pub.put(path_to_message(self.x, self.y, self.seq, time.time(), self.speed))
+        self.seq += 1
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            self.publish_once()
+            self.stop.wait(self.period)
+
+    def close(self) -> None:
+        self.stop.set()
+        try:
+            self._pub.undeclare()
+        except Exception:
+            pass
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m drivers.path_publisher", description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
+    ap.add_argument("--namespace", default="pathtrack/ev18")
+    ap.add_argument("--connect", action="append", default=[])
+    ap.add_argument("--listen", action="append", default=[])
+    ap.add_argument("--rate", type=float, default=10.0)
+    args = ap.parse_args(argv)
+    sc = make_scenario(args.scenario)
+    session = zenoh.open(zenoh_config("peer", args.connect, args.listen, not (args.connect or args.listen)))
+    pub = PathPublisher(session, args.namespace, sc.path.x, sc.path.y, args.rate, sc.profile.target_mps)
+    signal.signal(signal.SIGTERM, lambda *_: pub.stop.set())
+    try:
+        pub.run()
+    except KeyboardInterrupt:
+        pass
+    pub.close()
+    session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

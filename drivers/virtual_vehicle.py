@@ -1,0 +1,186 @@
+"""The virtual vehicle: the simulator's plant on the other side of the CAN bus.
+
+Every 10 ms it sends the five chassis and INS frames (INTERFACES.md §1, E2E included)
+and obeys STEER_COMMAND like the chassis does: it follows SteeringWheelAngleCmd while
+SteerRequest = 1 and a valid command arrived within 50 ms, and releases the actuator
+otherwise (the wheel holds where it is). The driver model follows the scenario's speed.
+
+Run as a process: ``python -m drivers.virtual_vehicle --scenario dlc --interface
+udp_multicast --channel 239.74.163.2 --option port=43113 --duration 30``; it prints one
+JSON summary line (true tracking errors) when it ends.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+
+import can
+import numpy as np
+
+from daemon.config import Config, load_config
+from daemon.core.path import PathProjector
+from sim.driver import SpeedDriver
+from sim.plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from sim.scenarios import make_scenario
+from sim.sensors import SensorParams, Sensors
+
+from .can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
+from .chassis_can import open_bus
+
+COMMAND_TIMEOUT_S = 0.05
+
+
+class VirtualVehicle:
+    def __init__(self, cfg: Config, bus: can.BusABC, scenario: str = "dlc", load_kg: float | None = None,
+                 mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
+                 outlier_probability: float = 0.0):
+        self.cfg = cfg
+        self.bus = bus
+        self.codec = E2ECodec(db or load_dbc(cfg.can.dbc_file), rx=("STEER_COMMAND",), tx=INPUT_FRAMES)
+        self.reset(scenario, load_kg, mu, seed, outlier_probability)
+        self.autonomy_after_s = autonomy_after_s
+        self.autonomy = True
+        self.driver_override = False
+        self.suppressed: set[str] = set()       # frames not sent (fault injection)
+
+    def reset(self, scenario: str, load_kg=None, mu=None, seed: int = 0, outlier_probability: float = 0.0) -> None:
+        """Place a fresh plant at the start of ``scenario``'s path."""
+        cfg = self.cfg
+        self.scenario = make_scenario(scenario)
+        sc = self.scenario
+        load = sc.default_load_kg if load_kg is None else load_kg
+        mu = sc.default_mu if mu is None else mu
+        act = ActuatorParams(max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
+                             max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
+        self.params = plant_params(cfg.vehicle, load, mu, act)
+        p = sc.path
+        self.plant = VehiclePlant(self.params, cfg.control.period_s,
+                                  state=PlantState(x=float(p.x[0]), y=float(p.y[0]), psi=float(p.heading[0]),
+                                                   vx=sc.profile.start_mps))
+        self.sensors = Sensors(SensorParams(outlier_probability=outlier_probability), seed, cfg.control.period_s)
+        self.driver = SpeedDriver(self.params, sc.profile)
+        self.truth = PathProjector(p)
+        self.t = 0.0
+        self.torque, self.brake, self.braking = 0.0, 0.0, False
+        self.last_command = (None, 0.0, False)    # (arrival, angle, request)
+        self.errors: list[float] = []
+        self.heading_errors: list[float] = []
+        self.stations: list[float] = []
+        self.xy: list[tuple[float, float]] = []
+        self.commands_received = 0
+        self.in_control_cycles = 0
+
+    def _receive(self, now: float) -> None:
+        while True:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is None:
+                return
+            try:
+                _, values = self.codec.decode(msg.arbitration_id, msg.data)
+            except FrameRejected:
+                continue
+            self.commands_received += 1
+            self.last_command = (now, values["SteeringWheelAngleCmd"], bool(values["SteerRequest"]))
+
+    def step(self, now: float) -> None:
+        """One 10 ms period at time ``now`` (s, the caller's clock)."""
+        self._receive(now)
+        arrival, angle, request = self.last_command
+        s = self.plant.s
+        controlled = request and arrival is not None and now - arrival <= COMMAND_TIMEOUT_S and math.isfinite(angle)
+        sw_cmd = angle if controlled else s.sw_angle
+        self.in_control_cycles += controlled
+        self.torque, self.brake, self.braking = self.driver.command(self.t, s.vx, self.plant.period_s)
+        self.plant.step(sw_cmd, self.torque, self.brake)
+        self.t += self.plant.period_s
+        err = self.truth.errors(s.x, s.y, s.psi, s.vx, s.r, s.vy)
+        self.errors.append(err.lateral_error_m)
+        self.heading_errors.append(err.heading_error_rad)
+        self.stations.append(err.station_m)
+        self.xy.append((s.x, s.y))
+        self._send()
+
+    def _send(self) -> None:
+        m = self.sensors.measure(self.plant, self.torque, self.braking, self.params.drive_ratio)
+        autonomy = self.autonomy and self.t >= self.autonomy_after_s
+        frames = {
+            "CHASSIS_MOTION": {"VehicleSpeed": min(max(m.speed_mps, 0.0), 45.0), "LongAccel": m.long_accel_mps2,
+                               "YawRate": m.yaw_rate_radps},
+            "CHASSIS_STEER": {"SteeringWheelAngle": m.steering_wheel_angle_rad,
+                              "SteeringWheelRate": max(-30.0, min(30.0, m.steering_wheel_rate_radps)),
+                              "LatAccel": m.lat_accel_mps2},
+            "CHASSIS_POWERTRAIN": {"MotorTorque": m.motor_torque_nm, "GearRatio": m.gear_ratio,
+                                   "BrakeActive": int(m.brake_active), "DriverOverride": int(self.driver_override),
+                                   "AutonomyEnabled": int(autonomy)},
+            "INS_POSITION": {"PosX": m.pos_x_m, "PosY": m.pos_y_m},
+            "INS_ATTITUDE": {"Heading": m.heading_rad, "RollAngle": m.roll_rad, "PitchAngle": m.pitch_rad},
+        }
+        for name, values in frames.items():
+            if name in self.suppressed:
+                continue
+            frame_id, data = self.codec.encode(name, values)
+            try:
+                self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), timeout=0.002)
+            except can.CanError:
+                pass
+
+    def summary(self, from_station_m: float | None = None) -> dict:
+        e = np.array(self.errors)
+        h = np.array(self.heading_errors)
+        st = np.array(self.stations)
+        lo = self.scenario.metric_from_m if from_station_m is None else from_station_m
+        win = (st >= lo) & (st <= self.scenario.metric_to_m)
+        if not win.any():
+            win = np.ones_like(st, dtype=bool)
+        return {"scenario": self.scenario.name, "cycles": len(e), "in_control_cycles": self.in_control_cycles,
+                "commands_received": self.commands_received,
+                "max_lateral_error_m": float(np.abs(e[win]).max()) if e.size else None,
+                "rms_lateral_error_m": float(np.sqrt(np.mean(e[win] ** 2))) if e.size else None,
+                "max_heading_error_rad": float(np.abs(h[win]).max()) if h.size else None,
+                "final_station_m": float(st[-1]) if st.size else None,
+                "mass_true_kg": self.params.mass_kg, "rejected_commands": dict(self.codec.rejected)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m drivers.virtual_vehicle", description=__doc__.splitlines()[0])
+    ap.add_argument("--config", help="vehicle TOML (default built-in)")
+    ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
+    ap.add_argument("--interface", default="udp_multicast")
+    ap.add_argument("--channel", default="239.74.163.2")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
+    ap.add_argument("--load", type=float)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--wait-command-s", type=float, default=10.0,
+                    help="hold at the start until the first STEER_COMMAND arrives (at most this long)")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    from daemon.cli import parse_can_options
+    bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
+    vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    period = cfg.control.period_s
+    t_wait = time.monotonic()
+    while not vv.commands_received and time.monotonic() - t_wait < args.wait_command_s and not stop:
+        vv._send()                              # frames flow while we wait for a controller
+        vv._receive(time.monotonic())
+        time.sleep(period)
+    duration = args.duration or vv.scenario.duration_s
+    next_t = time.monotonic()
+    while vv.t < duration and not stop:
+        vv.step(time.monotonic())
+        next_t += period
+        time.sleep(max(0.0, next_t - time.monotonic()))
+    print(json.dumps(vv.summary()), flush=True)
+    bus.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

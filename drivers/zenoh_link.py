@@ -1,0 +1,101 @@
+"""Zenoh side of the daemon: path in, telemetry out, liveliness token (INTERFACES.md §2).
+
+The subscriber callback runs on Zenoh's thread: it validates the message there and
+hands a ready :class:`ReferencePath` over through a one-slot mailbox (a swap under a
+lock held for microseconds), so the control loop never waits on Zenoh.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import Counter
+
+import zenoh
+
+from .path_message import PathRejected, parse_path
+
+
+class ZenohUnavailable(RuntimeError):
+    """The Zenoh session cannot be opened with this configuration."""
+
+
+def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_scouting: bool) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    return conf
+
+
+def open_session(zcfg) -> zenoh.Session:
+    try:
+        return zenoh.open(zenoh_config(zcfg.mode, zcfg.connect, zcfg.listen, zcfg.multicast_scouting))
+    except Exception as err:
+        raise ZenohUnavailable(f"zenoh mode={zcfg.mode} connect={zcfg.connect} listen={zcfg.listen}: {err}") from None
+
+
+class ZenohLink:
+    def __init__(self, session: zenoh.Session, namespace: str, path_max_bytes: int, curvature_smoothing_m: float,
+                 clock=time.monotonic):
+        self.session = session
+        self._clock = clock                     # arrival stamps: the loop's clock
+        self.namespace = namespace
+        self._max_bytes = path_max_bytes
+        self._smoothing = curvature_smoothing_m
+        self._lock = threading.Lock()
+        self._mailbox = None
+        self._last_seq: int | None = None
+        self.rejected: Counter[str] = Counter()
+        self.accepted = 0
+        self._pub = session.declare_publisher(f"{namespace}/telemetry")
+        self._token = session.liveliness().declare_token(f"{namespace}/status")
+        self._sub = session.declare_subscriber(f"{namespace}/plan/path", self._on_path)
+
+    def _on_path(self, sample) -> None:
+        arrival = self._clock()
+        try:
+            seq, path = parse_path(sample.payload.to_bytes(), self._max_bytes, self._smoothing)
+        except PathRejected as err:
+            with self._lock:
+                self.rejected[err.reason] += 1
+            return
+        except Exception:                       # never let a callback die
+            with self._lock:
+                self.rejected["internal"] += 1
+            return
+        with self._lock:
+            if seq == self._last_seq:           # a repeat; a lower seq is a restarted publisher
+                self.rejected["repeated_seq"] += 1
+                return
+            self._last_seq = seq
+            self.accepted += 1
+            self._mailbox = (seq, path, arrival)
+
+    def take_path(self):
+        """The newest valid ``(seq, path, arrival_monotonic_s)`` since the last call, or None."""
+        with self._lock:
+            item, self._mailbox = self._mailbox, None
+        return item
+
+    def rejected_counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.rejected)
+
+    def publish_telemetry(self, record: dict) -> None:
+        self._pub.put(json.dumps(record, allow_nan=False, separators=(",", ":")))
+
+    def close(self) -> None:
+        for obj in (self._sub, self._token, self._pub):
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+        try:
+            self.session.close()
+        except Exception:
+            pass

@@ -1,0 +1,107 @@
+"""CAN frames through the real DBC (cantools) with the E2E receiver rules of INTERFACES.md §1."""
+
+import cantools
+import pytest
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+from drivers.can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
+
+DB = load_dbc()
+
+
+def pair():
+    tx = E2ECodec(DB, rx=(), tx=INPUT_FRAMES)
+    rx = E2ECodec(DB, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
+    return tx, rx
+
+
+MOTION = {"VehicleSpeed": 13.89, "LongAccel": -0.512, "YawRate": 0.1234}
+
+
+def test_layout_matches_the_contract():
+    spec = {  # id, data ID, signal: (start bit, length, signed, scale)
+        "CHASSIS_MOTION": (0x110, 0x31, {"VehicleSpeed": (16, 16, False, 0.01), "LongAccel": (32, 16, True, 0.001),
+                                         "YawRate": (48, 16, True, 0.0001)}),
+        "CHASSIS_STEER": (0x111, 0x32, {"SteeringWheelAngle": (16, 16, True, 0.001),
+                                        "SteeringWheelRate": (32, 16, True, 0.001), "LatAccel": (48, 16, True, 0.001)}),
+        "CHASSIS_POWERTRAIN": (0x112, 0x33, {"MotorTorque": (16, 16, True, 0.1), "GearRatio": (32, 8, False, 0.1),
+                                             "BrakeActive": (40, 1, False, 1), "DriverOverride": (41, 1, False, 1),
+                                             "AutonomyEnabled": (42, 1, False, 1)}),
+        "INS_POSITION": (0x120, 0x41, {"PosX": (16, 24, True, 0.01), "PosY": (40, 24, True, 0.01)}),
+        "INS_ATTITUDE": (0x121, 0x42, {"Heading": (16, 16, True, 0.0001), "RollAngle": (32, 16, True, 0.0001),
+                                       "PitchAngle": (48, 16, True, 0.0001)}),
+        "STEER_COMMAND": (0x200, 0x51, {"SteeringWheelAngleCmd": (16, 16, True, 0.001), "SteerRequest": (32, 1, False, 1)}),
+        "CONTROLLER_STATUS": (0x210, 0x52, {"MassEstimate": (16, 16, False, 1), "Mode": (32, 4, False, 1),
+                                            "FaultFlags": (40, 8, False, 1), "CycleLoad": (48, 8, False, 1)}),
+    }
+    for name, (fid, data_id, signals) in spec.items():
+        m = DB.get_message_by_name(name)
+        assert (m.frame_id, m.length, m.dbc.attributes["E2EDataID"].value) == (fid, 8, data_id)
+        for sig, (start, length, signed, scale) in signals.items():
+            s = m.get_signal_by_name(sig)
+            assert (s.start, s.length, s.is_signed, s.scale, s.byte_order) == (start, length, signed, scale, "little_endian")
+        assert (m.get_signal_by_name("CRC").start, m.get_signal_by_name("AliveCounter").start,
+                m.get_signal_by_name("AliveCounter").length) == (0, 8, 4)
+
+
+def test_round_trip_crc_is_cantools_profile2():
+    tx, rx = pair()
+    fid, data = tx.encode("CHASSIS_MOTION", MOTION)
+    assert data[0] == compute_profile2_crc(data, 0x31) and data[1] & 0x0F == 0
+    name, values = rx.decode(fid, data)
+    assert name == "CHASSIS_MOTION"
+    assert values["VehicleSpeed"] == pytest.approx(13.89) and values["YawRate"] == pytest.approx(0.1234)
+
+
+def test_counter_rules():
+    tx, rx = pair()
+    frames = [tx.encode("CHASSIS_MOTION", MOTION) for _ in range(20)]
+    fid = frames[0][0]
+    rx.decode(fid, frames[0][1])                        # first: accepted
+    with pytest.raises(FrameRejected, match="counter"):
+        rx.decode(fid, frames[0][1])                    # repeat
+    rx.decode(fid, frames[3][1])                        # delta 3: accepted, 2 lost
+    assert rx.lost == 2
+    with pytest.raises(FrameRejected, match="counter"):
+        rx.decode(fid, frames[7][1])                    # delta 4: dropped ...
+    rx.decode(fid, frames[12][1])                       # ... and the next resyncs
+    assert rx.rejected == {"counter": 2}
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda d: d[:7], "length"),
+    (lambda d: d + b"\x00", "length"),
+    (lambda d: bytes([d[0] ^ 0x01]) + d[1:], "crc"),
+    (lambda d: d[:3] + bytes([d[3] ^ 0x10]) + d[4:], "crc"),
+])
+def test_bad_frames_rejected_and_counted(mutate, reason):
+    tx, rx = pair()
+    fid, data = tx.encode("CHASSIS_MOTION", MOTION)
+    with pytest.raises(FrameRejected) as info:
+        rx.decode(fid, mutate(data))
+    assert info.value.reason == reason and rx.rejected[reason] == 1
+
+
+def test_out_of_range_value_rejected_with_a_valid_crc():
+    _, rx = pair()
+    msg = DB.get_message_by_name("CHASSIS_MOTION")
+    raw = bytearray(msg.encode({"CRC": 0, "AliveCounter": 0, "VehicleSpeed": 50.0, "LongAccel": 0, "YawRate": 0},
+                               strict=False))
+    raw[0] = compute_profile2_crc(bytes(raw), 0x31)
+    with pytest.raises(FrameRejected, match="range"):
+        rx.decode(msg.frame_id, bytes(raw))
+
+
+def test_unknown_id_counted():
+    _, rx = pair()
+    with pytest.raises(FrameRejected, match="unknown_id"):
+        rx.decode(0x7FF, bytes(8))
+    assert rx.rejected["unknown_id"] == 1
+
+
+def test_counter_wraps_modulo_16():
+    tx, rx = pair()
+    for _ in range(40):
+        fid, data = tx.encode("INS_POSITION", {"PosX": 1.0, "PosY": -2.0})
+        rx.decode(fid, data)
+    assert rx.lost == 0 and not rx.rejected

@@ -1,0 +1,181 @@
+"""The control loop in-process: real python-can virtual bus, real DBC, real Zenoh on loopback.
+
+The virtual vehicle and the loop are stepped alternately on one simulated clock, so
+the run is deterministic and faster than real time; only Zenoh delivery is waited for.
+"""
+
+import math
+import socket
+import time
+
+import can
+import pytest
+import zenoh
+
+from daemon.config import config_from_dict
+from daemon.loop import ControlLoop
+from daemon.modes import ACTIVE, DEGRADED, FAULT, STANDBY
+from daemon.realtime import Notifier
+from drivers.can_codec import E2ECodec, load_dbc
+from drivers.chassis_can import ChassisCan
+from drivers.path_publisher import PathPublisher
+from drivers.virtual_vehicle import VirtualVehicle
+from drivers.zenoh_link import ZenohLink, zenoh_config
+
+DB = load_dbc()
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Harness:
+    def __init__(self, scenario="dlc", **cfg_over):
+        port = free_port()
+        chan = f"test-loop-{port}"
+        self.cfg = config_from_dict({"can": {"interface": "virtual", "channel": chan},
+                                     "zenoh": {"listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False},
+                                     "daemon": {"rt_priority": 0, "lock_memory": False}} | cfg_over, environ={})
+        self.now = 100.0
+        clock = lambda: self.now
+        self.dbus = can.Bus(interface="virtual", channel=chan)
+        self.vbus = can.Bus(interface="virtual", channel=chan)
+        self.spy = can.Bus(interface="virtual", channel=chan)
+        self.s1 = zenoh.open(zenoh_config("peer", [], self.cfg.zenoh.listen, False))
+        self.s2 = zenoh.open(zenoh_config("peer", self.cfg.zenoh.listen, [], False))
+        self.link = ZenohLink(self.s1, self.cfg.namespace, self.cfg.zenoh.path_max_bytes, 1.0, clock=clock)
+        self.loop = ControlLoop(self.cfg, ChassisCan(self.dbus, DB, self.cfg.can.input_timeout_s), self.link,
+                                Notifier(""), clock=time.perf_counter)
+        self.vehicle = VirtualVehicle(self.cfg, self.vbus, scenario, db=DB)
+        sc = self.vehicle.scenario
+        self.pub = PathPublisher(self.s2, self.cfg.namespace, sc.path.x, sc.path.y)
+        self.publishing = True
+        self.commands = []
+        self.spy_codec = E2ECodec(DB, rx=("STEER_COMMAND",), tx=())
+        time.sleep(0.3)
+
+    def publish(self):
+        before = self.link.accepted + sum(self.link.rejected_counts().values())
+        self.pub.publish_once()
+        t0 = time.monotonic()
+        while self.link.accepted + sum(self.link.rejected_counts().values()) == before:
+            assert time.monotonic() - t0 < 5.0, "path not delivered by Zenoh"
+            time.sleep(0.001)
+
+    def run(self, seconds):
+        for _ in range(int(round(seconds / 0.01))):
+            k = self.loop.cycle_index
+            if self.publishing and k % 50 == 0:
+                self.publish()
+            self.vehicle.step(self.now)
+            self.now += 0.005                      # frames travel, the loop runs mid-period
+            self.loop.cycle(self.now)
+            self.now += 0.005
+            while (m := self.spy.recv(0.0)) is not None:
+                if m.arbitration_id == 0x200:
+                    _, v = self.spy_codec.decode(m.arbitration_id, m.data)
+                    self.commands.append((self.now, v["SteeringWheelAngleCmd"], v["SteerRequest"], self.loop.modes.mode))
+
+    def close(self):
+        self.link.close()
+        self.s2.close()
+        for b in (self.dbus, self.vbus, self.spy):
+            b.shutdown()
+
+
+@pytest.fixture
+def h():
+    harness = Harness()
+    yield harness
+    harness.close()
+
+
+def modes(h):
+    return [m for _, m, _ in h.loop.mode_log]
+
+
+def test_tracks_the_double_lane_change_over_bus_and_zenoh(h):
+    h.run(h.vehicle.scenario.duration_s)
+    res = h.vehicle.summary()
+    assert modes(h)[:2] == [STANDBY, ACTIVE] and h.loop.modes.mode == ACTIVE
+    assert res["max_lateral_error_m"] < 0.15 and res["max_heading_error_rad"] < 0.1
+    assert len(h.commands) == h.loop.cycle_index                # one STEER_COMMAND every cycle
+    assert not h.loop.can.codec.rejected and h.loop.can.codec.lost == 0
+    assert abs(h.loop.tracker.estimator.mass_kg / h.vehicle.params.mass_kg - 1) < 0.02
+
+
+def no_step(commands, max_step=8.0 * 0.01 + 1e-3):
+    return all(abs(b[1] - a[1]) <= max_step for a, b in zip(commands, commands[1:]))
+
+
+def test_path_publisher_gone_degraded_then_handback(h):
+    h.run(8.0)
+    assert h.loop.modes.mode == ACTIVE
+    h.publishing = False
+    t_stop = h.now
+    h.run(5.0)
+    log = h.loop.mode_log
+    t_deg = next(t for t, m, r in log if m == DEGRADED and r == "path_stale")
+    t_sb = next(t for t, m, r in log if m == STANDBY and t > t_deg)
+    assert 0.5 < t_deg - t_stop <= 1.01 and t_sb - t_deg == pytest.approx(3.0, abs=0.02)
+    after = [c for c in h.commands if c[0] > t_sb]
+    assert after and all(c[2] == 0 for c in after)                # SteerRequest = 0 ...
+    assert no_step(h.commands)                                   # ... with no step in the angle
+    h.publishing = True
+    h.run(1.0)
+    assert h.loop.modes.mode == ACTIVE                           # re-engages on a fresh path
+
+
+def test_input_frame_missing_degraded_then_handback(h):
+    h.run(6.0)
+    h.vehicle.suppressed = {"CHASSIS_STEER"}
+    h.run(0.5)
+    log = h.loop.mode_log
+    assert [m for _, m, r in log[-2:]] == [DEGRADED, STANDBY]
+    assert log[-2][2] == "input_timeout" and log[-1][0] - log[-2][0] == pytest.approx(0.2, abs=0.011)
+    assert "input_timeout" in h.loop.faults and no_step(h.commands)
+    h.vehicle.suppressed = set()
+    h.run(0.5)
+    assert h.loop.modes.mode == ACTIVE
+
+
+@pytest.mark.parametrize("attr", ["driver_override", "autonomy"])
+def test_override_or_autonomy_off_hands_back_at_once(h, attr):
+    h.run(6.0)
+    setattr(h.vehicle, attr, attr == "driver_override")
+    h.run(0.05)
+    assert h.loop.modes.mode == STANDBY
+    assert h.loop.mode_log[-1][2] == ("driver_override" if attr == "driver_override" else "autonomy_disabled")
+    assert h.commands[-1][2] == 0 and no_step(h.commands)
+
+
+def test_output_guard_catches_non_finite_and_faults(h, monkeypatch):
+    h.run(6.0)
+    real = h.loop.tracker.control
+    def poisoned(state, err):
+        cmd, diag = real(state, err)
+        return type(cmd)(float("nan"), float("nan")), diag
+    monkeypatch.setattr(h.loop.tracker, "control", poisoned)
+    h.run(0.2)
+    assert h.loop.modes.mode == FAULT and "internal_error" in h.loop.faults
+    assert all(math.isfinite(c[1]) for c in h.commands) and h.commands[-1][2] == 0
+
+
+def test_telemetry_on_zenoh(h):
+    got = []
+    sub = h.s2.declare_subscriber(f"{h.cfg.namespace}/telemetry", lambda s: got.append(s.payload.to_bytes()))
+    time.sleep(0.2)
+    h.run(3.0)
+    time.sleep(0.3)
+    sub.undeclare()
+    import json
+    rec = json.loads(got[-1])
+    for key in ("schema", "stamp", "cycle", "mode", "lateral_error", "heading_error", "front_wheel_angle_cmd",
+                "steering_wheel_angle_cmd", "steering_wheel_angle_meas", "compensation", "mass_estimate",
+                "mass_variance", "front_wheel_angle_limit", "speed", "compute_time", "qp_status", "qp_iterations",
+                "faults", "rejected_frames", "rejected_paths", "lost_frames", "deadline_misses"):
+        assert key in rec
+    assert rec["schema"] == "pathtrack.telemetry/1" and rec["mode"] == ACTIVE
+    assert 20 <= len(got) <= 31                                  # 10 Hz over 3 s
