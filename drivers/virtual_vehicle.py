@@ -41,7 +41,9 @@ class VirtualVehicle:
                  outlier_probability: float = 0.0):
         self.cfg = cfg
         self.bus = bus
-        self.codec = E2ECodec(db or load_dbc(cfg.can.dbc_file), rx=("STEER_COMMAND",), tx=INPUT_FRAMES)
+        db = db or load_dbc(cfg.can.dbc_file)
+        self.codec = E2ECodec(db, rx=("STEER_COMMAND",), tx=INPUT_FRAMES)
+        self._command_id = db.get_message_by_name("STEER_COMMAND").frame_id
         self.reset(scenario, load_kg, mu, seed, outlier_probability)
         self.autonomy_after_s = autonomy_after_s
         self.autonomy = True
@@ -80,6 +82,8 @@ class VirtualVehicle:
             msg = self.bus.recv(timeout=0.0)
             if msg is None:
                 return
+            if msg.arbitration_id != self._command_id:    # the bus carries everyone's frames
+                continue
             try:
                 _, values = self.codec.decode(msg.arbitration_id, msg.data)
             except FrameRejected:
@@ -143,7 +147,8 @@ class VirtualVehicle:
                 "rms_lateral_error_m": float(np.sqrt(np.mean(e[win] ** 2))) if e.size else None,
                 "max_heading_error_rad": float(np.abs(h[win]).max()) if h.size else None,
                 "final_station_m": float(st[-1]) if st.size else None,
-                "mass_true_kg": self.params.mass_kg, "rejected_commands": dict(self.codec.rejected)}
+                "mass_true_kg": self.params.mass_kg, "rejected_commands": dict(self.codec.rejected),
+                "last_steer_request": self.last_command[2]}
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,99 @@
+"""HIL harness, run INSIDE a private network namespace (``unshare -n``) by tests/hil/test_hil.py.
+
+Brings up ``lo`` with multicast, starts the daemon exactly as systemd does
+(``pathtrackd run --config FILE``), the virtual vehicle and the path publisher as
+separate processes, CAN frames over python-can ``udp_multicast`` (group
+239.74.163.2), Zenoh over 127.0.0.1. Prints one JSON object with what it measured.
+"""
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+GROUP, PORT, ZPORT = "239.74.163.2", 43113, 17447
+
+
+def sh(*cmd):
+    subprocess.run(cmd, check=True, capture_output=True)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm"], required=True)
+    ap.add_argument("--interface", default="udp_multicast")
+    ap.add_argument("--channel", default=GROUP)
+    ap.add_argument("--duration", type=float)
+    ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
+    args = ap.parse_args()
+    if args.interface == "udp_multicast":
+        sh("ip", "link", "set", "lo", "up")
+        sh("ip", "link", "set", "lo", "multicast", "on")
+        sh("ip", "route", "add", "239.0.0.0/8", "dev", "lo")
+    py = sys.executable
+    bindir = os.path.dirname(py)
+    opts = [f"--option=port={PORT}"] if args.interface == "udp_multicast" else []
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = os.path.join(tmp, "vehicle.toml")
+        with open(cfg, "w") as fh:
+            fh.write(f'[can]\ninterface = "{args.interface}"\nchannel = "{args.channel}"\n')
+            if args.interface == "udp_multicast":
+                fh.write(f"options = {{ port = {PORT} }}\n")
+            fh.write(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{ZPORT}"]\nmulticast_scouting = false\n')
+        t0 = time.monotonic()
+        daemon = subprocess.Popen([os.path.join(bindir, "pathtrackd"), "run", "--config", cfg],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(1.5)
+        if daemon.poll() is not None:
+            print(json.dumps({"error": "daemon exited", "stderr": daemon.stderr.read()[-2000:]}))
+            return 1
+        publisher = subprocess.Popen([py, "-m", "drivers.path_publisher", "--scenario", args.scenario,
+                                      "--connect", f"tcp/127.0.0.1:{ZPORT}"], stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.PIPE, text=True)
+        vehicle_cmd = [py, "-m", "drivers.virtual_vehicle", "--scenario", args.scenario, "--interface", args.interface,
+                       "--channel", args.channel, *opts]
+        if args.duration:
+            vehicle_cmd += ["--duration", str(args.duration)]
+        vehicle = subprocess.Popen(vehicle_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        result = {"case": args.case, "interface": args.interface}
+        if args.case == "publisher_killed":
+            time.sleep(10.0)
+            publisher.kill()
+            result["publisher_killed_after_s"] = time.monotonic() - t0
+        if args.case == "sigterm":
+            time.sleep(6.0)
+            t_kill = time.monotonic()
+            daemon.send_signal(signal.SIGTERM)
+            rc = daemon.wait(timeout=10)
+            result["stop_s"] = time.monotonic() - t_kill
+            result["daemon_rc"] = rc
+            time.sleep(0.3)
+            vehicle.send_signal(signal.SIGTERM)
+        out_v, err_v = vehicle.communicate(timeout=120)
+        if daemon.poll() is None:
+            daemon.send_signal(signal.SIGTERM)
+            t_kill = time.monotonic()
+            result["daemon_rc"] = daemon.wait(timeout=10)
+            result.setdefault("stop_s", time.monotonic() - t_kill)
+        out_d, err_d = daemon.communicate()
+        publisher.kill()
+        publisher.wait()
+        try:
+            result["vehicle"] = json.loads(out_v.strip().splitlines()[-1])
+        except (IndexError, ValueError):
+            result["vehicle_error"] = err_v[-2000:]
+        try:
+            result["daemon"] = json.loads(out_d.strip().splitlines()[-1])
+        except (IndexError, ValueError):
+            result["daemon_error"] = err_d[-2000:]
+        result["daemon_log"] = [l for l in err_d.splitlines() if "mode" in l or "realtime" in l][-20:]
+        print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
