@@ -2,7 +2,8 @@
 # Run the socketcan-specific tests on a real vcan0 inside an emulated Debian kernel
 # (this machine's kernel has no CAN; see ../shared/spec/VCAN-IN-CI.md). Boots qemu
 # via virtme-ng (TCG, no KVM), sees the host's root file system read-only, and uses
-# the repo's .venv. Results come back through a shared writable directory.
+# the repo's .venv. Results come back through a shared writable directory. qemu re-opens
+# a regular-file stdout/stderr (truncating it), so everything it prints goes through a pipe.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo=$(pwd)
@@ -26,7 +27,7 @@ echo \$? > $out/rc
 INNER
 chmod +x "$inside"
 timeout 1200 vng --run "$kernel" --disable-kvm --cpus 2 --memory 1024M --rwdir="$out" \
-  --append "modprobe.blacklist=kvm,kvm_amd,kvm_intel,ahci,libata" --exec "$inside" | cat
+  --append "modprobe.blacklist=kvm,kvm_amd,kvm_intel,ahci,libata" --exec "$inside" </dev/null 2>&1 | cat
 status=${PIPESTATUS[0]}
 cat "$out/socketcan.log" 2>/dev/null || true
 rc=$(cat "$out/rc" 2>/dev/null || echo 98)

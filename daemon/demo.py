@@ -28,7 +28,7 @@ from drivers.zenoh_link import ZenohLink, zenoh_config
 
 from .config import config_from_dict
 from .loop import ControlLoop
-from .realtime import Notifier
+from .realtime import Notifier, share_gil_finely
 
 EPISODES = ("dlc", "roundabout")
 
@@ -104,6 +104,7 @@ def _progress(loop: ControlLoop, vt: VehicleThread, quiet: bool) -> None:
 def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
     cfg = demo_config()
+    share_gil_finely()
     db = load_dbc()
     daemon_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
     vehicle_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
@@ -168,7 +169,8 @@ def _plot(path: str, vt: VehicleThread) -> None:
         ax[0, j].plot([p[0] for p in tr["xy"]], [p[1] for p in tr["xy"]], lw=1, label="vehicle")
         ax[0, j].legend(fontsize=8)
         ax[0, j].set(title=f"{res['scenario']} (over CAN + Zenoh)", xlabel="x (m)", ylabel="y (m)")
-        ax[0, j].axis("equal")
+        if (max(py) - min(py)) > 0.2 * (max(px) - min(px)):
+            ax[0, j].axis("equal")              # the lane change is drawn stretched, the roundabout true
         ax[1, j].plot([k * 0.01 for k in range(len(tr["e_d"]))], tr["e_d"], lw=1)
         ax[1, j].set(xlabel="time (s)", ylabel="true lateral error (m)")
         ax[1, j].grid(True, alpha=0.3)

@@ -9,10 +9,18 @@ import gc
 import logging
 import os
 import socket
+import sys
 
 log = logging.getLogger("pathtrackd")
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+GIL_SWITCH_INTERVAL_S = 0.0005   # the loop thread waits at most this long for a busy Zenoh thread
+
+
+def share_gil_finely() -> None:
+    """Shorten CPython's thread switch interval (default 5 ms): path validation on Zenoh's
+    thread holds the interpreter for milliseconds, the control loop must not wait that long."""
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
 def apply_realtime(priority: int, cpus: list[int], lock_memory: bool) -> dict[str, str]:
@@ -36,6 +44,8 @@ def apply_realtime(priority: int, cpus: list[int], lock_memory: bool) -> dict[st
             done["mlock"] = "mlockall(MCL_CURRENT|MCL_FUTURE)"
         else:
             done["mlock"] = f"not locked ({os.strerror(ctypes.get_errno())})"
+    share_gil_finely()
+    done["gil"] = f"switch interval {GIL_SWITCH_INTERVAL_S * 1e3:.1f} ms"
     gc.collect()
     gc.freeze()          # everything allocated at start-up is never scanned again
     gc.disable()         # the loop collects generation 0 in its slack time
