@@ -108,6 +108,21 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    try:
+        from bench.cycle import format_report, run_bench
+    except ImportError as err:
+        print(f"pathtrackd: bench needs the [bench] extra ({err}); pip install -e '.[bench]'", file=sys.stderr)
+        return 1
+    result = run_bench(args.cycles, with_sim=not args.no_sim, with_scaling=not args.no_scaling)
+    if args.json:
+        json.dump(result, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(format_report(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pathtrackd", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -130,6 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", default="out/demo.png", metavar="FILE", help="summary figure (default out/demo.png)")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
     p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("bench", help="cycle budget per stage, QP solvers side by side, horizon scaling")
+    p.add_argument("--cycles", type=int, default=2500, metavar="N", help="timed control cycles (default 2500)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.add_argument("--no-sim", action="store_true", help="skip the simulator speed runs")
+    p.add_argument("--no-scaling", action="store_true", help="skip the horizon scaling")
+    p.set_defaults(func=_cmd_bench)
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments")
     p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "all"])

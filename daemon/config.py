@@ -111,6 +111,9 @@ class MpcConfig(_Section):
     max_iterations: int = Field(40, ge=5, le=500, description="PIQP iteration cap")
     eps_abs: float = Field(1e-7, gt=0, le=1e-2, description="PIQP absolute tolerance")
     eps_rel: float = Field(1e-7, gt=0, le=1e-2, description="PIQP relative tolerance")
+    preconditioner_iter: int = Field(
+        0, ge=0, le=100, description="PIQP Ruiz equilibration passes; measured (pathtrackd bench): 0 is 1.8x "
+                                     "faster on our well-scaled QPs and closer to the exact solution")
 
     @model_validator(mode="after")
     def _horizons(self) -> "MpcConfig":
@@ -210,6 +213,8 @@ class DaemonConfig(_Section):
     cpu_affinity: list[int] = Field(default_factory=list, description="CPUs to pin the loop to ([] = any)")
     lock_memory: bool = Field(True, description="mlockall the process")
     status_period_s: float = Field(0.1, gt=0, le=5, description="CONTROLLER_STATUS period")
+    state_file: str = Field("", description="where the mass estimate persists across restarts ('' = not persisted)")
+    state_save_period_s: float = Field(10.0, ge=1, le=3600, description="how often the state file is rewritten")
 
 
 class Config(_Section):

@@ -13,11 +13,12 @@ import sys
 
 from drivers.can_codec import load_dbc
 from drivers.chassis_can import BusUnavailable, ChassisCan, open_bus
+from drivers.state_file import StateWriter, load_state
 from drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
 
 from .config import Config
 from .loop import ControlLoop
-from .realtime import Notifier, apply_realtime
+from .realtime import Notifier, apply_realtime, process_figures
 
 log = logging.getLogger("pathtrackd")
 
@@ -45,16 +46,30 @@ def run_daemon(cfg: Config) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m)
     notifier = Notifier()
-    loop = ControlLoop(cfg, can_link, link, notifier)
+    writer = StateWriter(cfg.daemon.state_file) if cfg.daemon.state_file else None
+    loop = ControlLoop(cfg, can_link, link, notifier, state_writer=writer)
+    restored = None
+    if cfg.daemon.state_file:
+        rec, why = load_state(cfg.daemon.state_file, cfg.vehicle)
+        if rec is not None:
+            loop.tracker.estimator.restore(rec["mass_kg"], rec["mass_variance_kg2"])
+            restored = loop.tracker.estimator.mass_kg
+            log.info("state file %s: restored mass %.0f kg (variance %.0f kg^2)", cfg.daemon.state_file,
+                     restored, loop.tracker.estimator.variance_kg2)
+        else:
+            log.warning("state file %s: %s; starting from the prior %.0f kg", cfg.daemon.state_file, why,
+                        loop.tracker.estimator.mass_kg)
 
     def stop(signum, _frame):
         loop.stop_requested = True
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    loop.warm_up()
     apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
     log.info("ready: can %s/%s, zenoh %s %s, namespace %s", cfg.can.interface, cfg.can.channel,
              cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace)
     notifier.ready(f"controlling {cfg.vehicle.id}")
+    at_start = process_figures()
     try:
         loop.run()
     finally:
@@ -64,8 +79,12 @@ def run_daemon(cfg: Config) -> int:
                    "telemetry_skipped": loop.telemetry_skipped, "mode": loop.modes.mode,
                    "modes": [m for _, m, _ in loop.mode_log], "rejected_frames": dict(can_link.codec.rejected),
                    "rejected_paths": link.rejected_counts(), "lost_frames": can_link.codec.lost,
-                   "mass_estimate_kg": loop.tracker.estimator.mass_kg}
+                   "mass_estimate_kg": loop.tracker.estimator.mass_kg, "restored_mass_kg": restored,
+                   "process_start": at_start, "process_end": process_figures(),
+                   "rss_kb_every_10s": loop.rss_samples}
         print(json.dumps(summary), flush=True)
+        if writer is not None:
+            writer.close()
         link.close()
         can_link.close()
     return 0

@@ -19,6 +19,7 @@ import numpy as np
 from .config import Config
 from .core.tracker import PathTracker
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, ModeInputs, ModeMachine
+from .realtime import process_figures
 
 log = logging.getLogger("pathtrackd")
 
@@ -48,11 +49,14 @@ class CycleStats:
         c, l = self.compute[:k], self.lateness[:k]
         return {"cycles": self.n, "compute_p50_ms": float(np.percentile(c, 50) * 1e3),
                 "compute_p99_ms": float(np.percentile(c, 99) * 1e3), "compute_max_ms": float(c.max() * 1e3),
-                "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3)}
+                "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3),
+                "compute_max_at_cycle": int(np.argmax(c)) + (self.n - k),
+                "compute_top5_ms": [round(float(v) * 1e3, 2) for v in np.sort(c)[-5:]]}
 
 
 class ControlLoop:
-    def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time):
+    def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time,
+                 state_writer=None):
         self.cfg = cfg
         self.can = can_link
         self.zenoh = zenoh_link
@@ -66,6 +70,9 @@ class ControlLoop:
         self.cycle_index = 0
         self.deadline_misses = 0
         self.telemetry_skipped = 0
+        self.gc_runs = 0
+        self._last_full_gc = 0
+        self.rss_samples: list[int] = []        # resident memory (kB) every 10 s, for soak figures
         self.path_arrival: float | None = None
         self.path_seq: int | None = None
         self.sw_out = 0.0                 # last steering-wheel angle sent (rad)
@@ -78,6 +85,9 @@ class ControlLoop:
         self._last_e2e = 0
         self._recent_rejects = deque(maxlen=100)
         self.stop_requested = False
+        self.state_writer = state_writer
+        self._save_every = max(1, int(round(cfg.daemon.state_save_period_s / self.period)))
+        self._saved_updates = -1
 
     # ------------------------------------------------------------------ one cycle
     def cycle(self, now: float, lateness_s: float = 0.0) -> None:
@@ -144,6 +154,8 @@ class ControlLoop:
                 self.zenoh.publish_telemetry(self.telemetry(compute, err))
         if self.cycle_index % self._watchdog_every == 0:
             self.notifier.watchdog()
+        if self.state_writer is not None and self.cycle_index % self._save_every == 0:
+            self.save_state()
         self.stats.add(self.clock() - t_start, lateness_s)
         self.cycle_index += 1
 
@@ -223,14 +235,69 @@ class ControlLoop:
                 self.deadline_misses += missed
                 next_t += missed * period
                 continue
-            if next_t - done > 0.004 and gc.get_count()[0] > 500:
-                gc.collect(0)                    # slack time: young generation only
+            if next_t - done > 0.004:
+                self._collect_in_slack()
             delay = next_t - self.clock()
             if delay > 0:
                 time.sleep(delay)
 
+    def warm_up(self) -> None:
+        """Run every code path of a cycle once on synthetic data before READY, so first-use
+        costs (lazy imports, caches, solver set-up) are not paid in the first real cycles.
+        Uses throwaway objects: counters, estimate and mode are untouched."""
+        import json
+        from drivers.can_codec import INPUT_FRAMES as names, E2ECodec
+        from drivers.chassis_can import ChassisInputs
+        from drivers.path_message import parse_path, path_to_message
+        db = self.can.codec.db
+        tx, rx = E2ECodec(db, rx=(), tx=names), E2ECodec(db, rx=names, tx=("STEER_COMMAND",))
+        inputs = ChassisInputs(1.0)
+        signals = {m.name: {s.name: 0 for s in m.signals if s.name not in ("CRC", "AliveCounter")}
+                   for m in (db.get_message_by_name(n) for n in names)}
+        signals["CHASSIS_MOTION"]["VehicleSpeed"] = 10.0
+        for name in names:
+            inputs.update(*rx.decode(*tx.encode(name, signals[name])), 0.0)
+        x = np.arange(0.0, 50.0, 0.5)
+        _, path = parse_path(path_to_message(x, np.zeros_like(x), 0, 0.0), self.cfg.zenoh.path_max_bytes)
+        tracker = PathTracker(self.cfg)
+        tracker.set_path(path)
+        state = inputs.state()
+        tracker.engage(state)
+        for _ in range(3):
+            err = tracker.measure(state)
+            tracker.control(state, err)
+        rx.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": 0.0, "SteerRequest": 0})
+        json.dumps(self.telemetry(0.0, err), allow_nan=False)
+
+    def save_state(self) -> None:
+        """Hand the estimate to the state writer when it has learned something since the last save."""
+        est = self.tracker.estimator
+        if est.updates != self._saved_updates and self.state_writer is not None:
+            from drivers.state_file import state_record
+            self.state_writer.submit(state_record(self.cfg.vehicle.id, est.mass_kg, est.variance_kg2, est.updates))
+            self._saved_updates = est.updates
+
+    def _collect_in_slack(self) -> None:
+        """Garbage collection, by generation, only in a cycle's slack time (gc is disabled).
+
+        Start-up objects are frozen, so even a full collection only scans what the run
+        allocated since; without the older generations, cyclic garbage that survived one
+        young collection would never be freed.
+        """
+        young, middle, _ = gc.get_count()
+        if young > 500:
+            gc.collect(0)
+        elif middle > 10:
+            gc.collect(1)
+        elif self.cycle_index - self._last_full_gc >= 1000:      # every 10 s
+            gc.collect(2)
+            self._last_full_gc = self.cycle_index
+            self.rss_samples.append(process_figures()["rss_kb"])
+        self.gc_runs += 1
+
     def shutdown(self) -> None:
-        """Final STEER_COMMAND with SteerRequest = 0 at the measured angle."""
+        """Final STEER_COMMAND with SteerRequest = 0 at the measured angle; the estimate saved."""
+        self.save_state()
         st = self.can.inputs.state()
         angle = st.steering_wheel_angle_rad if st is not None else self.sw_out
         self.can.send_command(angle if math.isfinite(angle) else 0.0, False)

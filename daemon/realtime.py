@@ -55,6 +55,18 @@ def apply_realtime(priority: int, cpus: list[int], lock_memory: bool) -> dict[st
     return done
 
 
+def process_figures() -> dict:
+    """Resident memory (kB) and open file descriptors of this process (Linux /proc)."""
+    rss, fds = 0, -1
+    try:
+        with open("/proc/self/status") as fh:
+            rss = next((int(line.split()[1]) for line in fh if line.startswith("VmRSS:")), 0)
+        fds = len(os.listdir("/proc/self/fd"))
+    except OSError:
+        pass
+    return {"rss_kb": rss, "fds": fds}
+
+
 class Notifier:
     """sd_notify(3) over $NOTIFY_SOCKET; a no-op when not started by systemd."""
 

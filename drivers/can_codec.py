@@ -71,9 +71,10 @@ class E2ECodec:
         self.rejected: Counter[str] = Counter()
         self.lost = 0
 
-    def rx_name(self, frame_id: int) -> str | None:
-        f = self._rx.get(frame_id)
-        return f.name if f else None
+    def shift_counter(self, name: str, by: int) -> None:
+        """Move a transmitted frame's alive counter (fault injection: stuck = -1, jump = +8)."""
+        f = self._tx[name]
+        f.counter = (f.counter + by) % 16
 
     def resync(self, frame_id: int | None = None) -> None:
         """Accept the next frame of ``frame_id`` (all ids when None) whatever its counter."""
@@ -120,13 +121,14 @@ class E2ECodec:
         self._last_counter[frame_id] = counter
         return f.name, values
 
-    def encode(self, name: str, signals: dict) -> tuple[int, bytes]:
-        """``(frame id, 8 bytes)`` of a transmitted frame; the alive counter advances."""
+    def encode(self, name: str, signals: dict, strict: bool = True) -> tuple[int, bytes]:
+        """``(frame id, 8 bytes)`` of a transmitted frame; the alive counter advances.
+        ``strict=False`` lets a value outside the DBC range through (fault injection only)."""
         f = self._tx[name]
         values = dict(signals)
         values["CRC"] = 0
         values["AliveCounter"] = f.counter
-        data = bytearray(f.message.encode(values, scaling=True, strict=True))
+        data = bytearray(f.message.encode(values, scaling=True, strict=strict))
         data[0] = compute_profile2_crc(bytes(data), f.data_id)
         f.counter = (f.counter + 1) % 16
         return f.frame_id, bytes(data)

@@ -73,6 +73,7 @@ class ChassisCan:
         self.codec = E2ECodec(db, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
         self.inputs = ChassisInputs(timeout_s)
         self._own_ids = {db.get_message_by_name(n).frame_id for n in OUTPUT_FRAMES}
+        self._input_ids = {db.get_message_by_name(n).frame_id for n in INPUT_FRAMES}
         self.bus_errors = 0
         self.send_errors = 0
 
@@ -95,7 +96,9 @@ class ChassisCan:
             if msg.is_error_frame or msg.is_remote_frame:
                 self.bus_errors += 1
                 continue
-            if msg.arbitration_id in self._own_ids:
+            if msg.arbitration_id not in self._input_ids:
+                if msg.arbitration_id not in self._own_ids:
+                    self.codec.rejected["unknown_id"] += 1     # counted without the cost of raising
                 continue
             try:
                 name, values = self.codec.decode(msg.arbitration_id, msg.data)

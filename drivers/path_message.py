@@ -2,8 +2,9 @@
 
 A message is accepted whole or rejected whole with one reason token (for the
 ``rejected_paths`` counters): ``too_large``, ``not_json``, ``schema``, ``fields``
-(pydantic validation), ``partial_fields`` (heading or curvature on some points only),
-or a geometry reason of :class:`daemon.core.path.PathError`.
+(the envelope's pydantic validation, or a point field that is missing, not a number,
+not finite or out of range), ``partial_fields`` (heading, curvature or speed on some
+points only), or a geometry reason of :class:`daemon.core.path.PathError`.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import json
 import math
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from daemon.core.path import MAX_CURVATURE_1PM, MAX_POINTS, MIN_POINTS, PathError, ReferencePath
@@ -31,27 +33,38 @@ def _finite(v: float) -> float:
     return v
 
 
-class PathPoint(BaseModel):
-    model_config = ConfigDict(extra="ignore", frozen=True)
-    x: float
-    y: float
-    speed: float | None = Field(None, ge=0)
-    heading: float | None = None
-    curvature: float | None = Field(None, ge=-MAX_CURVATURE_1PM, le=MAX_CURVATURE_1PM)
-
-    _check = field_validator("x", "y", "speed", "heading", "curvature")(
-        lambda v: v if v is None else _finite(v))
-
-
 class PathMessage(BaseModel):
+    """The envelope; the points are checked column-wise (numpy), not one model per point:
+    a 20000-point path must not hold the interpreter for a tenth of a second."""
+
     model_config = ConfigDict(extra="ignore", frozen=True)
     schema_: Literal["pathtrack.path/1"] = Field(alias="schema")
     seq: int = Field(ge=0)
     stamp: float
     frame: Literal["map"]
-    points: list[PathPoint] = Field(min_length=MIN_POINTS, max_length=MAX_POINTS)
+    points: list[dict] = Field(min_length=MIN_POINTS, max_length=MAX_POINTS)
 
     _stamp = field_validator("stamp")(lambda v: _finite(v))
+
+
+_NUMBER = (int, float)
+
+
+def _column(points: list[dict], name: str, required: bool) -> np.ndarray | None:
+    """Finite float column of field ``name``; None when absent from every point."""
+    values = [p.get(name) for p in points]
+    missing = sum(v is None for v in values)
+    if missing == len(values) and not required:
+        return None
+    if missing:
+        reason = "fields" if required else "partial_fields"
+        raise PathRejected(reason, f"{name} on {len(values) - missing} of {len(values)} points")
+    if not all(type(v) in _NUMBER for v in values):
+        raise PathRejected("fields", f"points.{name}: not a number")
+    col = np.array(values, dtype=float)
+    if not np.all(np.isfinite(col)):
+        raise PathRejected("fields", f"points.{name}: must be finite")
+    return col
 
 
 def _no_constants(token: str):
@@ -77,17 +90,18 @@ def parse_path(payload: bytes, max_bytes: int, curvature_smoothing_m: float = 1.
         loc = ".".join(str(p) for p in first["loc"])
         raise PathRejected("fields", f"{loc}: {first['msg']}") from None
     pts = msg.points
-    heading = [p.heading for p in pts]
-    curvature = [p.curvature for p in pts]
-    for name, col in (("heading", heading), ("curvature", curvature)):
-        present = sum(v is not None for v in col)
-        if 0 < present < len(pts):
-            raise PathRejected("partial_fields", f"{name} on {present} of {len(pts)} points")
+    if not all(type(p) is dict for p in pts):
+        raise PathRejected("fields", "points: every point must be an object")
+    x, y = _column(pts, "x", True), _column(pts, "y", True)
+    heading = _column(pts, "heading", False)
+    curvature = _column(pts, "curvature", False)
+    speed = _column(pts, "speed", False)
+    if curvature is not None and np.abs(curvature).max() > MAX_CURVATURE_1PM:
+        raise PathRejected("fields", f"points.curvature: |curvature| above {MAX_CURVATURE_1PM} 1/m")
+    if speed is not None and speed.min() < 0:
+        raise PathRejected("fields", "points.speed: must be >= 0")
     try:
-        path = ReferencePath([p.x for p in pts], [p.y for p in pts],
-                             heading if heading[0] is not None else None,
-                             curvature if curvature[0] is not None else None,
-                             curvature_smoothing_m=curvature_smoothing_m)
+        path = ReferencePath(x, y, heading, curvature, curvature_smoothing_m=curvature_smoothing_m)
     except PathError as err:
         raise PathRejected(err.reason, str(err)) from None
     return msg.seq, path

@@ -33,6 +33,46 @@ from .can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
 from .chassis_can import open_bus
 
 COMMAND_TIMEOUT_S = 0.05
+UNKNOWN_ID = 0x6F0
+
+
+class FaultPlan:
+    """Faults the vehicle injects into its own frames (for the fault-matrix tests).
+
+    Specs (``--inject``, repeatable; times in s of vehicle time, NAME a frame or ALL):
+    ``crc:P`` corrupt the CRC of each frame with probability P; ``length:P`` send 7 bytes;
+    ``counter_stuck:NAME@T0-T1`` repeat one counter value; ``counter_jump:NAME@T`` skip 8;
+    ``range@T0-T1`` VehicleSpeed 50 m/s (outside the DBC range, valid CRC); ``unknown:N``
+    N frames of an id not in the DBC every cycle (bus load); ``drop:NAME@T0-T1`` do not
+    send; ``delay@T0-T1`` hold every frame and send them in one burst at T1.
+    """
+
+    def __init__(self, specs: list[str], seed: int = 0):
+        self.rng = np.random.default_rng(seed + 1000)
+        self.items = []
+        for spec in specs:
+            if "@" in spec:
+                head, _, window = spec.partition("@")
+                kind, _, arg = head.partition(":")
+                t0, _, t1 = window.partition("-")
+                self.items.append((kind, arg, float(t0), float(t1 or t0)))
+            else:
+                kind, _, arg = spec.partition(":")
+                self.items.append((kind, arg, -math.inf, math.inf))
+            if self.items[-1][0] not in ("crc", "length", "counter_stuck", "counter_jump", "range", "unknown",
+                                         "drop", "delay"):
+                raise ValueError(f"unknown fault {spec!r}")
+        self.held: list = []
+        self.injected: dict[str, int] = {}
+
+    def active(self, kind: str, t: float, name: str | None = None):
+        for k, arg, t0, t1 in self.items:
+            if k == kind and t0 <= t <= t1 and (name is None or arg in (name, "ALL", "")):
+                return arg or True
+        return None
+
+    def count(self, kind: str) -> None:
+        self.injected[kind] = self.injected.get(kind, 0) + 1
 
 
 class VirtualVehicle:
@@ -49,6 +89,7 @@ class VirtualVehicle:
         self.autonomy = True
         self.driver_override = False
         self.suppressed: set[str] = set()       # frames not sent (fault injection)
+        self.faults = FaultPlan([])
 
     def reset(self, scenario: str, load_kg=None, mu=None, seed: int = 0, outlier_probability: float = 0.0) -> None:
         """Place a fresh plant at the start of ``scenario``'s path."""
@@ -76,6 +117,7 @@ class VirtualVehicle:
         self.xy: list[tuple[float, float]] = []
         self.commands_received = 0
         self.in_control_cycles = 0
+        self.command_stamps: list[float] = []   # receive timestamps of valid commands (s)
 
     def _receive(self, now: float) -> None:
         while True:
@@ -89,6 +131,7 @@ class VirtualVehicle:
             except FrameRejected:
                 continue
             self.commands_received += 1
+            self.command_stamps.append(msg.timestamp or now)
             self.last_command = (now, values["SteeringWheelAngleCmd"], bool(values["SteerRequest"]))
 
     def step(self, now: float) -> None:
@@ -124,12 +167,47 @@ class VirtualVehicle:
             "INS_POSITION": {"PosX": m.pos_x_m, "PosY": m.pos_y_m},
             "INS_ATTITUDE": {"Heading": m.heading_rad, "RollAngle": m.roll_rad, "PitchAngle": m.pitch_rad},
         }
+        f, t = self.faults, self.t
+        out = []
         for name, values in frames.items():
             if name in self.suppressed:
                 continue
-            frame_id, data = self.codec.encode(name, values)
+            if f.active("drop", t, name):
+                f.count("drop")
+                continue
+            strict = True
+            if name == "CHASSIS_MOTION" and f.active("range", t):
+                values, strict = dict(values, VehicleSpeed=50.0), False
+                f.count("range")
+            if f.active("counter_stuck", t, name):
+                self.codec.shift_counter(name, -1)
+                f.count("counter_stuck")
+            if f.active("counter_jump", t, name) and not f.injected.get("counter_jump"):
+                self.codec.shift_counter(name, 8)
+                f.count("counter_jump")
+            frame_id, data = self.codec.encode(name, values, strict=strict)
+            p = f.active("crc", t)
+            if p and f.rng.random() < float(p):
+                data = bytes([data[0] ^ 0x5A]) + data[1:]
+                f.count("crc")
+            p = f.active("length", t)
+            if p and f.rng.random() < float(p):
+                data = data[:7]
+                f.count("length")
+            out.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        n_unknown = f.active("unknown", t)
+        if n_unknown:
+            out += [can.Message(arbitration_id=UNKNOWN_ID, data=bytes(8), is_extended_id=False)
+                    for _ in range(int(n_unknown))]
+            f.count("unknown")
+        if f.active("delay", t):
+            f.held.extend(out)                     # the bus stalls: frames pile up
+            f.count("delay")
+            return
+        out, f.held = f.held + out, []
+        for m in out:
             try:
-                self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), timeout=0.002)
+                self.bus.send(m, timeout=0.002)
             except can.CanError:
                 pass
 
@@ -148,7 +226,9 @@ class VirtualVehicle:
                 "max_heading_error_rad": float(np.abs(h[win]).max()) if h.size else None,
                 "final_station_m": float(st[-1]) if st.size else None,
                 "mass_true_kg": self.params.mass_kg, "rejected_commands": dict(self.codec.rejected),
-                "last_steer_request": self.last_command[2]}
+                "last_steer_request": self.last_command[2],
+                "max_command_gap_ms": float(np.diff(self.command_stamps).max() * 1e3) if len(self.command_stamps) > 1 else None,
+                "injected": dict(self.faults.injected)}
 
 
 def main(argv=None) -> int:
@@ -161,6 +241,7 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, help="seconds (default: the scenario's)")
     ap.add_argument("--load", type=float)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--inject", action="append", default=[], metavar="FAULT", help=FaultPlan.__doc__.splitlines()[0])
     ap.add_argument("--wait-command-s", type=float, default=10.0,
                     help="hold at the start until the first STEER_COMMAND arrives (at most this long)")
     args = ap.parse_args(argv)
@@ -168,6 +249,7 @@ def main(argv=None) -> int:
     from daemon.cli import parse_can_options
     bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
     vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed)
+    vv.faults = FaultPlan(args.inject, args.seed)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     period = cfg.control.period_s

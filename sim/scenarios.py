@@ -81,7 +81,7 @@ def mass_scenario(speed_kmh: float | None = None) -> Scenario:
     (or ``speed_kmh``), brake at 3 m/s^2 to 8 m/s, accelerate again. A van cannot hold
     3 m/s^2 for 20 s (that would be 63 m/s); the estimator learns in the driving phases
     and holds while braking."""
-    x = np.arange(0.0, 1500.0, 1.0)
+    x = np.arange(0.0, 12000.0, 4.0)            # 12 km: long enough for a 10-minute soak drive
     target = (speed_kmh * KMH) if speed_kmh else 24.0
     return Scenario("mass", ReferencePath(x, np.zeros_like(x)), SpeedProfile(3.0, target, 3.0, low_mps=8.0), 20.0)
 

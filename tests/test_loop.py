@@ -18,6 +18,7 @@ from daemon.modes import ACTIVE, DEGRADED, FAULT, STANDBY
 from daemon.realtime import Notifier
 from drivers.can_codec import E2ECodec, load_dbc
 from drivers.chassis_can import ChassisCan
+from drivers.path_message import path_to_message
 from drivers.path_publisher import PathPublisher
 from drivers.virtual_vehicle import VirtualVehicle
 from drivers.zenoh_link import ZenohLink, zenoh_config
@@ -179,3 +180,58 @@ def test_telemetry_on_zenoh(h):
         assert key in rec
     assert rec["schema"] == "pathtrack.telemetry/1" and rec["mode"] == ACTIVE
     assert 20 <= len(got) <= 31                                  # 10 Hz over 3 s
+
+
+def send_raw(h, payload: bytes):
+    before = h.link.accepted + sum(h.link.rejected_counts().values())
+    h.pub._pub.put(payload)
+    t0 = time.monotonic()
+    while h.link.accepted + sum(h.link.rejected_counts().values()) == before:
+        assert time.monotonic() - t0 < 5.0
+        time.sleep(0.001)
+
+
+def test_bad_paths_rejected_counted_and_last_good_kept(h):
+    import json
+    h.run(6.0)
+    seq_good = h.loop.path_seq
+    good = json.loads(path_to_message(h.vehicle.scenario.path.x, h.vehicle.scenario.path.y, 10 ** 6, 1.0))
+    bad = {
+        "not_json": b"{nope",
+        "schema": json.dumps(good | {"schema": "pathtrack.path/9"}).encode(),
+        "fields": json.dumps(good | {"points": good["points"][:1]}).encode(),
+        "direction_change": json.dumps(good | {"points": [{"x": 0, "y": 0}, {"x": 1, "y": 0}, {"x": 0.2, "y": 0}]}).encode(),
+    }
+    nan = json.dumps(good).replace('"x": 0.0', '"x": NaN', 1).encode()
+    for payload in list(bad.values()) + [nan]:
+        send_raw(h, payload)
+    h.publishing = False
+    h.run(0.3)
+    counts = h.loop.zenoh.rejected_counts()
+    assert all(counts.get(reason, 0) >= 1 for reason in bad) and counts["not_json"] >= 2
+    assert h.loop.path_seq == seq_good and h.loop.modes.mode == ACTIVE     # never followed, last good kept
+
+
+def test_path_far_from_the_vehicle_is_never_followed(h):
+    h.run(6.0)
+    sc = h.vehicle.scenario
+    h.publishing = False
+    send_raw(h, path_to_message(sc.path.x, sc.path.y + 30.0, 10 ** 6, 1.0))
+    h.run(0.1)
+    assert h.loop.modes.mode == STANDBY and h.loop.mode_log[-1][2] == "lateral_error"
+    h.run(1.0)
+    assert h.loop.modes.mode == STANDBY and h.commands[-1][2] == 0        # and not engaged onto it
+    assert no_step(h.commands)
+
+
+def test_flood_of_paths_all_counted(h):
+    h.run(1.0)
+    sc = h.vehicle.scenario
+    payload_ok = [path_to_message(sc.path.x, sc.path.y, 5000 + i, 1.0) for i in range(100)]
+    before = h.link.accepted + sum(h.link.rejected_counts().values())
+    for i, p in enumerate(payload_ok):
+        h.pub._pub.put(p if i % 2 else b"garbage")
+    t0 = time.monotonic()
+    while h.link.accepted + sum(h.link.rejected_counts().values()) < before + 100 and time.monotonic() - t0 < 20:
+        time.sleep(0.01)
+    assert h.link.accepted + sum(h.link.rejected_counts().values()) == before + 100

@@ -27,7 +27,7 @@ def test_prediction_equals_rollout():
     rng = np.random.default_rng(3)
     du = rng.normal(0, 0.002, cfg.control_horizon)
     pred = ctrl.prediction
-    stacked = pred.free_response(xi0, model.speed_mps * kappa[:-1]) + pred.theta @ du
+    stacked = pred.free + pred.theta @ du
     x = xi0.copy()
     for j in range(cfg.prediction_horizon):
         x = model.ak @ x + model.bk * (du[j] if j < cfg.control_horizon else 0.0) + model.ck * model.speed_mps * kappa[j]

@@ -116,3 +116,32 @@ def test_rollover_bound_follows_estimated_mass():
     t.estimator.restore(4030.0, 100.0)
     _, heavy = t.step(s)
     assert heavy.front_wheel_angle_limit < light.front_wheel_angle_limit < 8.0 / 22.0
+
+
+@pytest.mark.parametrize("speed", [0.0, 0.3, 40.0, 44.9])
+@pytest.mark.parametrize("mass", [2700.0, 4400.0])
+def test_pathological_speeds_and_mass_bounds_give_bounded_finite_commands(speed, mass):
+    cfg = config_from_dict({}, environ={})
+    t = PathTracker(cfg)
+    t.set_path(ReferencePath(*straight_then_arc()))
+    t.estimator.restore(mass, 100.0)
+    s = chassis(speed_mps=speed, pos_y_m=0.8, heading_rad=0.3)
+    t.engage(s)
+    for _ in range(50):
+        cmd, d = t.step(s)
+        assert math.isfinite(cmd.steering_wheel_angle_rad) and abs(cmd.steering_wheel_angle_rad) <= 8.0
+        assert d.qp_status == "solved"
+    # at 40 m/s the gate's lateral-acceleration bound is the tighter one
+    if speed >= 40.0:
+        assert abs(cmd.steering_wheel_angle_rad) <= t.gate.lateral_accel_bound(speed) + 1e-9
+
+
+def test_negative_speed_in_the_core_is_floored_not_trusted():
+    # the bus cannot carry a negative speed (unsigned), the core must still not break on one
+    cfg = config_from_dict({}, environ={})
+    t = PathTracker(cfg)
+    t.set_path(ReferencePath(*straight_then_arc()))
+    s = chassis(speed_mps=-3.0, pos_y_m=0.2)
+    t.engage(s)
+    cmd, d = t.step(s)
+    assert math.isfinite(cmd.steering_wheel_angle_rad) and d.qp_status == "solved"

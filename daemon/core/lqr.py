@@ -48,6 +48,8 @@ def lqr_gain(a, b, q, r) -> np.ndarray:
 class LqrController:
     """du = -K(V) xi, K from the augmented model at the nominal mass."""
 
+    stage_hook = None          # no solver stages to report
+
     def __init__(self, params: LateralParams, mpc_cfg, period_s: float):
         self._model = ErrorModel(params, period_s)
         self.q = np.diag([mpc_cfg.q_lateral_error, mpc_cfg.q_lateral_error_rate, mpc_cfg.q_heading_error,

@@ -136,6 +136,8 @@ class ErrorModel:
 
     def propagate(self, x: np.ndarray, wheel_angles: np.ndarray, path_yaw_rates: np.ndarray) -> np.ndarray:
         """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order."""
-        for u, w in zip(wheel_angles, path_yaw_rates):
-            x = self.ad @ x + self.bd * u + self.ed * w
+        drive = np.outer(wheel_angles, self.bd) + np.outer(path_yaw_rates, self.ed)
+        ad = self.ad
+        for v in drive:
+            x = ad @ x + v
         return x

@@ -43,38 +43,48 @@ def _status_name(status) -> str:
 
 
 class Prediction:
-    """Stacked prediction over the horizon for one :class:`ErrorModel`.
+    """Stacked prediction over the horizon for one :class:`ErrorModel` and initial state.
 
-    Theta (NXI*N_p x N_c) maps dU to xi(k+1..k+N_p); its blocks are A_k^(j-i) B_k.
+    Xi = free + Theta dU with Theta (NXI*N_p x N_c) the block Toeplitz matrix of A_k^(j-i) B_k
+    and free_j = A_k^(j+1) xi0 + sum_{i<=j} A_k^(j-i) C_k w_i. A_k^j [B_k, C_k, A_k xi0]
+    for all j comes from doubling (A, A^2, A^4, ... applied to ever longer blocks:
+    log2(N_p) products instead of N_p); Theta is one gather from it, the disturbance
+    term a convolution.
     """
 
     def __init__(self, horizon: int, control_horizon: int):
         self.n_p = horizon
         self.n_c = control_horizon
+        self._seed = np.zeros((NXI, 3))
+        self._padded = np.zeros(NXI * horizon + 1)           # impulse response of B, then a 0
+        j = np.arange(horizon)[:, None, None]
+        st = np.arange(NXI)[None, :, None]
+        i = np.arange(control_horizon)[None, None, :]
+        lag = j - i
+        self._toeplitz = np.where(lag >= 0, lag * NXI + st, NXI * horizon).reshape(NXI * horizon, control_horizon)
         self.theta = np.zeros((NXI * horizon, control_horizon))
-        self._impulse = np.zeros((horizon, NXI))
-        self._free = np.zeros((horizon, NXI))
-        self.model: ErrorModel | None = None
+        self.free = np.zeros(NXI * horizon)
 
-    def build(self, model: ErrorModel) -> None:
-        self.model = model
-        imp = self._impulse
-        imp[0] = model.bk
-        for j in range(1, self.n_p):
-            np.matmul(model.ak, imp[j - 1], out=imp[j])
-        flat = imp.reshape(-1)
-        th = self.theta
-        for i in range(self.n_c):
-            th[NXI * i:, i] = flat[: NXI * (self.n_p - i)]
-
-    def free_response(self, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> np.ndarray:
-        """Stacked xi(k+1..k+N_p) with dU = 0; ``path_yaw_rate[j]`` drives step j -> j+1."""
-        ak, ck, out = self.model.ak, self.model.ck, self._free
-        x = xi0
-        for j in range(self.n_p):
-            x = ak @ x + ck * path_yaw_rate[j]
-            out[j] = x
-        return out.reshape(-1)
+    def build(self, model: ErrorModel, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> None:
+        """Theta and the free response (dU = 0); ``path_yaw_rate[j]`` drives step j -> j+1."""
+        ak = model.ak
+        x = self._seed
+        x[:, 0] = model.bk
+        x[:, 1] = model.ck
+        x[:, 2] = ak @ xi0
+        power, k = ak, 1
+        while k < self.n_p:                                   # x = [A^0 M, A^1 M, ..., A^(k-1) M]
+            x = np.concatenate([x, power @ x], axis=1)
+            power = power @ power
+            k *= 2
+        r = x[:, : 3 * self.n_p].reshape(NXI, self.n_p, 3).transpose(1, 0, 2)   # r[j] = A^j M
+        self._padded[:-1] = r[:, :, 0].reshape(-1)
+        np.take(self._padded, self._toeplitz, out=self.theta)
+        free = self.free.reshape(self.n_p, NXI)
+        free[:] = r[:, :, 2]
+        w = np.asarray(path_yaw_rate, dtype=float)
+        for st in range(NX):                                  # C_k's last entry is 0
+            free[:, st] += np.convolve(r[:, st, 1], w)[: self.n_p]
 
 
 class MpcController:
@@ -91,6 +101,7 @@ class MpcController:
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
         self._solver: piqp.DenseSolver | None = None
+        self.stage_hook = None              # optional stage_hook(name), see PathTracker
         self.last_du = np.zeros(nc)
         # last problem, kept for diagnostics and tests
         self.hessian = np.zeros((nc, nc), order="F")
@@ -115,10 +126,9 @@ class MpcController:
         ``curvature`` holds N_p + 1 values (1/m) at the stations of steps 0..N_p.
         """
         m = self.prediction
-        m.build(model)
         curvature = np.asarray(curvature, dtype=float)
-        free = m.free_response(xi0, model.speed_mps * curvature[:-1])
-        dev = free - self.reference(model, curvature[1:])
+        m.build(model, xi0, model.speed_mps * curvature[:-1])
+        dev = m.free - self.reference(model, curvature[1:])
         qth = m.theta * self._q_stack[:, None]
         h = self.hessian
         np.matmul(qth.T, m.theta, out=h)
@@ -144,12 +154,18 @@ class MpcController:
             s.settings.max_iter = self.cfg.max_iterations
             s.settings.eps_abs = self.cfg.eps_abs
             s.settings.eps_rel = self.cfg.eps_rel
+            s.settings.preconditioner_iter = self.cfg.preconditioner_iter
             s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
             self._solver = s
         else:
             self._solver.update(P=self.hessian, c=self.gradient, h_l=self.h_l, h_u=self.h_u,
                                 x_l=self.x_l, x_u=self.x_u)
+        mark = self.stage_hook
+        if mark:
+            mark("qp_setup_update")
         status = self._solver.solve()
+        if mark:
+            mark("qp_solve")
         res = self._solver.result
         name = _status_name(status)
         ok = name == "solved" and bool(np.all(np.isfinite(res.x)))

@@ -60,6 +60,8 @@ class PathTracker:
         self.u_prev_rad = 0.0          # controller's wheel-angle decision u(k-1), no u_f
         self.sw_prev_rad = 0.0         # last gated steering-wheel command
         self.fallbacks = 0
+        # optional stage_hook(name), called at the end of each stage (benchmarks time them)
+        self.stage_hook = None
 
     # ----------------------------------------------------------------- inputs
     def set_path(self, path: ReferencePath) -> None:
@@ -106,7 +108,10 @@ class PathTracker:
 
     def control(self, state: ChassisState, err: TrackingErrors) -> tuple[SteerCommand, Diagnostics]:
         """One control cycle from this cycle's state and its tracking errors."""
+        mark = self.stage_hook
         updated = self.estimator.update(state)
+        if mark:
+            mark("estimator")
         mass = self.mass_used_kg
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
         model = self.model.build(mass, speed)
@@ -120,8 +125,12 @@ class PathTracker:
         if d:  # the wheel will first see this cycle's decision after d periods
             xi[:NX] = model.propagate(xi[:NX], np.fromiter(self._pending, float, d), speed * curvature[:d])
         xi[NX] = self.u_prev_rad
+        if mark:
+            mark("model_build")
 
         bound = self.front_wheel_bound(mass, speed)
+        if mark:
+            mark("compensator_limiter")
         res = self.controller.solve(xi, model, curvature[d:], Bounds(-bound, bound, self.du_max_rad))
         fallback = not res.ok
         if fallback:                       # hold the previous decision (Autoware)
@@ -161,4 +170,6 @@ class PathTracker:
             estimator_updated=updated,
             gate_activations=acted,
         )
+        if mark:
+            mark("compensator_limiter")
         return SteerCommand(sw, front), diag

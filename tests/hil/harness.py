@@ -24,11 +24,13 @@ def sh(*cmd):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm"], required=True)
+    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm", "kill_restart"], required=True)
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default=GROUP)
     ap.add_argument("--duration", type=float)
     ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
+    ap.add_argument("--inject", action="append", default=[], help="passed to the virtual vehicle")
+    ap.add_argument("--path-rate", type=float, default=10.0, help="path messages per second")
     args = ap.parse_args()
     if args.interface == "udp_multicast":
         sh("ip", "link", "set", "lo", "up")
@@ -44,26 +46,38 @@ def main():
             if args.interface == "udp_multicast":
                 fh.write(f"options = {{ port = {PORT} }}\n")
             fh.write(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{ZPORT}"]\nmulticast_scouting = false\n')
+            fh.write(f'[daemon]\nstate_file = "{os.path.join(tmp, "state.json")}"\nstate_save_period_s = 1.0\n')
         t0 = time.monotonic()
-        daemon = subprocess.Popen([os.path.join(bindir, "pathtrackd"), "run", "--config", cfg],
-                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        start_daemon = lambda: subprocess.Popen([os.path.join(bindir, "pathtrackd"), "run", "--config", cfg],
+                                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        daemon = start_daemon()
         time.sleep(1.5)
         if daemon.poll() is not None:
             print(json.dumps({"error": "daemon exited", "stderr": daemon.stderr.read()[-2000:]}))
             return 1
         publisher = subprocess.Popen([py, "-m", "drivers.path_publisher", "--scenario", args.scenario,
-                                      "--connect", f"tcp/127.0.0.1:{ZPORT}"], stdout=subprocess.DEVNULL,
+                                      "--connect", f"tcp/127.0.0.1:{ZPORT}", "--rate", str(args.path_rate)],
+                                     stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True)
         vehicle_cmd = [py, "-m", "drivers.virtual_vehicle", "--scenario", args.scenario, "--interface", args.interface,
                        "--channel", args.channel, *opts]
         if args.duration:
             vehicle_cmd += ["--duration", str(args.duration)]
+        vehicle_cmd += [f"--inject={spec}" for spec in args.inject]
         vehicle = subprocess.Popen(vehicle_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         result = {"case": args.case, "interface": args.interface}
         if args.case == "publisher_killed":
             time.sleep(10.0)
             publisher.kill()
             result["publisher_killed_after_s"] = time.monotonic() - t0
+        if args.case == "kill_restart":
+            time.sleep(12.0)                                 # mid-drive, the estimate has converged
+            daemon.kill()                                    # SIGKILL: no chance to save on the way out
+            daemon.wait()
+            with open(os.path.join(tmp, "state.json")) as fh:
+                result["state_before_kill"] = json.load(fh)
+            daemon = start_daemon()                          # as systemd's Restart=on-failure would
+            result["restarted_after_s"] = time.monotonic() - t0
         if args.case == "sigterm":
             time.sleep(6.0)
             t_kill = time.monotonic()
@@ -73,7 +87,7 @@ def main():
             result["daemon_rc"] = rc
             time.sleep(0.3)
             vehicle.send_signal(signal.SIGTERM)
-        out_v, err_v = vehicle.communicate(timeout=120)
+        out_v, err_v = vehicle.communicate(timeout=(args.duration or 60.0) + 120.0)
         if daemon.poll() is None:
             daemon.send_signal(signal.SIGTERM)
             t_kill = time.monotonic()
@@ -90,7 +104,7 @@ def main():
             result["daemon"] = json.loads(out_d.strip().splitlines()[-1])
         except (IndexError, ValueError):
             result["daemon_error"] = err_d[-2000:]
-        result["daemon_log"] = [l for l in err_d.splitlines() if "mode" in l or "realtime" in l][-20:]
+        result["daemon_log"] = [l for l in err_d.splitlines() if "mode" in l or "realtime" in l or "state" in l][-20:]
         print(json.dumps(result))
     return 0
 

@@ -75,3 +75,64 @@ def test_sigterm_stops_cleanly_within_one_second(interface):
     res = harness("sigterm", interface)
     assert res["daemon_rc"] == 0 and res["stop_s"] < 1.0
     assert res["vehicle"]["last_steer_request"] is False          # final STEER_COMMAND released the wheel
+
+
+@pytest.mark.parametrize("interface", BUSES)
+def test_sigkill_then_restart_restores_the_estimate_and_resumes(interface):
+    res = harness("kill_restart", interface)
+    d, v = res["daemon"], res["vehicle"]                 # d: the restarted daemon
+    saved = res["state_before_kill"]["mass_kg"]
+    assert abs(saved / v["mass_true_kg"] - 1) < 0.02     # learned before the kill (prior: 3030 kg)
+    assert d["restored_mass_kg"] == pytest.approx(saved, abs=1.0)
+    assert d["modes"][:2] == ["STANDBY", "ACTIVE"]       # resumed after fresh inputs, through STANDBY
+    assert any("restored mass" in line for line in res["daemon_log"]) or d["restored_mass_kg"]
+
+
+BAD_FRAMES = ["crc:0.02", "length:0.01", "counter_stuck:CHASSIS_MOTION@6-6.02", "counter_jump:INS_POSITION@7",
+              "range@8-8.02", "drop:CHASSIS_STEER@9-9.03", "drop:ALL@12-12.5"]
+
+
+@pytest.mark.parametrize("interface", BUSES)
+def test_can_fault_matrix_across_processes(interface):
+    """Bad frames of every kind, one frame briefly missing, all inputs missing for 0.5 s:
+    counted, dropped, the command keeps its period, the timeout hands back, control resumes."""
+    res = harness("dlc", interface, *[f"--inject={f}" for f in BAD_FRAMES])
+    d, v = res["daemon"], res["vehicle"]
+    rej = d["rejected_frames"]
+    assert {"crc", "length", "counter", "range"} <= set(rej)
+    assert rej["crc"] >= 0.5 * v["injected"]["crc"] and rej["length"] == v["injected"]["length"]
+    assert v["max_command_gap_ms"] < 20.0                               # the loop kept its period
+    # the 30 ms gap of one frame stays under the 50 ms timeout; 0.5 s without inputs hands back
+    assert d["modes"][:4] == ["STANDBY", "ACTIVE", "DEGRADED", "STANDBY"]
+    assert "ACTIVE" in d["modes"][4:] and "FAULT" not in d["modes"]     # recovery when inputs return
+    assert v["max_lateral_error_m"] < 0.3
+    print(f"bad frames: longest command gap {v['max_command_gap_ms']:.1f} ms, rejected {rej}")
+
+
+@pytest.mark.parametrize("interface", BUSES)
+def test_unknown_id_flood_and_delayed_burst(interface):
+    """35 unknown frames every 10 ms (about the 500 kbit/s bus limit) and a 80 ms stall
+    released as one burst: every unknown frame counted, the stall degrades and recovers.
+    Bound: below the chassis' 50 ms release time (over udp_multicast each frame costs
+    ~15-20 us to unpack; measured longest gap 18-31 ms)."""
+    res = harness("dlc", interface, "--inject=unknown:35", "--inject=delay@16-16.08")
+    d, v = res["daemon"], res["vehicle"]
+    assert d["rejected_frames"]["unknown_id"] >= 0.99 * 35 * (v["cycles"] - 8)
+    assert v["max_command_gap_ms"] < 50.0
+    assert d["modes"][:4] == ["STANDBY", "ACTIVE", "DEGRADED", "ACTIVE"] and "FAULT" not in d["modes"]
+    assert v["max_lateral_error_m"] < 0.15
+    print(f"flood + burst: longest command gap {v['max_command_gap_ms']:.1f} ms")
+
+
+@pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
+def test_soak_60s_memory_and_descriptors_stay_flat():
+    """60 s across processes (the 10-minute version is a benchmark, see the README)."""
+    res = harness("dlc", "udp_multicast", "--scenario", "mass", "--duration", "60", timeout=300)
+    d = res["daemon"]
+    rss = d["rss_kb_every_10s"]
+    assert len(rss) >= 5
+    assert rss[-1] - rss[0] < 5 * 1024                       # < 5 MB after warm-up (measured: 0.05 MB)
+    assert d["process_end"]["fds"] - d["process_start"]["fds"] <= 16   # Zenoh's sockets, opened once
+    assert d["modes"][:2] == ["STANDBY", "ACTIVE"] and "FAULT" not in d["modes"]
+    print(f"soak 60 s: {d['cycles']} cycles, compute p99 {d['compute_p99_ms']:.2f} ms, "
+          f"deadline misses {d['deadline_misses']}, rss {rss[0]}..{rss[-1]} kB")

@@ -1,0 +1,409 @@
+"""``pathtrackd bench``: the cycle budget per stage, the QP solvers side by side, horizon
+scaling, and the simulator's real-time factor. A benchmark: it prints figures, it
+asserts nothing. Ratios matter more than absolute times on a shared machine.
+
+The cycle is driven with simulated inputs: the double lane change on the simulator's
+plant, its sensor readings encoded into the five CAN frames by the vehicle side of
+the codec (not timed), then timed on the controller side exactly as the loop does it:
+decode (DBC + E2E) -> errors -> estimator -> model build -> QP update -> QP solve ->
+compensator, limiter and gate -> encode STEER_COMMAND -> telemetry record as JSON.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import platform
+import time
+import tracemalloc
+
+import can
+import numpy as np
+import piqp
+
+from daemon.config import Config, MpcConfig, config_from_dict
+from daemon.core.model import ErrorModel, LateralParams
+from daemon.core.mpc import Bounds, MpcController
+from daemon.loop import ControlLoop
+from daemon.realtime import Notifier
+from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
+from drivers.chassis_can import ChassisCan
+from sim.driver import SpeedDriver
+from sim.plant import PlantState, VehiclePlant, plant_params
+from sim.scenarios import make_scenario
+from sim.sensors import SensorParams, Sensors
+
+STAGES = ("decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve", "compensator_limiter",
+          "encode", "telemetry")
+
+
+def pct(values_s) -> dict:
+    a = np.asarray(values_s) * 1e6
+    if a.size == 0:
+        return {"p50_us": None, "p99_us": None, "p999_us": None, "max_us": None}
+    return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
+            "p999_us": float(np.percentile(a, 99.9)), "max_us": float(a.max())}
+
+
+def _frames(m):
+    return {
+        "CHASSIS_MOTION": {"VehicleSpeed": min(max(m.speed_mps, 0.0), 45.0), "LongAccel": m.long_accel_mps2,
+                           "YawRate": m.yaw_rate_radps},
+        "CHASSIS_STEER": {"SteeringWheelAngle": m.steering_wheel_angle_rad,
+                          "SteeringWheelRate": max(-30.0, min(30.0, m.steering_wheel_rate_radps)),
+                          "LatAccel": m.lat_accel_mps2},
+        "CHASSIS_POWERTRAIN": {"MotorTorque": m.motor_torque_nm, "GearRatio": m.gear_ratio,
+                               "BrakeActive": int(m.brake_active), "DriverOverride": 0, "AutonomyEnabled": 1},
+        "INS_POSITION": {"PosX": m.pos_x_m, "PosY": m.pos_y_m},
+        "INS_ATTITUDE": {"Heading": m.heading_rad, "RollAngle": m.roll_rad, "PitchAngle": m.pitch_rad},
+    }
+
+
+class CycleBench:
+    """The DLC closed loop with every stage of the controller's cycle timed."""
+
+    def __init__(self, cfg: Config | None = None):
+        self.cfg = cfg or config_from_dict({"daemon": {"rt_priority": 0, "lock_memory": False}}, environ={})
+        db = load_dbc()
+        self._bus = can.Bus(interface="virtual", channel=f"bench-{os.getpid()}")
+        self.loop = ControlLoop(self.cfg, ChassisCan(self._bus, db, self.cfg.can.input_timeout_s), None, Notifier(""))
+        self.vehicle_codec = E2ECodec(db, rx=(), tx=INPUT_FRAMES)
+        self.scenario = make_scenario("dlc")
+        sc = self.scenario
+        self.pp = plant_params(self.cfg.vehicle, sc.default_load_kg, sc.default_mu)
+        p = sc.path
+        self.plant = VehiclePlant(self.pp, state=PlantState(x=float(p.x[0]), y=float(p.y[0]),
+                                                            psi=float(p.heading[0]), vx=sc.profile.start_mps))
+        self.sensors = Sensors(SensorParams(), 0)
+        self.driver = SpeedDriver(self.pp, sc.profile)
+        self.loop.tracker.set_path(sc.path)
+        self.qps: list[tuple] = []
+        self.states: list[tuple] = []
+        self.torque = self.brake = 0.0
+        self.braking = False
+        self.t = 0.0
+
+    def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False) -> dict:
+        loop, tracker = self.loop, self.loop.tracker
+        codec, inputs = loop.can.codec, loop.can.inputs
+        times = np.zeros((cycles, len(STAGES)))
+        total = np.zeros(cycles)
+        alloc = []
+        idx = {name: i for i, name in enumerate(STAGES)}
+        row = [None]
+        last = [0.0]
+
+        def mark(name):
+            t = time.perf_counter()
+            row[0][idx[name]] += t - last[0]
+            last[0] = t
+        tracker.stage_hook = mark
+        tracker.controller.stage_hook = mark
+        gc_pauses = []
+        gc_start = [0.0]
+
+        def on_gc(phase, info):
+            if phase == "start":
+                gc_start[0] = time.perf_counter()
+            else:
+                gc_pauses.append(time.perf_counter() - gc_start[0])
+        gc.callbacks.append(on_gc)
+        engaged = False
+        try:
+            for k in range(cycles):
+                meas = self.sensors.measure(self.plant, self.torque, self.braking, self.pp.drive_ratio)
+                raw = [self.vehicle_codec.encode(n, v) for n, v in _frames(meas).items()]
+                row[0] = times[k]
+                if trace_alloc:
+                    tracemalloc.reset_peak()
+                    base = tracemalloc.get_traced_memory()[0]
+                t0 = last[0] = time.perf_counter()
+                for fid, data in raw:                         # decode: what ChassisCan.poll does per frame
+                    name, values = codec.decode(fid, data)
+                    inputs.update(name, values, self.t)
+                state = inputs.state()
+                mark("decode")
+                err = tracker.measure(state)
+                mark("errors")
+                if not engaged:
+                    tracker.engage(state)
+                    engaged = True
+                cmd, diag = tracker.control(state, err)
+                loop.diag = diag
+                codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": cmd.steering_wheel_angle_rad, "SteerRequest": 1})
+                mark("encode")
+                json.dumps(loop.telemetry(0.0, err), separators=(",", ":"))
+                mark("telemetry")
+                total[k] = time.perf_counter() - t0
+                if trace_alloc:
+                    alloc.append(tracemalloc.get_traced_memory()[1] - base)
+                if capture:
+                    c = tracker.controller
+                    self.qps.append((c.hessian.copy(), c.gradient.copy(), c.h_l.copy(), c.h_u.copy(), c.x_l.copy(),
+                                     c.x_u.copy(), c.last_du.copy()))
+                    self.states.append((tracker._xi.copy(), diag.mass_used, max(state.speed_mps, 1.0),
+                                        err.station_m, diag.front_wheel_angle_limit))
+                self.torque, self.brake, self.braking = self.driver.command(self.t, self.plant.s.vx, 0.01)
+                self.plant.step(cmd.steering_wheel_angle_rad, self.torque, self.brake)
+                self.t += 0.01
+        finally:
+            gc.callbacks.remove(on_gc)
+            tracker.stage_hook = tracker.controller.stage_hook = None
+        return {"times": times, "total": total, "alloc": alloc, "gc_pauses": gc_pauses}
+
+    def close(self):
+        self.loop.can.close()
+
+
+# ---------------------------------------------------------------------- solvers
+def _triu_pattern(n):
+    from scipy import sparse
+    rows, cols = np.triu_indices(n)
+    pattern = sparse.csc_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+    pattern.sort_indices()
+    # data order of the CSC matrix, as (row, col) index arrays into the dense matrix
+    r, c = pattern.nonzero()
+    order = np.lexsort((r, c))
+    return pattern, r[order], c[order]
+
+
+def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
+    """Solve the same captured QPs with PIQP (dense, sparse), OSQP (warm), DAQP, Clarabel."""
+    from scipy import sparse
+    n = qps[0][0].shape[0]
+    g_dense = np.asfortranarray(np.tril(np.ones((n, n))))
+    pattern, pr, pc = _triu_pattern(n)
+    g_csc = sparse.csc_matrix(g_dense)
+    results = {}
+    ref = [q[6] for q in qps]
+
+    def record(name, fn, setup=None):
+        state = setup() if setup else None
+        ts, diffs, fails = [], [], 0
+        for i, q in enumerate(qps):
+            t0 = time.perf_counter()
+            x = fn(state, q, i)
+            ts.append(time.perf_counter() - t0)
+            if x is None:
+                fails += 1
+            else:
+                diffs.append(float(np.abs(x - ref[i]).max()))
+        p = pct(ts)
+        results[name] = {"p50_us": p["p50_us"], "p99_us": p["p99_us"],
+                         "max_abs_diff": max(diffs) if diffs else None, "failures": fails}
+
+    def piqp_settings(s):
+        s.settings.max_iter = mpc_cfg.max_iterations
+        s.settings.eps_abs = mpc_cfg.eps_abs
+        s.settings.eps_rel = mpc_cfg.eps_rel
+        s.settings.preconditioner_iter = mpc_cfg.preconditioner_iter
+
+    # PIQP dense: the production path (setup once, update + solve)
+    def dense(state, q, i):
+        h, g, hl, hu, xl, xu, _ = q
+        if state[0] is None:
+            s = piqp.DenseSolver()
+            piqp_settings(s)
+            s.setup(np.asfortranarray(h), g, None, None, g_dense, hl, hu, xl, xu)
+            state[0] = s
+        else:
+            state[0].update(P=np.asfortranarray(h), c=g, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
+        ok = state[0].solve() == piqp.PIQP_SOLVED
+        return state[0].result.x.copy() if ok else None
+    record("piqp_dense", dense, lambda: [None])
+
+    def sp(state, q, i):
+        h, g, hl, hu, xl, xu, _ = q
+        p = pattern.copy()
+        p.data = h[pr, pc]
+        if state[0] is None:
+            s = piqp.SparseSolver()
+            piqp_settings(s)
+            s.setup(p, g, None, None, g_csc, hl, hu, xl, xu)
+            state[0] = s
+        else:
+            state[0].update(P=p, c=g, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
+        ok = state[0].solve() == piqp.PIQP_SOLVED
+        return state[0].result.x.copy() if ok else None
+    record("piqp_sparse", sp, lambda: [None])
+
+    try:
+        import osqp
+        a_osqp = sparse.vstack([g_csc, sparse.eye(n)]).tocsc()
+
+        def osq(state, q, i):
+            h, g, hl, hu, xl, xu, _ = q
+            lo, hi = np.concatenate([hl, xl]), np.concatenate([hu, xu])
+            px = h[pr, pc]
+            if state[0] is None:
+                s = osqp.OSQP()
+                p = pattern.copy()
+                p.data = px
+                s.setup(p, g, a_osqp, lo, hi, eps_abs=1e-6, eps_rel=1e-6, warm_starting=True, polishing=False,
+                        verbose=False, max_iter=10000)
+                state[0] = s
+            else:
+                state[0].update(Px=px, q=g, l=lo, u=hi)
+            out = state[0].solve()
+            return out.x.copy() if out.info.status in ("solved", "solved inaccurate") else None
+        record("osqp_warm", osq, lambda: [None])
+    except ImportError:
+        pass
+    try:
+        import daqp
+
+        def dq(state, q, i):
+            h, g, hl, hu, xl, xu, _ = q
+            x, _, flag, _ = daqp.solve(np.ascontiguousarray(h), g, np.ascontiguousarray(g_dense),
+                                       np.concatenate([xu, hu]), np.concatenate([xl, hl]))
+            return np.asarray(x) if flag >= 1 else None
+        record("daqp", dq)
+    except ImportError:
+        pass
+    try:
+        import clarabel
+        a_cl = sparse.vstack([g_csc, -g_csc, sparse.eye(n), -sparse.eye(n)]).tocsc()
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+
+        def cl(state, q, i):
+            h, g, hl, hu, xl, xu, _ = q
+            p = pattern.copy()
+            p.data = h[pr, pc]
+            b = np.concatenate([hu, -hl, xu, -xl])
+            s = clarabel.DefaultSolver(p, g, a_cl, b, [clarabel.NonnegativeConeT(4 * n)], settings)
+            sol = s.solve()
+            return np.asarray(sol.x) if str(sol.status) == "Solved" else None
+        record("clarabel", cl)
+    except ImportError:
+        pass
+    return results
+
+
+def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: int = 100) -> dict:
+    """Build + solve time vs horizon, PIQP dense vs sparse, on states recorded along the DLC."""
+    from scipy import sparse
+    cfg = bench.cfg
+    params = LateralParams.from_vehicle(cfg.vehicle)
+    path = bench.scenario.path
+    picks = bench.states[:: max(1, len(bench.states) // samples)][:samples]
+    du_max = cfg.steering.max_steering_wheel_rate_radps / cfg.vehicle.steering_ratio * cfg.control.period_s
+    out = {}
+    for n in horizons:
+        mcfg = cfg.mpc.model_copy(update={"prediction_horizon": n, "control_horizon": n})
+        ctrl = MpcController(mcfg)
+        model = ErrorModel(params, cfg.control.period_s)
+        pattern, pr, pc = _triu_pattern(n)
+        g_dense = np.asfortranarray(np.tril(np.ones((n, n))))
+        g_csc = sparse.csc_matrix(g_dense)
+        dense = sparse_s = None
+        t_build, t_dense, t_sparse = [], [], []
+        for xi, mass, speed, station, bound in picks:
+            kappa = path.curvature_at(station + speed * cfg.control.period_s * np.arange(n + 1))
+            t0 = time.perf_counter()
+            model.build(mass, speed)
+            ctrl.build_qp(xi, model, kappa, Bounds(-bound, bound, du_max))
+            t_build.append(time.perf_counter() - t0)
+            args = (ctrl.h_l, ctrl.h_u, ctrl.x_l, ctrl.x_u)
+            t0 = time.perf_counter()
+            if dense is None:
+                dense = piqp.DenseSolver()
+                dense.settings.max_iter = 200
+                dense.settings.preconditioner_iter = mcfg.preconditioner_iter
+                dense.setup(ctrl.hessian, ctrl.gradient, None, None, g_dense, *args)
+            else:
+                dense.update(P=ctrl.hessian, c=ctrl.gradient, h_l=args[0], h_u=args[1], x_l=args[2], x_u=args[3])
+            dense.solve()
+            t_dense.append(time.perf_counter() - t0)
+            p = pattern.copy()
+            p.data = ctrl.hessian[pr, pc]
+            t0 = time.perf_counter()
+            if sparse_s is None:
+                sparse_s = piqp.SparseSolver()
+                sparse_s.settings.max_iter = 200
+                sparse_s.settings.preconditioner_iter = mcfg.preconditioner_iter
+                sparse_s.setup(p, ctrl.gradient, None, None, g_csc, *args)
+            else:
+                sparse_s.update(P=p, c=ctrl.gradient, h_l=args[0], h_u=args[1], x_l=args[2], x_u=args[3])
+            sparse_s.solve()
+            t_sparse.append(time.perf_counter() - t0)
+        out[str(n)] = {"build_p50_us": pct(t_build)["p50_us"], "piqp_dense_p50_us": pct(t_dense)["p50_us"],
+                       "piqp_sparse_p50_us": pct(t_sparse)["p50_us"]}
+    return out
+
+
+def sim_speed() -> dict:
+    from sim.runner import CONTROLLERS, RunOptions, run
+    out = {}
+    for c in CONTROLLERS:
+        m = run(RunOptions("dlc", controller=c)).metrics
+        out[c] = {"real_time_factor": m["sim_time_s"] / m["wall_time_s"], "wall_time_s": m["wall_time_s"]}
+    return out
+
+
+def machine() -> dict:
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((l.split(":", 1)[1].strip() for l in fh if l.startswith("model name")), "")
+    except OSError:
+        pass
+    return {"cpu": cpu, "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
+            "piqp": getattr(piqp, "__version__", "?"), "platform": platform.platform()}
+
+
+def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = True) -> dict:
+    bench = CycleBench()
+    try:
+        warm = bench.run(50, capture=False)                      # first setup, caches
+        res = bench.run(cycles)
+        tracemalloc.start()
+        allocs = bench.run(min(300, cycles), capture=False, trace_alloc=True)["alloc"]
+        tracemalloc.stop()
+        out = {
+            "cycle": pct(res["total"]),
+            "stages": {name: pct(res["times"][:, i]) for i, name in enumerate(STAGES)},
+            "allocations": {"peak_bytes_per_cycle_p50": float(np.median(allocs)),
+                            "peak_bytes_per_cycle_max": float(np.max(allocs))},
+            "gc": {"collections": len(res["gc_pauses"]),
+                   "max_pause_us": float(max(res["gc_pauses"]) * 1e6) if res["gc_pauses"] else 0.0},
+            "cycles": cycles,
+            "solvers": compare_solvers(bench.qps, bench.cfg.mpc),
+        }
+        del warm
+        if with_scaling:
+            out["horizon_scaling"] = horizon_scaling(bench)
+        if with_sim:
+            out["sim_speed"] = sim_speed()
+        out["machine"] = machine()
+        return out
+    finally:
+        bench.close()
+
+
+def format_report(r: dict) -> str:
+    lines = [f"pathtrackd bench: {r['cycles']} cycles of the double lane change (50 km/h, 1000 kg, mu 0.5)", "",
+             f"{'stage':<22s}{'p50 us':>10s}{'p99 us':>10s}{'p99.9 us':>10s}{'max us':>10s}"]
+    for name, p in list(r["stages"].items()) + [("whole cycle", r["cycle"])]:
+        lines.append(f"{name:<22s}{p['p50_us']:>10.1f}{p['p99_us']:>10.1f}{p['p999_us']:>10.1f}{p['max_us']:>10.1f}")
+    a, g = r["allocations"], r["gc"]
+    lines += ["", f"allocations: peak {a['peak_bytes_per_cycle_p50'] / 1024:.1f} KiB per cycle (p50), "
+                  f"{a['peak_bytes_per_cycle_max'] / 1024:.1f} KiB max; gc: {g['collections']} collections, "
+                  f"max pause {g['max_pause_us']:.0f} us (interpreter default; the daemon freezes gc)", "",
+              f"{'solver (same QPs)':<22s}{'p50 us':>10s}{'p99 us':>10s}{'max|dx|':>12s}{'vs piqp':>10s}"]
+    base = r["solvers"]["piqp_dense"]["p50_us"]
+    for name, s in r["solvers"].items():
+        diff = f"{s['max_abs_diff']:.1e}" if s["max_abs_diff"] is not None else "-"
+        lines.append(f"{name:<22s}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{diff:>12s}{s['p50_us'] / base:>9.2f}x"
+                     + (f"  ({s['failures']} failed)" if s["failures"] else ""))
+    if "horizon_scaling" in r:
+        lines += ["", f"{'horizon N_p = N_c':<22s}{'build us':>10s}{'dense us':>10s}{'sparse us':>10s}"]
+        for n, h in r["horizon_scaling"].items():
+            lines.append(f"{n:<22s}{h['build_p50_us']:>10.1f}{h['piqp_dense_p50_us']:>10.1f}{h['piqp_sparse_p50_us']:>10.1f}")
+    if "sim_speed" in r:
+        lines += ["", "simulator, pathtrackd sim dlc: " + ", ".join(
+            f"{c} {s['real_time_factor']:.1f}x real time" for c, s in r["sim_speed"].items())]
+    m = r["machine"]
+    lines += ["", f"machine: {m['cpu']} ({m['cpus']} cpus), Python {m['python']}, numpy {m['numpy']}, piqp {m['piqp']}"]
+    return "\n".join(lines) + "\n"

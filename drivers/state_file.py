@@ -1,0 +1,111 @@
+"""Persisted learned state (the mass estimate and its variance), openpilot-paramsd style.
+
+Written atomically (temp file in the same directory, fsync, rename, fsync of the
+directory) from a writer thread, so a slow disk never stalls the control loop and a
+crash (SIGKILL, power loss) leaves either the old file or the new one, never half of
+one. Restored only when the schema, the vehicle identity and the values check out;
+anything else falls back to the configured prior with one log line saying why.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import threading
+import time
+from pathlib import Path
+
+SCHEMA = "pathtrack.state/1"
+log = logging.getLogger("pathtrackd")
+
+
+def write_atomic(path: Path, payload: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.write(fd, payload)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def state_record(vehicle_id: str, mass_kg: float, variance_kg2: float, updates: int) -> dict:
+    return {"schema": SCHEMA, "vehicle_id": vehicle_id, "mass_kg": mass_kg, "mass_variance_kg2": variance_kg2,
+            "updates": updates, "saved_unix_s": time.time()}
+
+
+def load_state(path: str | Path, vehicle) -> tuple[dict | None, str]:
+    """``(record, "ok")`` or ``(None, reason)`` for a file that must not be used."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        return None, "missing"
+    except OSError as err:
+        return None, f"unreadable ({err.strerror})"
+    try:
+        rec = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        return None, "corrupt (not JSON)"
+    if not isinstance(rec, dict) or rec.get("schema") != SCHEMA:
+        return None, "wrong schema"
+    if rec.get("vehicle_id") != vehicle.id:
+        return None, f"vehicle mismatch ({str(rec.get('vehicle_id'))[:32]!r} != {vehicle.id!r})"
+    mass, var = rec.get("mass_kg"), rec.get("mass_variance_kg2")
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (mass, var)):
+        return None, "non-finite or missing values"
+    if not vehicle.mass_min_kg <= mass <= vehicle.mass_max_kg or var < 0:
+        return None, f"implausible values (mass {mass} kg, variance {var})"
+    return rec, "ok"
+
+
+class StateWriter:
+    """Writes the newest submitted record in the background; ``submit`` never blocks."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._lock = threading.Lock()
+        self._pending: dict | None = None
+        self._wake = threading.Event()
+        self._stop = False
+        self.writes = 0
+        self.errors = 0
+        self._thread = threading.Thread(target=self._run, name="state-writer", daemon=True)
+        self._thread.start()
+
+    def submit(self, record: dict) -> None:
+        with self._lock:
+            self._pending = record
+        self._wake.set()
+
+    def _run(self) -> None:
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                rec, self._pending = self._pending, None
+            if rec is not None:
+                try:
+                    write_atomic(self.path, json.dumps(rec).encode())
+                    self.writes += 1
+                except OSError as err:
+                    self.errors += 1
+                    if self.errors == 1:
+                        log.warning("state file %s: cannot write (%s); the estimate is not persisted", self.path,
+                                    err.strerror)
+            if self._stop:
+                return
+
+    def close(self, timeout: float = 0.5) -> None:
+        """Flush the last record (bounded wait) and stop."""
+        self._stop = True
+        self._wake.set()
+        self._thread.join(timeout)

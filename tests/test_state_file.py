@@ -1,0 +1,55 @@
+"""Persisted mass estimate: atomic writes, strict restore, prior on anything doubtful."""
+
+import json
+import os
+
+import pytest
+
+from daemon.config import Config
+from drivers.state_file import StateWriter, load_state, state_record, write_atomic
+
+VEH = Config().vehicle
+
+
+def test_round_trip_and_atomic_replace(tmp_path):
+    f = tmp_path / "state.json"
+    w = StateWriter(f)
+    w.submit(state_record("ev18", 4012.5, 81.0, 900))
+    w.close()
+    rec, why = load_state(f, VEH)
+    assert why == "ok" and rec["mass_kg"] == 4012.5 and rec["mass_variance_kg2"] == 81.0
+    assert w.writes == 1 and not [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
+    assert (f.stat().st_mode & 0o777) == 0o600
+
+
+@pytest.mark.parametrize("content,reason", [
+    (None, "missing"),
+    (b"{\"schema\": \"pathtrack.state/1\", \"mass", "corrupt"),
+    (b"\xff\xfe\x00", "corrupt"),
+    (json.dumps({"schema": "other/1"}).encode(), "wrong schema"),
+    (json.dumps(state_record("euro_van", 4000.0, 10.0, 1)).encode(), "vehicle mismatch"),
+    (json.dumps(state_record("ev18", 9000.0, 10.0, 1)).encode(), "implausible"),
+    (json.dumps(state_record("ev18", 4000.0, -1.0, 1)).encode(), "implausible"),
+    (json.dumps(state_record("ev18", 4000.0, 1.0, 1)).replace("4000.0", "NaN").encode(), "non-finite"),
+    (json.dumps(state_record("ev18", True, 1.0, 1)).encode(), "non-finite"),
+])
+def test_bad_state_files_fall_back_with_a_reason(tmp_path, content, reason):
+    f = tmp_path / "state.json"
+    if content is not None:
+        f.write_bytes(content)
+    rec, why = load_state(f, VEH)
+    assert rec is None and why.startswith(reason)
+
+
+def test_unwritable_location_is_counted_not_fatal(tmp_path):
+    w = StateWriter(tmp_path / "missing-dir" / "state.json")
+    w.submit(state_record("ev18", 4000.0, 1.0, 1))
+    w.close()
+    assert w.errors == 1 and w.writes == 0
+
+
+def test_write_atomic_leaves_old_or_new(tmp_path):
+    f = tmp_path / "s.json"
+    write_atomic(f, b"old")
+    write_atomic(f, b"new")
+    assert f.read_bytes() == b"new"
