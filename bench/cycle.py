@@ -29,6 +29,7 @@ from daemon.loop import ControlLoop
 from daemon.realtime import Notifier
 from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
 from drivers.chassis_can import ChassisCan
+from drivers.virtual_vehicle import chassis_frames
 from sim.driver import SpeedDriver
 from sim.plant import PlantState, VehiclePlant, plant_params
 from sim.scenarios import make_scenario
@@ -44,20 +45,6 @@ def pct(values_s) -> dict:
         return {"p50_us": None, "p99_us": None, "p999_us": None, "max_us": None}
     return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
             "p999_us": float(np.percentile(a, 99.9)), "max_us": float(a.max())}
-
-
-def _frames(m):
-    return {
-        "CHASSIS_MOTION": {"VehicleSpeed": min(max(m.speed_mps, 0.0), 45.0), "LongAccel": m.long_accel_mps2,
-                           "YawRate": m.yaw_rate_radps},
-        "CHASSIS_STEER": {"SteeringWheelAngle": m.steering_wheel_angle_rad,
-                          "SteeringWheelRate": max(-30.0, min(30.0, m.steering_wheel_rate_radps)),
-                          "LatAccel": m.lat_accel_mps2},
-        "CHASSIS_POWERTRAIN": {"MotorTorque": m.motor_torque_nm, "GearRatio": m.gear_ratio,
-                               "BrakeActive": int(m.brake_active), "DriverOverride": 0, "AutonomyEnabled": 1},
-        "INS_POSITION": {"PosX": m.pos_x_m, "PosY": m.pos_y_m},
-        "INS_ATTITUDE": {"Heading": m.heading_rad, "RollAngle": m.roll_rad, "PitchAngle": m.pitch_rad},
-    }
 
 
 class CycleBench:
@@ -113,7 +100,7 @@ class CycleBench:
         try:
             for k in range(cycles):
                 meas = self.sensors.measure(self.plant, self.torque, self.braking, self.pp.drive_ratio)
-                raw = [self.vehicle_codec.encode(n, v) for n, v in _frames(meas).items()]
+                raw = [self.vehicle_codec.encode(n, v) for n, v in chassis_frames(meas).items()]
                 row[0] = times[k]
                 if trace_alloc:
                     tracemalloc.reset_peak()

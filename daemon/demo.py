@@ -113,6 +113,7 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
     can_link = ChassisCan(daemon_bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m)
     loop = ControlLoop(cfg, can_link, link, Notifier(""))
+    loop.warm_up()
     vehicle = VirtualVehicle(cfg, vehicle_bus, EPISODES[0], db=db)
     sc = vehicle.scenario
     publisher = PathPublisher(planner_session, cfg.namespace, sc.path.x, sc.path.y, 10.0, sc.profile.target_mps)

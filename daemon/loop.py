@@ -20,6 +20,7 @@ from .config import Config
 from .core.tracker import PathTracker
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, ModeInputs, ModeMachine
 from .realtime import process_figures
+from drivers.state_file import state_record
 
 log = logging.getLogger("pathtrackd")
 
@@ -150,6 +151,9 @@ class ControlLoop:
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
                 self.telemetry_skipped += 1
+                if self.telemetry_skipped in (1, 10, 100) or self.telemetry_skipped % 1000 == 0:
+                    log.warning("overload: cycle took %.1f ms, telemetry dropped (%d so far); control continues",
+                                compute * 1e3, self.telemetry_skipped)
             else:
                 self.zenoh.publish_telemetry(self.telemetry(compute, err))
         if self.cycle_index % self._watchdog_every == 0:
@@ -273,7 +277,6 @@ class ControlLoop:
         """Hand the estimate to the state writer when it has learned something since the last save."""
         est = self.tracker.estimator
         if est.updates != self._saved_updates and self.state_writer is not None:
-            from drivers.state_file import state_record
             self.state_writer.submit(state_record(self.cfg.vehicle.id, est.mass_kg, est.variance_kg2, est.updates))
             self._saved_updates = est.updates
 

@@ -36,6 +36,22 @@ COMMAND_TIMEOUT_S = 0.05
 UNKNOWN_ID = 0x6F0
 
 
+def chassis_frames(m, driver_override: bool = False, autonomy: bool = True) -> dict[str, dict]:
+    """The five input frames' signals for one ChassisState ``m`` (values clipped to the DBC)."""
+    return {
+        "CHASSIS_MOTION": {"VehicleSpeed": min(max(m.speed_mps, 0.0), 45.0), "LongAccel": m.long_accel_mps2,
+                           "YawRate": m.yaw_rate_radps},
+        "CHASSIS_STEER": {"SteeringWheelAngle": m.steering_wheel_angle_rad,
+                          "SteeringWheelRate": max(-30.0, min(30.0, m.steering_wheel_rate_radps)),
+                          "LatAccel": m.lat_accel_mps2},
+        "CHASSIS_POWERTRAIN": {"MotorTorque": m.motor_torque_nm, "GearRatio": m.gear_ratio,
+                               "BrakeActive": int(m.brake_active), "DriverOverride": int(driver_override),
+                               "AutonomyEnabled": int(autonomy)},
+        "INS_POSITION": {"PosX": m.pos_x_m, "PosY": m.pos_y_m},
+        "INS_ATTITUDE": {"Heading": m.heading_rad, "RollAngle": m.roll_rad, "PitchAngle": m.pitch_rad},
+    }
+
+
 class FaultPlan:
     """Faults the vehicle injects into its own frames (for the fault-matrix tests).
 
@@ -155,18 +171,7 @@ class VirtualVehicle:
     def _send(self) -> None:
         m = self.sensors.measure(self.plant, self.torque, self.braking, self.params.drive_ratio)
         autonomy = self.autonomy and self.t >= self.autonomy_after_s
-        frames = {
-            "CHASSIS_MOTION": {"VehicleSpeed": min(max(m.speed_mps, 0.0), 45.0), "LongAccel": m.long_accel_mps2,
-                               "YawRate": m.yaw_rate_radps},
-            "CHASSIS_STEER": {"SteeringWheelAngle": m.steering_wheel_angle_rad,
-                              "SteeringWheelRate": max(-30.0, min(30.0, m.steering_wheel_rate_radps)),
-                              "LatAccel": m.lat_accel_mps2},
-            "CHASSIS_POWERTRAIN": {"MotorTorque": m.motor_torque_nm, "GearRatio": m.gear_ratio,
-                                   "BrakeActive": int(m.brake_active), "DriverOverride": int(self.driver_override),
-                                   "AutonomyEnabled": int(autonomy)},
-            "INS_POSITION": {"PosX": m.pos_x_m, "PosY": m.pos_y_m},
-            "INS_ATTITUDE": {"Heading": m.heading_rad, "RollAngle": m.roll_rad, "PitchAngle": m.pitch_rad},
-        }
+        frames = chassis_frames(m, self.driver_override, autonomy)
         f, t = self.faults, self.t
         out = []
         for name, values in frames.items():

@@ -54,7 +54,8 @@ class Harness:
         self.pub = PathPublisher(self.s2, self.cfg.namespace, sc.path.x, sc.path.y)
         self.publishing = True
         self.commands = []
-        self.spy_codec = E2ECodec(DB, rx=("STEER_COMMAND",), tx=())
+        self.status = []
+        self.spy_codec = E2ECodec(DB, rx=("STEER_COMMAND", "CONTROLLER_STATUS"), tx=())
         time.sleep(0.3)
 
     def publish(self):
@@ -78,6 +79,8 @@ class Harness:
                 if m.arbitration_id == 0x200:
                     _, v = self.spy_codec.decode(m.arbitration_id, m.data)
                     self.commands.append((self.now, v["SteeringWheelAngleCmd"], v["SteerRequest"], self.loop.modes.mode))
+                elif m.arbitration_id == 0x210:
+                    self.status.append(self.spy_codec.decode(m.arbitration_id, m.data)[1])
 
     def close(self):
         self.link.close()
@@ -105,6 +108,11 @@ def test_tracks_the_double_lane_change_over_bus_and_zenoh(h):
     assert len(h.commands) == h.loop.cycle_index                # one STEER_COMMAND every cycle
     assert not h.loop.can.codec.rejected and h.loop.can.codec.lost == 0
     assert abs(h.loop.tracker.estimator.mass_kg / h.vehicle.params.mass_kg - 1) < 0.02
+    # CONTROLLER_STATUS every 100 ms with mode and mass; the liveliness token is held
+    assert len(h.status) == pytest.approx(h.loop.cycle_index / 10, abs=1)
+    assert h.status[-1]["Mode"] == 2 and abs(h.status[-1]["MassEstimate"] - h.loop.tracker.estimator.mass_kg) <= 1
+    tokens = [r.ok for r in h.s2.liveliness().get(f"{h.cfg.namespace}/status") if r.ok is not None]
+    assert [str(t.key_expr) for t in tokens] == [f"{h.cfg.namespace}/status"]
 
 
 def no_step(commands, max_step=8.0 * 0.01 + 1e-3):

@@ -31,6 +31,9 @@ def main():
     ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
     ap.add_argument("--inject", action="append", default=[], help="passed to the virtual vehicle")
     ap.add_argument("--path-rate", type=float, default=10.0, help="path messages per second")
+    ap.add_argument("--hog", type=int, default=0, help="CPU-burning processes to run beside (overload)")
+    ap.add_argument("--hog-memory-mb", type=int, default=0, help="memory each hog allocates and keeps touching")
+    ap.add_argument("--rt-priority", type=int, default=50, help="daemon.rt_priority (0 = SCHED_OTHER)")
     args = ap.parse_args()
     if args.interface == "udp_multicast":
         sh("ip", "link", "set", "lo", "up")
@@ -46,7 +49,12 @@ def main():
             if args.interface == "udp_multicast":
                 fh.write(f"options = {{ port = {PORT} }}\n")
             fh.write(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{ZPORT}"]\nmulticast_scouting = false\n')
-            fh.write(f'[daemon]\nstate_file = "{os.path.join(tmp, "state.json")}"\nstate_save_period_s = 1.0\n')
+            fh.write(f'[daemon]\nstate_file = "{os.path.join(tmp, "state.json")}"\nstate_save_period_s = 1.0\n'
+                     f'rt_priority = {args.rt_priority}\n')
+        hog_code = ("import time\nb = bytearray({mb} * 1024 * 1024)\nwhile True:\n"
+                    "    for i in range(0, len(b), 4096): b[i] = (b[i] + 1) % 256\n"
+                    "    x = sum(range(100000))\n").format(mb=args.hog_memory_mb)
+        hogs = [subprocess.Popen([py, "-c", hog_code]) for _ in range(args.hog)]
         t0 = time.monotonic()
         start_daemon = lambda: subprocess.Popen([os.path.join(bindir, "pathtrackd"), "run", "--config", cfg],
                                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -96,6 +104,9 @@ def main():
         out_d, err_d = daemon.communicate()
         publisher.kill()
         publisher.wait()
+        for hproc in hogs:
+            hproc.kill()
+            hproc.wait()
         try:
             result["vehicle"] = json.loads(out_v.strip().splitlines()[-1])
         except (IndexError, ValueError):

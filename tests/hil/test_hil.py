@@ -136,3 +136,16 @@ def test_soak_60s_memory_and_descriptors_stay_flat():
     assert d["modes"][:2] == ["STANDBY", "ACTIVE"] and "FAULT" not in d["modes"]
     print(f"soak 60 s: {d['cycles']} cycles, compute p99 {d['compute_p99_ms']:.2f} ms, "
           f"deadline misses {d['deadline_misses']}, rss {rss[0]}..{rss[-1]} kB")
+
+
+@pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
+def test_overload_two_cpu_hogs_with_memory_pressure():
+    """Two processes burning both cores and touching 1 GB each beside the drive: the loop at
+    SCHED_FIFO keeps control (measured: 0 deadline misses, longest gap 16 ms; without
+    SCHED_FIFO 3 misses and 21 ms, see the README)."""
+    res = harness("dlc", "udp_multicast", "--hog", "2", "--hog-memory-mb", "1024")
+    d, v = res["daemon"], res["vehicle"]
+    assert v["max_command_gap_ms"] < 50.0 and "FAULT" not in d["modes"]
+    assert v["max_lateral_error_m"] < 0.15
+    print(f"overload: deadline misses {d['deadline_misses']}, telemetry skipped {d['telemetry_skipped']}, "
+          f"longest command gap {v['max_command_gap_ms']:.1f} ms")

@@ -1,0 +1,82 @@
+"""``pathtrackd run`` as a process: sd_notify over a real socket, signals, exit codes."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+EXE = [sys.executable, "-m", "daemon.cli"]
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_config(tmp_path, **sections):
+    f = tmp_path / "vehicle.toml"
+    lines = []
+    for section, values in sections.items():
+        lines.append(f"[{section}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    f.write_text("\n".join(lines) + "\n")
+    return f
+
+
+def test_ready_watchdog_stopping_and_clean_exit(tmp_path):
+    sock_path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(0.2)
+    cfg = write_config(tmp_path, can={"interface": "virtual", "channel": "notify-test"},
+                       zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast_scouting": False},
+                       daemon={"rt_priority": 0, "lock_memory": False})
+    env = dict(os.environ, NOTIFY_SOCKET=str(sock_path))
+    proc = subprocess.Popen(EXE + ["run", "--config", str(cfg)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    got = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 8.0 and got.count("WATCHDOG=1") < 5:
+        try:
+            got.append(sock.recv(4096).decode().split("\n")[0])
+        except socket.timeout:
+            pass
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=10)
+    try:
+        while True:
+            got.append(sock.recv(4096).decode().split("\n")[0])
+    except socket.timeout:
+        pass
+    assert proc.returncode == 0, err[-2000:]
+    assert got[0] == "READY=1" and got.count("WATCHDOG=1") >= 5 and got[-1] == "STOPPING=1"
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["mode"] == "INIT" and summary["cycles"] > 0        # no chassis on this bus: never leaves INIT
+
+
+def test_unusable_can_interface_exits_2_before_any_frame(tmp_path):
+    cfg = write_config(tmp_path, can={"interface": "socketcan", "channel": "nonexistent0"})
+    out = subprocess.run(EXE + ["run", "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "can.interface=socketcan channel=nonexistent0" in lines[0]
+
+
+def test_missing_dbc_exits_2(tmp_path):
+    cfg = write_config(tmp_path, can={"interface": "virtual", "channel": "x", "dbc_file": "/nonexistent/x.dbc"})
+    out = subprocess.run(EXE + ["run", "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and out.stderr.strip().startswith("pathtrackd: can.dbc_file:")
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
+def test_bad_override_exits_2(tmp_path):
+    cfg = write_config(tmp_path, can={"interface": "virtual", "channel": "x"})
+    out = subprocess.run(EXE + ["run", "--config", str(cfg), "--can-option", "novalue"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--can-option 'novalue': expected KEY=VALUE" in out.stderr
