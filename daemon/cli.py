@@ -94,9 +94,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         import matplotlib.pyplot as plt
         from pathlib import Path
 
-        from sim.report import _plot_tracking
+        from sim.report import plot_tracking
         Path(args.plot).mkdir(parents=True, exist_ok=True)
-        _plot_tracking(plt, [(args.controller, result.traces)], result.scenario.name,
+        plot_tracking(plt, [(args.controller, result.traces)], result.scenario.name,
                        (result.scenario.path.x, result.scenario.path.y), Path(args.plot) / f"{result.scenario.name}.png")
     if args.json:
         json.dump(result.metrics, sys.stdout)

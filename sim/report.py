@@ -65,7 +65,7 @@ def markdown_table(results: list[tuple[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plot_tracking(plt, runs, title, path_xy, file):
+def plot_tracking(plt, runs, title, path_xy, file):
     fig, ax = plt.subplots(4, 1, figsize=(9, 11))
     ax[0].plot(path_xy[0], path_xy[1], "k--", lw=1.0, label="reference")
     for label, tr in runs:
@@ -135,7 +135,7 @@ def run_all(out_dir: str | None, seed: int = 0, workers: int = 2, progress: bool
         for group, scen, shape in (("dlc", "dlc", "iso"), ("dlc-falcone", "dlc", "falcone"),
                                    ("roundabout", "roundabout", "iso")):
             sc = make_scenario(scen, shape=shape)
-            _plot_tracking(plt, [(m["controller"], tr) for m, tr in by_group[group]],
+            plot_tracking(plt, [(m["controller"], tr) for m, tr in by_group[group]],
                            f"{group}: {by_group[group][0][0]['load_kg']:.0f} kg payload, mu {by_group[group][0][0]['mu']}",
                            (sc.path.x, sc.path.y), d / f"{group}.png")
     return results

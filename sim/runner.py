@@ -118,7 +118,6 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     if not win.any():
         win[:] = True
     rate = np.diff(tr["sw_meas"]) / period
-    kappa = np.abs(path.curvature_at(tr["station"][win]))
     true_mass = pp.mass_kg
     est = tr["mass"][-1]
     metrics = {

@@ -47,7 +47,7 @@ def falcone_offset(x_rel: np.ndarray) -> np.ndarray:
 
 def turtle(segments, spacing_m: float = 0.25, x0=0.0, y0=0.0, psi0=0.0):
     """Points of a path of segments (length m, curvature at start, curvature at end), curvature linear."""
-    xs, ys, ks = [x0], [y0], []
+    xs, ys = [x0], [y0]
     x, y, psi = x0, y0, psi0
     for length, k0, k1 in segments:
         n = max(1, int(round(length / spacing_m)))

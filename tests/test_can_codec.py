@@ -1,6 +1,5 @@
 """CAN frames through the real DBC (cantools) with the E2E receiver rules of INTERFACES.md §1."""
 
-import cantools
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
 

@@ -3,7 +3,6 @@ rejection escapes, and every rejection is counted."""
 
 import json
 import string
-import tomllib
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st

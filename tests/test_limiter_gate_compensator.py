@@ -1,7 +1,5 @@
 """Rollover limiter, output gate and steering-delay compensator."""
 
-import math
-
 import numpy as np
 import pytest
 
