@@ -120,7 +120,7 @@ class CycleBench:
                 loop.diag = diag
                 codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": cmd.steering_wheel_angle_rad, "SteerRequest": 1})
                 mark("encode")
-                json.dumps(loop.telemetry(0.0, err), separators=(",", ":"))
+                json.dumps(loop.telemetry(0.0, err, state), separators=(",", ":"))
                 mark("telemetry")
                 total[k] = time.perf_counter() - t0
                 if trace_alloc:
@@ -343,7 +343,7 @@ def machine() -> dict:
 def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = True) -> dict:
     bench = CycleBench()
     try:
-        warm = bench.run(50, capture=False)                      # first setup, caches
+        bench.run(50, capture=False)                             # first setup, caches
         res = bench.run(cycles)
         tracemalloc.start()
         allocs = bench.run(min(300, cycles), capture=False, trace_alloc=True)["alloc"]
@@ -358,7 +358,6 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
             "cycles": cycles,
             "solvers": compare_solvers(bench.qps, bench.cfg.mpc),
         }
-        del warm
         if with_scaling:
             out["horizon_scaling"] = horizon_scaling(bench)
         if with_sim:

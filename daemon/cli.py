@@ -89,14 +89,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                       outlier_probability=args.outliers)
     result = run(opts, base)
     if args.plot:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
         from pathlib import Path
 
         from sim.report import plot_tracking
         Path(args.plot).mkdir(parents=True, exist_ok=True)
-        plot_tracking(plt, [(args.controller, result.traces)], result.scenario.name,
+        plot_tracking([(args.controller, result.traces)], result.scenario.name,
                        (result.scenario.path.x, result.scenario.path.y), Path(args.plot) / f"{result.scenario.name}.png")
     if args.json:
         json.dump(result.metrics, sys.stdout)

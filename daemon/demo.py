@@ -160,9 +160,8 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
 
 
 def _plot(path: str, vt: VehicleThread) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from sim.report import pyplot
+    plt = pyplot()
     fig, ax = plt.subplots(2, len(vt.traces), figsize=(6 * len(vt.traces), 7))
     for j, (tr, res) in enumerate(zip(vt.traces, vt.results)):
         px, py = tr["path"]

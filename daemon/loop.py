@@ -71,7 +71,6 @@ class ControlLoop:
         self.cycle_index = 0
         self.deadline_misses = 0
         self.telemetry_skipped = 0
-        self.gc_runs = 0
         self._last_full_gc = 0
         self.rss_samples: list[int] = []        # resident memory (kB) every 10 s, for soak figures
         self.path_arrival: float | None = None
@@ -108,7 +107,6 @@ class ControlLoop:
         if state is not None and self.tracker.projector is not None:
             err = self.tracker.measure(state)
         prev = self.modes.mode
-        internal = False
         mode = self.modes.update(ModeInputs(
             now=now, inputs_fresh=not stale, seen_all_inputs=inputs.seen_all(), path_age_s=path_age,
             autonomy_enabled=bool(state and state.autonomy_enabled), driver_override=bool(state and state.driver_override),
@@ -134,9 +132,7 @@ class ControlLoop:
             angle = self.sw_out + max(-step, min(step, measured - self.sw_out))
             request = False
         if not math.isfinite(angle):                # the last guard before the bus
-            internal = True
             angle, request = (measured if math.isfinite(measured) else 0.0), False
-        if internal:
             self.modes.fault("internal_error")
             self.mode_log.append((now, FAULT, "internal_error"))
             log.error("output guard: non-finite command, FAULT")
@@ -155,7 +151,7 @@ class ControlLoop:
                     log.warning("overload: cycle took %.1f ms, telemetry dropped (%d so far); control continues",
                                 compute * 1e3, self.telemetry_skipped)
             else:
-                self.zenoh.publish_telemetry(self.telemetry(compute, err))
+                self.zenoh.publish_telemetry(self.telemetry(compute, err, state))
         if self.cycle_index % self._watchdog_every == 0:
             self.notifier.watchdog()
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:
@@ -188,9 +184,9 @@ class ControlLoop:
             f.add("internal_error")
         return f
 
-    def telemetry(self, compute_s: float, err) -> dict:
+    def telemetry(self, compute_s: float, err, st) -> dict:
+        """The telemetry record of this cycle (``st`` its ChassisState or None)."""
         d = self.diag
-        st = self.can.inputs.state()
         est = self.tracker.estimator
         zero = lambda v: float(v) if v is not None and math.isfinite(v) else 0.0
         return {
@@ -271,7 +267,7 @@ class ControlLoop:
             err = tracker.measure(state)
             tracker.control(state, err)
         rx.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": 0.0, "SteerRequest": 0})
-        json.dumps(self.telemetry(0.0, err), allow_nan=False)
+        json.dumps(self.telemetry(0.0, err, state), allow_nan=False)
 
     def save_state(self) -> None:
         """Hand the estimate to the state writer when it has learned something since the last save."""
@@ -296,7 +292,6 @@ class ControlLoop:
             gc.collect(2)
             self._last_full_gc = self.cycle_index
             self.rss_samples.append(process_figures()["rss_kb"])
-        self.gc_runs += 1
 
     def shutdown(self) -> None:
         """Final STEER_COMMAND with SteerRequest = 0 at the measured angle; the estimate saved."""

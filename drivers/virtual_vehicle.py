@@ -67,15 +67,11 @@ class FaultPlan:
         self.rng = np.random.default_rng(seed + 1000)
         self.items = []
         for spec in specs:
-            if "@" in spec:
-                head, _, window = spec.partition("@")
-                kind, _, arg = head.partition(":")
-                t0, _, t1 = window.partition("-")
-                self.items.append((kind, arg, float(t0), float(t1 or t0)))
-            else:
-                kind, _, arg = spec.partition(":")
-                self.items.append((kind, arg, -math.inf, math.inf))
-            if self.items[-1][0] not in ("crc", "length", "counter_stuck", "counter_jump", "range", "unknown",
+            head, _, window = spec.partition("@")
+            kind, _, arg = head.partition(":")
+            t0, _, t1 = window.partition("-")
+            self.items.append((kind, arg, float(t0) if t0 else -math.inf, float(t1 or t0) if t0 else math.inf))
+            if kind not in ("crc", "length", "counter_stuck", "counter_jump", "range", "unknown",
                                          "drop", "delay"):
                 raise ValueError(f"unknown fault {spec!r}")
         self.held: list = []
@@ -104,8 +100,7 @@ class VirtualVehicle:
         self.autonomy_after_s = autonomy_after_s
         self.autonomy = True
         self.driver_override = False
-        self.suppressed: set[str] = set()       # frames not sent (fault injection)
-        self.faults = FaultPlan([])
+        self.faults = FaultPlan([])             # fault injection (--inject)
 
     def reset(self, scenario: str, load_kg=None, mu=None, seed: int = 0, outlier_probability: float = 0.0) -> None:
         """Place a fresh plant at the start of ``scenario``'s path."""
@@ -175,8 +170,6 @@ class VirtualVehicle:
         f, t = self.faults, self.t
         out = []
         for name, values in frames.items():
-            if name in self.suppressed:
-                continue
             if f.active("drop", t, name):
                 f.count("drop")
                 continue

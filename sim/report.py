@@ -65,7 +65,16 @@ def markdown_table(results: list[tuple[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_tracking(plt, runs, title, path_xy, file):
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_tracking(runs, title, path_xy, file):
+    plt = pyplot()
     fig, ax = plt.subplots(4, 1, figsize=(9, 11))
     ax[0].plot(path_xy[0], path_xy[1], "k--", lw=1.0, label="reference")
     for label, tr in runs:
@@ -85,7 +94,8 @@ def plot_tracking(plt, runs, title, path_xy, file):
     plt.close(fig)
 
 
-def _plot_mass(plt, runs, file):
+def _plot_mass(runs, file):
+    plt = pyplot()
     fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
     for ax, load in zip(axes, (0.0, 500.0, 1000.0)):
         for (m, tr) in runs:
@@ -119,10 +129,6 @@ def run_all(out_dir: str | None, seed: int = 0, workers: int = 2, progress: bool
         bar.close()
     results = [(group, metrics) for (group, _), (metrics, _) in zip(runs, outputs)]
     if out_dir:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         from .scenarios import make_scenario
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
@@ -131,11 +137,11 @@ def run_all(out_dir: str | None, seed: int = 0, workers: int = 2, progress: bool
         by_group: dict[str, list] = {}
         for (group, _), (metrics, traces) in zip(runs, outputs):
             by_group.setdefault(group, []).append((metrics, traces))
-        _plot_mass(plt, by_group["mass"], d / "mass_estimation.png")
+        _plot_mass(by_group["mass"], d / "mass_estimation.png")
         for group, scen, shape in (("dlc", "dlc", "iso"), ("dlc-falcone", "dlc", "falcone"),
                                    ("roundabout", "roundabout", "iso")):
             sc = make_scenario(scen, shape=shape)
-            plot_tracking(plt, [(m["controller"], tr) for m, tr in by_group[group]],
+            plot_tracking([(m["controller"], tr) for m, tr in by_group[group]],
                            f"{group}: {by_group[group][0][0]['load_kg']:.0f} kg payload, mu {by_group[group][0][0]['mu']}",
                            (sc.path.x, sc.path.y), d / f"{group}.png")
     return results

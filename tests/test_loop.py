@@ -20,7 +20,7 @@ from drivers.can_codec import E2ECodec, load_dbc
 from drivers.chassis_can import ChassisCan
 from drivers.path_message import path_to_message
 from drivers.path_publisher import PathPublisher
-from drivers.virtual_vehicle import VirtualVehicle
+from drivers.virtual_vehicle import FaultPlan, VirtualVehicle
 from drivers.zenoh_link import ZenohLink, zenoh_config
 
 DB = load_dbc()
@@ -139,13 +139,13 @@ def test_path_publisher_gone_degraded_then_handback(h):
 
 def test_input_frame_missing_degraded_then_handback(h):
     h.run(6.0)
-    h.vehicle.suppressed = {"CHASSIS_STEER"}
+    h.vehicle.faults = FaultPlan(["drop:CHASSIS_STEER"])
     h.run(0.5)
     log = h.loop.mode_log
     assert [m for _, m, r in log[-2:]] == [DEGRADED, STANDBY]
     assert log[-2][2] == "input_timeout" and log[-1][0] - log[-2][0] == pytest.approx(0.2, abs=0.011)
     assert "input_timeout" in h.loop.faults and no_step(h.commands)
-    h.vehicle.suppressed = set()
+    h.vehicle.faults = FaultPlan([])
     h.run(0.5)
     assert h.loop.modes.mode == ACTIVE
 
