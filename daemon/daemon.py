@@ -66,8 +66,9 @@ def run_daemon(cfg: Config) -> int:
     signal.signal(signal.SIGINT, stop)
     loop.warm_up()
     apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
-    log.info("ready: can %s/%s, zenoh %s %s, namespace %s", cfg.can.interface, cfg.can.channel,
-             cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace)
+    log.info("ready: can %s/%s, zenoh %s %s, namespace %s, zenoh config file %s", cfg.can.interface,
+             cfg.can.channel, cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace,
+             cfg.zenoh.config_file or "none (no access control)")
     notifier.ready(f"controlling {cfg.vehicle.id}")
     at_start = process_figures()
     try:

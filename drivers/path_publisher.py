@@ -56,9 +56,12 @@ def main(argv=None) -> int:
     ap.add_argument("--connect", action="append", default=[])
     ap.add_argument("--listen", action="append", default=[])
     ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--zenoh-config", default="", metavar="FILE",
+                    help="Zenoh JSON5 file, e.g. the planner's credentials (transport/auth/usrpwd)")
     args = ap.parse_args(argv)
     sc = make_scenario(args.scenario)
-    session = zenoh.open(zenoh_config("peer", args.connect, args.listen, not (args.connect or args.listen)))
+    session = zenoh.open(zenoh_config("peer", args.connect, args.listen, not (args.connect or args.listen),
+                                      args.zenoh_config))
     pub = PathPublisher(session, args.namespace, sc.path.x, sc.path.y, args.rate, sc.profile.target_mps)
     signal.signal(signal.SIGTERM, lambda *_: pub.stop.set())
     try:

@@ -7,10 +7,12 @@ lock held for microseconds), so the control loop never waits on Zenoh.
 
 from __future__ import annotations
 
+import importlib.resources
 import json
 import threading
 import time
 from collections import Counter
+from pathlib import Path
 
 import zenoh
 
@@ -21,8 +23,29 @@ class ZenohUnavailable(RuntimeError):
     """The Zenoh session cannot be opened with this configuration."""
 
 
-def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_scouting: bool) -> zenoh.Config:
-    conf = zenoh.Config()
+def resolve_config_file(name: str) -> Path:
+    """A Zenoh config file: a path, or a bare name (no '/') among the files shipped in ``config/``."""
+    if "/" in name:
+        return Path(name)
+    return Path(str(importlib.resources.files("pathtrackd_config").joinpath(name)))
+
+
+def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_scouting: bool,
+                 config_file: str = "") -> zenoh.Config:
+    """A session config: ``config_file`` (JSON5: auth, access control, TLS) first, then these keys on top.
+
+    Raises ZenohUnavailable when the file is missing or Zenoh rejects it.
+    """
+    if config_file:
+        path = resolve_config_file(config_file)
+        if not path.is_file():
+            raise ZenohUnavailable(f"zenoh.config_file {path}: no such file")
+        try:
+            conf = zenoh.Config.from_file(str(path))
+        except Exception as err:
+            raise ZenohUnavailable(f"zenoh.config_file {path}: {err}") from None
+    else:
+        conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
@@ -33,8 +56,9 @@ def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_sco
 
 
 def open_session(zcfg) -> zenoh.Session:
+    conf = zenoh_config(zcfg.mode, zcfg.connect, zcfg.listen, zcfg.multicast_scouting, zcfg.config_file)
     try:
-        return zenoh.open(zenoh_config(zcfg.mode, zcfg.connect, zcfg.listen, zcfg.multicast_scouting))
+        return zenoh.open(conf)
     except Exception as err:
         raise ZenohUnavailable(f"zenoh mode={zcfg.mode} connect={zcfg.connect} listen={zcfg.listen}: {err}") from None
 

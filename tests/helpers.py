@@ -7,6 +7,7 @@ and deliberately simple; the full nonlinear plant lives in ``sim/``.
 from __future__ import annotations
 
 import math
+import socket
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,6 +15,13 @@ import numpy as np
 from daemon.core.types import ChassisState
 
 G = 9.80665
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
 
 
 def chassis(**kw) -> ChassisState:

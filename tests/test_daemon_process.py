@@ -9,14 +9,10 @@ import sys
 import time
 from pathlib import Path
 
+from helpers import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "daemon.cli"]
-
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_config(tmp_path, **sections):
@@ -80,3 +76,11 @@ def test_bad_override_exits_2(tmp_path):
     out = subprocess.run(EXE + ["run", "--config", str(cfg), "--can-option", "novalue"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "--can-option 'novalue': expected KEY=VALUE" in out.stderr
+
+
+def test_missing_zenoh_config_file_exits_2(tmp_path):
+    cfg = write_config(tmp_path, can={"interface": "virtual", "channel": "x"},
+                       zenoh={"config_file": "/nonexistent/zenoh.json5"})
+    out = subprocess.run(EXE + ["run", "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == ["pathtrackd: zenoh.config_file /nonexistent/zenoh.json5: no such file"]

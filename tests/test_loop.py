@@ -5,7 +5,6 @@ the run is deterministic and faster than real time; only Zenoh delivery is waite
 """
 
 import math
-import socket
 import time
 
 import can
@@ -22,14 +21,10 @@ from drivers.path_message import path_to_message
 from drivers.path_publisher import PathPublisher
 from drivers.virtual_vehicle import FaultPlan, VirtualVehicle
 from drivers.zenoh_link import ZenohLink, zenoh_config
+from helpers import free_port
 
 DB = load_dbc()
 
-
-def free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Harness:

@@ -1,0 +1,150 @@
+"""Zenoh access control on ``<ns>/plan/path`` with the shipped ``config/zenoh-acl.json5``.
+
+Real Zenoh sessions on 127.0.0.1 (multicast scouting off): the daemon's side loads the
+shipped file verbatim except for the credentials dictionary's path, which points at a
+file written here instead of systemd's credentials directory.
+"""
+
+import json
+import time
+
+import pytest
+import zenoh
+
+from daemon.config import ZenohConfig
+from drivers.path_message import path_to_message
+from drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session, resolve_config_file, zenoh_config
+from helpers import free_port
+
+NS = "pathtrack/ev18"
+USERS = {"planner": "planner-secret", "observer": "observer-secret"}
+SHIPPED_DICTIONARY = "/run/credentials/pathtrackd.service/zenoh-users.txt"
+X = [0.5 * i for i in range(40)]
+Y = [0.0] * 40
+
+
+def acl_copy(tmp_path):
+    text = resolve_config_file("zenoh-acl.json5").read_text()
+    assert SHIPPED_DICTIONARY in text
+    users = tmp_path / "zenoh-users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in USERS.items()))
+    f = tmp_path / "zenoh-acl.json5"
+    f.write_text(text.replace(SHIPPED_DICTIONARY, str(users)))
+    return f
+
+
+def peer(endpoint, user=None, password=None, tmp_path=None):
+    """A peer connecting to the daemon, authenticating as ``user`` (None: no credentials)."""
+    cfile = ""
+    if user:
+        cfile = tmp_path / f"peer-{user}-{password}.json5"
+        cfile.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}))
+    return zenoh.open(zenoh_config("peer", [endpoint], [], False, str(cfile) if cfile else ""))
+
+
+class Daemon:
+    def __init__(self, config_file):
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.session = open_session(ZenohConfig(listen=[self.endpoint], multicast_scouting=False,
+                                                config_file=str(config_file)))
+        self.link = ZenohLink(self.session, NS, 2 * 1024 * 1024, 1.0)
+        self.peers = []
+
+    def peer(self, *args, **kw):
+        s = peer(self.endpoint, *args, **kw)
+        self.peers.append(s)
+        return s
+
+    def close(self):
+        for s in self.peers:
+            s.close()
+        self.link.close()
+
+
+def wait_for(cond, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def put_path_until_accepted(link, session, seq, timeout=5.0):
+    """Publish until the daemon accepts one (the subscription needs a moment to propagate)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        session.put(f"{NS}/plan/path", path_to_message(X, Y, seq, time.time()))
+        if wait_for(lambda: link.accepted > 0, 0.2):
+            return True
+    return False
+
+
+@pytest.fixture
+def secured(tmp_path):
+    d = Daemon(acl_copy(tmp_path))
+    yield d
+    d.close()
+
+
+def test_only_the_planner_may_put_a_path(secured, tmp_path):
+    d = secured
+    intruder = d.peer("observer", USERS["observer"], tmp_path=tmp_path)
+    planner = d.peer("planner", USERS["planner"], tmp_path=tmp_path)
+    time.sleep(0.5)
+    for seq in range(100, 120):                  # the intruder, authenticated but not a planner
+        intruder.put(f"{NS}/plan/path", path_to_message(X, Y, seq, time.time()))
+        time.sleep(0.01)
+    time.sleep(0.5)
+    assert d.link.accepted == 0 and d.link.take_path() is None
+    assert d.link.rejected_counts() == {}        # denied inside Zenoh: the subscriber never saw it
+    assert put_path_until_accepted(d.link, planner, seq=1)
+    seq, path, _ = d.link.take_path()
+    assert seq == 1 and len(path.x) == len(X)
+
+
+def test_unauthenticated_or_wrong_password_peers_cannot_connect(secured, tmp_path):
+    d = secured
+    observer = d.peer("observer", USERS["observer"], tmp_path=tmp_path)
+    outsiders = [d.peer(tmp_path=tmp_path), d.peer("planner", "wrong-password", tmp_path=tmp_path)]
+    got = {id(s): 0 for s in [observer] + outsiders}
+
+    def counter(s):
+        def cb(_sample):
+            got[id(s)] += 1
+        return cb
+
+    subs = [s.declare_subscriber(f"{NS}/telemetry", counter(s)) for s in [observer] + outsiders]
+    time.sleep(0.5)
+    for i in range(20):
+        d.link.publish_telemetry({"cycle": i})
+        time.sleep(0.02)
+    assert wait_for(lambda: got[id(observer)] >= 15)
+    assert [got[id(s)] for s in outsiders] == [0, 0]
+    assert len(list(observer.liveliness().get(f"{NS}/status", timeout=2.0))) == 1
+    for s in outsiders:
+        assert list(s.liveliness().get(f"{NS}/status", timeout=0.5)) == []
+        s.put(f"{NS}/plan/path", path_to_message(X, Y, 7, time.time()))
+    time.sleep(0.3)
+    assert d.link.accepted == 0
+    for s in subs:
+        s.undeclare()
+
+
+def test_without_the_acl_the_same_intruder_is_accepted(tmp_path):
+    """The control case: it is the access control, not the setup, that keeps the intruder out."""
+    d = Daemon("")
+    try:
+        intruder = d.peer(tmp_path=tmp_path)
+        assert put_path_until_accepted(d.link, intruder, seq=100)
+    finally:
+        d.close()
+
+
+def test_a_missing_or_invalid_zenoh_config_file_is_a_clear_error(tmp_path):
+    with pytest.raises(ZenohUnavailable, match="no such file"):
+        open_session(ZenohConfig(config_file=str(tmp_path / "absent.json5")))
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ access_control: { enabled: 3 } }")
+    with pytest.raises(ZenohUnavailable, match="bad.json5"):
+        open_session(ZenohConfig(config_file=str(bad), multicast_scouting=False))
