@@ -156,7 +156,8 @@ def _triu_pattern(n):
 
 
 def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
-    """Solve the same captured QPs with PIQP (dense, sparse), OSQP (warm), DAQP, Clarabel."""
+    """Solve the same captured QPs with the production path (staged, PIQP dense), PIQP on the full QP
+    (dense, sparse), OSQP (warm), DAQP, Clarabel; differences are from the production answers."""
     from scipy import sparse
     n = qps[0][0].shape[0]
     g_dense = np.asfortranarray(np.tril(np.ones((n, n))))
@@ -186,7 +187,15 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
         s.settings.eps_rel = mpc_cfg.eps_rel
         s.settings.preconditioner_iter = mpc_cfg.preconditioner_iter
 
-    # PIQP dense: the production path (setup once, update + solve)
+    # the production path: MpcController.solve_qp (unconstrained, rate bounds, full; PIQP dense)
+    def staged(ctrl, q, i):
+        h, g, hl, hu, xl, xu, _ = q
+        ctrl.hessian[:], ctrl.gradient[:], ctrl.h_l[:], ctrl.h_u[:], ctrl.x_l[:], ctrl.x_u[:] = h, g, hl, hu, xl, xu
+        res = ctrl.solve_qp()
+        return ctrl.last_du.copy() if res.ok else None
+    record("piqp_staged", staged, lambda: MpcController(mpc_cfg))
+
+    # PIQP dense on the full QP every time (setup once, update + solve)
     def dense(state, q, i):
         h, g, hl, hu, xl, xu, _ = q
         if state[0] is None:
@@ -377,11 +386,13 @@ def format_report(r: dict) -> str:
     lines += ["", f"allocations: peak {a['peak_bytes_per_cycle_p50'] / 1024:.1f} KiB per cycle (p50), "
                   f"{a['peak_bytes_per_cycle_max'] / 1024:.1f} KiB max; gc: {g['collections']} collections, "
                   f"max pause {g['max_pause_us']:.0f} us (interpreter default; the daemon freezes gc)", "",
-              f"{'solver (same QPs)':<22s}{'p50 us':>10s}{'p99 us':>10s}{'max|dx|':>12s}{'vs piqp':>10s}"]
-    base = r["solvers"]["piqp_dense"]["p50_us"]
+              f"{'solver (same QPs)':<22s}{'p50 us':>10s}{'p99 us':>10s}{'max|dx|':>12s}{'p50 vs':>10s}{'p99 vs':>10s}",
+              f"{'':<22s}{'':>10s}{'':>10s}{'from staged':>12s}{'staged':>10s}{'staged':>10s}"]
+    base = r["solvers"]["piqp_staged"]
     for name, s in r["solvers"].items():
         diff = f"{s['max_abs_diff']:.1e}" if s["max_abs_diff"] is not None else "-"
-        lines.append(f"{name:<22s}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{diff:>12s}{s['p50_us'] / base:>9.2f}x"
+        lines.append(f"{name:<22s}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{diff:>12s}"
+                     f"{s['p50_us'] / base['p50_us']:>9.2f}x{s['p99_us'] / base['p99_us']:>9.2f}x"
                      + (f"  ({s['failures']} failed)" if s["failures"] else ""))
     if "horizon_scaling" in r:
         lines += ["", f"{'horizon N_p = N_c':<22s}{'build us':>10s}{'dense us':>10s}{'sparse us':>10s}"]

@@ -112,8 +112,8 @@ class MpcConfig(_Section):
     eps_abs: float = Field(1e-7, gt=0, le=1e-2, description="PIQP absolute tolerance")
     eps_rel: float = Field(1e-7, gt=0, le=1e-2, description="PIQP relative tolerance")
     preconditioner_iter: int = Field(
-        0, ge=0, le=100, description="PIQP Ruiz equilibration passes; measured (pathtrackd bench): 0 is 1.8x "
-                                     "faster on our well-scaled QPs and closer to the exact solution")
+        10, ge=0, le=100, description="PIQP Ruiz equilibration passes; 0 was 1.8x faster on the double lane "
+                                      "change but reached the iteration cap on 1 of 300 random hard QPs")
 
     @model_validator(mode="after")
     def _horizons(self) -> "MpcConfig":

@@ -18,7 +18,7 @@ def test_bench_json_shape():
     assert set(r["stages"]) == {"decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve",
                                 "compensator_limiter", "encode", "telemetry"}
     assert all(keys <= set(v) for v in r["stages"].values())
-    assert {"piqp_dense", "piqp_sparse", "osqp_warm"} <= set(r["solvers"])
+    assert {"piqp_staged", "piqp_dense", "piqp_sparse", "osqp_warm"} <= set(r["solvers"])
     for name, s in r["solvers"].items():
         assert {"p50_us", "p99_us", "max_abs_diff"} <= set(s) and s["failures"] == 0
         assert s["max_abs_diff"] < 1e-4, name                      # the same solution, within tolerance

@@ -66,15 +66,26 @@ def test_unconstrained_equals_closed_form(reference):
 
 
 def kkt_residuals(ctrl, res):
-    r = ctrl._solver.result
-    x = r.x
+    """KKT residuals of the full QP at the answer, with the multipliers of the stage that gave it."""
+    x = ctrl.last_du
+    n = x.size
+    zero = np.zeros(n)
+    if res.stage == "unconstrained":
+        z_l = z_u = z_bl = z_bu = zero
+    elif res.stage == "rate_bounds":
+        r = ctrl._rate_solver.result
+        z_l = z_u = zero
+        z_bl, z_bu = r.z_bl, r.z_bu
+    else:
+        r = ctrl._solver.result
+        z_l, z_u, z_bl, z_bu = r.z_l, r.z_u, r.z_bl, r.z_bu
     g = ctrl._tril
-    stat = ctrl.hessian @ x + ctrl.gradient + g.T @ (r.z_u - r.z_l) + (r.z_bu - r.z_bl)
+    stat = ctrl.hessian @ x + ctrl.gradient + g.T @ (z_u - z_l) + (z_bu - z_bl)
     gx = g @ x
-    comp = np.concatenate([r.z_l * (gx - ctrl.h_l), r.z_u * (ctrl.h_u - gx),
-                           r.z_bl * (x - ctrl.x_l), r.z_bu * (ctrl.x_u - x)])
+    comp = np.concatenate([z_l * (gx - ctrl.h_l), z_u * (ctrl.h_u - gx),
+                           z_bl * (x - ctrl.x_l), z_bu * (ctrl.x_u - x)])
     primal = np.concatenate([ctrl.h_l - gx, gx - ctrl.h_u, ctrl.x_l - x, x - ctrl.x_u])
-    duals = np.concatenate([r.z_l, r.z_u, r.z_bl, r.z_bu])
+    duals = np.concatenate([z_l, z_u, z_bl, z_bu])
     return np.abs(stat).max(), np.abs(comp).max(), primal.max(), duals.min()
 
 
@@ -92,19 +103,22 @@ def osqp_solution(ctrl):
 
 
 CASES = {
-    # name: (xi0, curvature, bounds, which constraint kinds must be active)
-    "inactive": (np.array([0.005, 0.0, 0.0, 0.0, 0.0]), 0.0, Bounds(-0.36, 0.36, 0.0036), set()),
-    "rate_active": (np.array([2.0, 0.0, 0.2, 0.0, 0.0]), 0.0, Bounds(-0.36, 0.36, 0.0036), {"rate"}),
-    "angle_active": (np.array([0.0, 0.0, 0.0, 0.0, 0.02]), 1 / 25.0, Bounds(-0.03, 0.03, 0.05), {"angle"}),
+    # name: (xi0, curvature, bounds, which constraint kinds must be active, the stage that answers)
+    "inactive": (np.array([0.005, 0.0, 0.0, 0.0, 0.0]), 0.0, Bounds(-0.36, 0.36, 0.0036), set(), "unconstrained"),
+    "rate_active": (np.array([2.0, 0.0, 0.2, 0.0, 0.0]), 0.0, Bounds(-0.36, 0.36, 0.0036), {"rate"},
+                    "rate_bounds"),
+    "angle_active": (np.array([0.0, 0.0, 0.0, 0.0, 0.02]), 1 / 25.0, Bounds(-0.03, 0.03, 0.05), {"angle"},
+                     "full"),
 }
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_kkt_and_second_solver(case):
-    xi0, kappa, bounds, active = CASES[case]
+    xi0, kappa, bounds, active, stage = CASES[case]
     ctrl, model, cfg = make(speed=13.89)
     res = ctrl.solve(xi0, model, np.full(cfg.prediction_horizon + 1, kappa), bounds)
     assert res.ok, res.status
+    assert res.stage == stage
     stat, comp, primal, dual_min = kkt_residuals(ctrl, res)
     assert stat < 1e-6 and comp < 1e-7 and primal < 1e-8 and dual_min >= -1e-9
     x = ctrl.last_du
@@ -144,3 +158,35 @@ def test_resolve_with_update_matches_fresh_setup():
     rb = b.solve(xi, model, kappa, Bounds(-0.3, 0.3, 0.003))      # via setup()
     assert ra.ok and rb.ok
     np.testing.assert_allclose(a.last_du, b.last_du, atol=1e-8)
+
+
+def test_staged_solve_equals_an_independent_solver_on_random_problems():
+    """Random states, curvatures and bounds: every answer equals OSQP's on the full QP."""
+    rng = np.random.default_rng(11)
+    ctrl, _, cfg = make()
+    seen = set()
+    for _ in range(60):
+        model = ErrorModel(PARAMS, 0.01).build(rng.uniform(2700, 4400), rng.uniform(2.0, 30.0))
+        size = rng.choice([0.01, 1.0])         # small errors: mostly no constraint binds
+        xi0 = np.array([rng.normal(0, 0.5), rng.normal(0, 0.3), rng.normal(0, 0.05), rng.normal(0, 0.05),
+                        rng.uniform(-0.04, 0.04)]) * size
+        kappa = np.full(cfg.prediction_horizon + 1, rng.uniform(-0.05, 0.05) * size)
+        bound = rng.uniform(0.03, 0.36)
+        res = ctrl.solve(xi0, model, kappa, Bounds(-bound, bound, rng.uniform(0.001, 0.01)))
+        assert res.ok, res.status
+        seen.add(res.stage)
+        np.testing.assert_allclose(ctrl.last_du, osqp_solution(ctrl), atol=5e-6)
+    assert seen == set(MpcController.STAGES)
+
+
+def test_after_an_angle_bound_binds_the_next_cycle_starts_with_the_full_qp():
+    ctrl, model, cfg = make(speed=13.89)
+    cases = {k: (xi, np.full(cfg.prediction_horizon + 1, kap), b) for k, (xi, kap, b, _, _) in CASES.items()}
+    assert ctrl.solve(*_args(cases["angle_active"], model)).stage == "full"
+    assert ctrl.solve(*_args(cases["inactive"], model)).stage == "full"           # started there
+    assert ctrl.solve(*_args(cases["inactive"], model)).stage == "unconstrained"  # no angle bound touched
+
+
+def _args(case, model):
+    xi, kappa, bounds = case
+    return xi, model, kappa, bounds

@@ -5,7 +5,15 @@ Prediction over N_p steps: Xi = f + Theta dU, f the free response (initial state
 the previewed path yaw rate). Cost sum_j |xi_j - xi_ref_j|^2_Q + R sum du^2, as the
 PIQP problem  min 1/2 dU' P dU + c' dU  s.t.  x_l <= dU <= x_u (rate),
 h_l <= L dU <= h_u (angle, L lower-triangular ones).
-``piqp.DenseSolver`` is set up once and re-solved with ``update`` every cycle.
+
+Solved exactly, in stages from the most relaxed problem up (``MpcController.solve_qp``):
+the unconstrained minimiser (one linear solve), then PIQP with the rate bounds only,
+then PIQP with every constraint. A relaxed solution that satisfies the constraints it
+left out is the optimum of the full QP (it is feasible there, and no feasible point
+does better), so the answer is the same as solving the full QP every cycle, only
+cheaper when constraints are inactive (measured: ``pathtrackd bench``). After a cycle
+that needed the full QP, the next starts there. Each ``piqp.DenseSolver`` is set up
+once and re-solved with ``update``.
 """
 
 from __future__ import annotations
@@ -24,8 +32,9 @@ class LateralResult:
 
     du: float
     status: str          # "solved", a PIQP status name, or "lqr"
-    iterations: int
+    iterations: int      # PIQP iterations, all stages of this cycle
     ok: bool             # False: must not be applied (the caller falls back)
+    stage: str = ""      # MPC: the problem that gave the answer, one of MpcController.STAGES
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,6 +99,8 @@ class Prediction:
 class MpcController:
     """MPC with PIQP; ``solve`` returns the first increment of the optimal sequence."""
 
+    STAGES = ("unconstrained", "rate_bounds", "full")
+
     def __init__(self, cfg):
         self.cfg = cfg
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon)
@@ -100,7 +111,10 @@ class MpcController:
         nc = cfg.control_horizon
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
-        self._solver: piqp.DenseSolver | None = None
+        self._solver: piqp.DenseSolver | None = None       # the full QP
+        self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
+        self._start_full = False
+        self._tol = cfg.eps_abs
         self.stage_hook = None              # optional stage_hook(name), see PathTracker
         self.last_du = np.zeros(nc)
         # last problem, kept for diagnostics and tests
@@ -149,32 +163,80 @@ class MpcController:
     def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> LateralResult:
         """First increment of the optimal sequence; ``ok`` False on any non-solved status."""
         self.build_qp(xi0, model, curvature, bounds)
-        if self._solver is None:
+        if self.stage_hook:
+            self.stage_hook("qp_setup_update")
+        res = self.solve_qp()
+        if self.stage_hook:
+            self.stage_hook("qp_solve")
+        return res
+
+    def solve_qp(self) -> LateralResult:
+        """Solve the QP held in ``hessian``, ``gradient`` and the bounds, relaxed stages first."""
+        iters = 0
+        if not self._start_full:
+            try:
+                x = np.linalg.solve(self.hessian, -self.gradient)
+            except np.linalg.LinAlgError:       # only with a broken Hessian; PIQP will say so
+                x = None
+            if x is not None and self._within_rate(x) and self._within_angle(x):
+                return self._accept(x, 0, "unconstrained")
+            x, name, n = self._piqp(False)
+            iters += n
+            if x is not None and self._within_angle(x):
+                return self._accept(x, iters, "rate_bounds")
+        x, name, n = self._piqp(True)
+        iters += n
+        if x is None:
+            self.reset()
+            return LateralResult(0.0, name, iters, False, "full")
+        self._start_full = True
+        lx = np.cumsum(x)
+        if np.all(lx - self.h_l > self._tol) and np.all(self.h_u - lx > self._tol):
+            self._start_full = False            # no angle bound touched: relaxed stages again
+        return self._accept(x, iters, "full")
+
+    def _within_rate(self, x: np.ndarray) -> bool:
+        return bool(np.all(x >= self.x_l) and np.all(x <= self.x_u))
+
+    def _within_angle(self, x: np.ndarray) -> bool:
+        lx = np.cumsum(x)
+        return bool(np.all(lx >= self.h_l - self._tol) and np.all(lx <= self.h_u + self._tol))
+
+    def _accept(self, x: np.ndarray, iters: int, stage: str) -> LateralResult:
+        self.last_du[:] = x
+        return LateralResult(float(x[0]), "solved", iters, True, stage)
+
+    def _piqp(self, full: bool):
+        """PIQP on the full QP or the rate-bounded relaxation: ``(x or None, status, iterations)``."""
+        s = self._solver if full else self._rate_solver
+        if s is None:
             s = piqp.DenseSolver()
             s.settings.max_iter = self.cfg.max_iterations
             s.settings.eps_abs = self.cfg.eps_abs
             s.settings.eps_rel = self.cfg.eps_rel
             s.settings.preconditioner_iter = self.cfg.preconditioner_iter
-            s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
-            self._solver = s
+            if full:
+                s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
+                self._solver = s
+            else:
+                s.setup(self.hessian, self.gradient, None, None, None, None, None, self.x_l, self.x_u)
+                self._rate_solver = s
+        elif full:
+            s.update(P=self.hessian, c=self.gradient, h_l=self.h_l, h_u=self.h_u, x_l=self.x_l, x_u=self.x_u)
         else:
-            self._solver.update(P=self.hessian, c=self.gradient, h_l=self.h_l, h_u=self.h_u,
-                                x_l=self.x_l, x_u=self.x_u)
-        mark = self.stage_hook
-        if mark:
-            mark("qp_setup_update")
-        status = self._solver.solve()
-        if mark:
-            mark("qp_solve")
-        res = self._solver.result
-        name = _status_name(status)
-        ok = name == "solved" and bool(np.all(np.isfinite(res.x)))
-        if ok:
-            self.last_du[:] = res.x
-            return LateralResult(float(res.x[0]), name, int(res.info.iter), True)
-        self.reset()
-        return LateralResult(0.0, name, int(res.info.iter), False)
+            s.update(P=self.hessian, c=self.gradient, x_l=self.x_l, x_u=self.x_u)
+        name = _status_name(s.solve())
+        res = s.result
+        n = int(res.info.iter)
+        if name == "solved" and np.all(np.isfinite(res.x)):
+            return res.x, name, n
+        if full:
+            self._solver = None
+        else:
+            self._rate_solver = None
+        return None, name, n
 
     def reset(self) -> None:
-        """Drop the solver's internal state; the next solve sets it up afresh (Autoware)."""
-        self._solver = None
+        """Drop the solvers' internal state; the next solve sets them up afresh (Autoware)."""
+        self._solver = self._rate_solver = None
+        self._start_full = False
