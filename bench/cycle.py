@@ -329,6 +329,50 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
     return out
 
 
+def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
+    """Longest pause of a 1 ms ticker on the main thread while paths are validated elsewhere.
+
+    ``thread``: ``parse_path`` on another thread of this interpreter (as Zenoh's thread
+    would); ``process``: :class:`PathWorker`, the daemon's default. Milliseconds.
+    """
+    import threading
+
+    from drivers.path_message import parse_path, path_to_message
+    from drivers.path_worker import PathWorker
+
+    out = {}
+    for n in points:
+        msg = path_to_message(np.arange(n) * 0.5, np.zeros(n), 1, 0.0, 10.0)
+        for mode in ("thread", "process"):
+            done = threading.Event()
+            answers = []
+            worker = PathWorker(len(msg) + 1, 1.0, lambda a, t: answers.append(a)) if mode == "process" else None
+
+            def feed():
+                for _ in range(messages):
+                    if worker is not None:
+                        worker.submit(msg, 0.0)
+                    else:
+                        answers.append(parse_path(msg, len(msg) + 1, 1.0))
+                while len(answers) < messages:
+                    time.sleep(0.001)
+                done.set()
+
+            time.sleep(0.2)
+            feeder = threading.Thread(target=feed)
+            worst, last = 0.0, time.perf_counter()
+            feeder.start()
+            while not done.is_set():
+                time.sleep(0.001)
+                now = time.perf_counter()
+                worst, last = max(worst, now - last), now
+            feeder.join()
+            if worker is not None:
+                worker.close()
+            out[f"{mode}_{n}"] = {"max_stall_ms": 1e3 * worst, "points": n, "mode": mode, "messages": messages}
+    return out
+
+
 def sim_speed() -> dict:
     from sim.runner import CONTROLLERS, RunOptions, run
     out = {}
@@ -369,6 +413,7 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
         }
         if with_scaling:
             out["horizon_scaling"] = horizon_scaling(bench)
+        out["path_stall"] = path_stall()
         if with_sim:
             out["sim_speed"] = sim_speed()
         out["machine"] = machine()
@@ -398,6 +443,10 @@ def format_report(r: dict) -> str:
         lines += ["", f"{'horizon N_p = N_c':<22s}{'build us':>10s}{'dense us':>10s}{'sparse us':>10s}"]
         for n, h in r["horizon_scaling"].items():
             lines.append(f"{n:<22s}{h['build_p50_us']:>10.1f}{h['piqp_dense_p50_us']:>10.1f}{h['piqp_sparse_p50_us']:>10.1f}")
+    if "path_stall" in r:
+        lines += ["", "longest pause of a 1 ms ticker on the main thread while paths are validated: " + ", ".join(
+            f"{v['messages']} x {v['points']} points on a {v['mode']} {v['max_stall_ms']:.1f} ms"
+            for v in r["path_stall"].values())]
     if "sim_speed" in r:
         lines += ["", "simulator, pathtrackd sim dlc: " + ", ".join(
             f"{c} {s['real_time_factor']:.1f}x real time" for c, s in r["sim_speed"].items())]

@@ -193,6 +193,9 @@ class ZenohConfig(_Section):
                            description="key prefix; empty = pathtrack/<vehicle.id>")
     telemetry_every_n_cycles: int = Field(10, ge=1, le=1000, description="telemetry decimation (1 = every cycle)")
     path_max_bytes: int = Field(2 * 1024 * 1024, ge=1024, le=16 * 1024 * 1024, description="largest path payload")
+    path_parser: Literal["process", "thread"] = Field(
+        "process", description="where path messages are validated: a child process (a large path never holds the "
+                               "loop's interpreter) or Zenoh's thread")
     config_file: str = Field("", description="Zenoh JSON5 file loaded first (authentication, access control, TLS); "
                                              "mode, endpoints and scouting above override it; empty = none; a "
                                              "bare name (no '/') is one of the files shipped in config/, e.g. "

@@ -44,7 +44,8 @@ def run_daemon(cfg: Config) -> int:
         bus.shutdown()
         return _fail(str(err))
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
-    link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m)
+    link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
+                     path_parser=cfg.zenoh.path_parser)
     notifier = Notifier()
     writer = StateWriter(cfg.daemon.state_file) if cfg.daemon.state_file else None
     loop = ControlLoop(cfg, can_link, link, notifier, state_writer=writer)

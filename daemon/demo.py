@@ -111,7 +111,8 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
     daemon_session = zenoh.open(zenoh_config("peer", [], cfg.zenoh.listen, False))
     planner_session = zenoh.open(zenoh_config("peer", cfg.zenoh.listen, [], False))
     can_link = ChassisCan(daemon_bus, db, cfg.can.input_timeout_s)
-    link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m)
+    link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
+                     path_parser=cfg.zenoh.path_parser)
     loop = ControlLoop(cfg, can_link, link, Notifier(""))
     loop.warm_up()
     vehicle = VirtualVehicle(cfg, vehicle_bus, EPISODES[0], db=db)

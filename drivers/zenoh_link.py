@@ -1,8 +1,11 @@
 """Zenoh side of the daemon: path in, telemetry out, liveliness token (INTERFACES.md §2).
 
-The subscriber callback runs on Zenoh's thread: it validates the message there and
-hands a ready :class:`ReferencePath` over through a one-slot mailbox (a swap under a
-lock held for microseconds), so the control loop never waits on Zenoh.
+The subscriber callback runs on Zenoh's thread. With ``path_parser = "process"`` (the
+default) it passes the raw payload to a :class:`~drivers.path_worker.PathWorker`
+process, which validates it away from the loop's interpreter; with ``"thread"`` it
+validates there and then. Either way a ready :class:`ReferencePath` is handed over
+through a one-slot mailbox (a swap under a lock held for microseconds), so the control
+loop never waits on Zenoh or on a large path.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from pathlib import Path
 import zenoh
 
 from .path_message import PathRejected, parse_path
+from .path_worker import PathWorker
 
 
 class ZenohUnavailable(RuntimeError):
@@ -65,7 +69,7 @@ def open_session(zcfg) -> zenoh.Session:
 
 class ZenohLink:
     def __init__(self, session: zenoh.Session, namespace: str, path_max_bytes: int, curvature_smoothing_m: float,
-                 clock=time.monotonic):
+                 clock=time.monotonic, path_parser: str = "process"):
         self.session = session
         self._clock = clock                     # arrival stamps: the loop's clock
         self.namespace = namespace
@@ -76,23 +80,37 @@ class ZenohLink:
         self._last_seq: int | None = None
         self.rejected: Counter[str] = Counter()
         self.accepted = 0
+        if path_parser not in ("process", "thread"):
+            raise ValueError(f"path_parser {path_parser!r}: expected 'process' or 'thread'")
+        self._worker = PathWorker(path_max_bytes, curvature_smoothing_m, self._on_answer) \
+            if path_parser == "process" else None
         self._pub = session.declare_publisher(f"{namespace}/telemetry")
         self._token = session.liveliness().declare_token(f"{namespace}/status")
         self._sub = session.declare_subscriber(f"{namespace}/plan/path", self._on_path)
 
     def _on_path(self, sample) -> None:
         arrival = self._clock()
+        payload = sample.payload.to_bytes()
+        if self._worker is not None and len(payload) <= self._max_bytes:
+            self._worker.submit(payload, arrival)
+            return
         try:
-            seq, path = parse_path(sample.payload.to_bytes(), self._max_bytes, self._smoothing)
+            seq, path = parse_path(payload, self._max_bytes, self._smoothing)
         except PathRejected as err:
-            with self._lock:
-                self.rejected[err.reason] += 1
+            self._on_answer(("rejected", err.reason), arrival)
             return
         except Exception:                       # never let a callback die
-            with self._lock:
-                self.rejected["internal"] += 1
+            self._on_answer(("rejected", "internal"), arrival)
             return
+        self._on_answer(("ok", seq, path), arrival)
+
+    def _on_answer(self, answer: tuple, arrival: float) -> None:
+        """One validation result: count a rejection, or post the path unless its seq repeats."""
         with self._lock:
+            if answer[0] != "ok":
+                self.rejected[answer[1]] += 1
+                return
+            _, seq, path = answer
             if seq == self._last_seq:           # a repeat; a lower seq is a restarted publisher
                 self.rejected["repeated_seq"] += 1
                 return
@@ -119,6 +137,8 @@ class ZenohLink:
                 obj.undeclare()
             except Exception:
                 pass
+        if self._worker is not None:
+            self._worker.close()
         try:
             self.session.close()
         except Exception:

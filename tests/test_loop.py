@@ -41,7 +41,8 @@ class Harness:
         self.spy = can.Bus(interface="virtual", channel=chan)
         self.s1 = zenoh.open(zenoh_config("peer", [], self.cfg.zenoh.listen, False))
         self.s2 = zenoh.open(zenoh_config("peer", self.cfg.zenoh.listen, [], False))
-        self.link = ZenohLink(self.s1, self.cfg.namespace, self.cfg.zenoh.path_max_bytes, 1.0, clock=clock)
+        self.link = ZenohLink(self.s1, self.cfg.namespace, self.cfg.zenoh.path_max_bytes, 1.0, clock=clock,
+                              path_parser=self.cfg.zenoh.path_parser)
         self.loop = ControlLoop(self.cfg, ChassisCan(self.dbus, DB, self.cfg.can.input_timeout_s), self.link,
                                 Notifier(""), clock=time.perf_counter)
         self.vehicle = VirtualVehicle(self.cfg, self.vbus, scenario, db=DB)

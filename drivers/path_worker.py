@@ -1,0 +1,138 @@
+"""Path validation in a separate process, so that a large path never stalls the control loop.
+
+``json.loads`` decodes a whole message in one C call that holds the interpreter lock
+(about 0.9 us per point here: 18 ms for 20,000 points), and no switch interval can
+interrupt it. Here the Zenoh thread only hands the raw bytes to a child process over a
+pipe; the child validates (``parse_path``) and sends back the ready
+:class:`~daemon.core.path.ReferencePath`, whose unpickling costs the parent ~70 us for
+3,000 points. Results come back in submission order, each with the arrival time the
+parent stamped.
+
+The child is started with ``spawn`` (a fresh interpreter: no Zenoh threads, no locked
+memory, no real-time priority inherited). It ignores SIGINT (Ctrl-C reaches the whole
+process group; the daemon decides) and exits when its request pipe closes, so it never
+outlives the daemon; two one-way pipes, so that closing the request side ends the child
+even while the reader thread waits on the answers. If it dies, the messages in flight
+are counted as ``parser_crash`` and a new child is started for the next message.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import signal
+import threading
+from collections import deque
+
+from .path_message import PathRejected, parse_path
+
+log = logging.getLogger("pathtrackd")
+
+
+def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
+    """The child: validate each payload, answer ("ok", seq, path) or ("rejected", reason)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
+        try:
+            payload = requests.recv_bytes()
+        except (EOFError, OSError):
+            return
+        try:
+            seq, path = parse_path(payload, max_bytes, smoothing_m)
+            answer = ("ok", seq, path)
+        except PathRejected as err:
+            answer = ("rejected", err.reason)
+        except Exception:                       # never let one message end the service
+            answer = ("rejected", "internal")
+        try:
+            answers.send(answer)
+        except (BrokenPipeError, OSError):
+            return
+
+
+class PathWorker:
+    """Validates path payloads in a child process and calls ``on_result`` on a reader thread.
+
+    ``on_result(answer, arrival)``: ``answer`` is ``("ok", seq, path)`` or
+    ``("rejected", reason)``; ``arrival`` the value passed to :meth:`submit`.
+    """
+
+    def __init__(self, max_bytes: int, smoothing_m: float, on_result):
+        self._max_bytes = max_bytes
+        self._smoothing_m = smoothing_m
+        self._on_result = on_result
+        self._ctx = multiprocessing.get_context("spawn")
+        self._send_lock = threading.Lock()
+        self._closing = False
+        self.restarts = 0
+        self._start()
+
+    def _start(self) -> None:
+        req_r, req_w = self._ctx.Pipe(duplex=False)
+        ans_r, ans_w = self._ctx.Pipe(duplex=False)
+        self._proc = self._ctx.Process(target=_serve, args=(req_r, ans_w, self._max_bytes, self._smoothing_m),
+                                       name="pathtrackd-path-worker", daemon=True)
+        self._proc.start()
+        req_r.close()
+        ans_w.close()
+        self._conn = req_w
+        self._in_flight: deque = deque()
+        self._reader = threading.Thread(target=self._read, args=(ans_r, self._in_flight),
+                                        name="path-worker-reader", daemon=True)
+        self._reader.start()
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid
+
+    def submit(self, payload: bytes, arrival: float) -> None:
+        """Queue one payload (called on Zenoh's thread; blocks only while the pipe is full)."""
+        with self._send_lock:
+            if self._closing:
+                return
+            if not self._proc.is_alive():
+                self._restart()
+            self._in_flight.append(arrival)
+            try:
+                self._conn.send_bytes(payload)
+            except (BrokenPipeError, OSError):
+                pass                            # the reader counts it as parser_crash
+
+    def _restart(self) -> None:
+        self.restarts += 1
+        log.warning("path worker (pid %s) exited with %s; starting a new one", self._proc.pid, self._proc.exitcode)
+        try:
+            self._conn.close()
+        except OSError:
+            pass
+        self._reader.join(timeout=1.0)
+        lost = self._in_flight                  # sent after the old reader's last look
+        while lost:
+            self._on_result(("rejected", "parser_crash"), lost.popleft())
+        self._start()
+
+    def _read(self, conn, in_flight: deque) -> None:
+        while True:
+            try:
+                answer = conn.recv()
+            except (EOFError, OSError):
+                break
+            arrival = in_flight.popleft() if in_flight else None
+            self._on_result(answer, arrival)
+        conn.close()
+        if not self._closing:                   # the child died: what it held is lost
+            while in_flight:
+                self._on_result(("rejected", "parser_crash"), in_flight.popleft())
+
+    def close(self) -> None:
+        with self._send_lock:
+            self._closing = True
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout=1.0)
+        self._reader.join(timeout=1.0)

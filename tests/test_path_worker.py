@@ -1,0 +1,88 @@
+"""Path validation in a child process (drivers/path_worker.py): a real spawned process and pipes."""
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+
+from drivers.path_message import path_to_message
+from drivers.path_worker import PathWorker
+
+X = np.arange(50) * 0.5
+Y = np.zeros(50)
+
+
+class Collector:
+    def __init__(self):
+        self.items = []
+        self.cond = threading.Condition()
+
+    def __call__(self, answer, arrival):
+        with self.cond:
+            self.items.append((answer, arrival))
+            self.cond.notify_all()
+
+    def wait(self, n, timeout=20.0):
+        with self.cond:
+            assert self.cond.wait_for(lambda: len(self.items) >= n, timeout), self.items
+        return self.items
+
+
+def test_answers_in_order_with_their_arrival_stamps():
+    got = Collector()
+    w = PathWorker(2 * 1024 * 1024, 1.0, got)
+    try:
+        assert w.pid != os.getpid()
+        w.submit(path_to_message(X, Y, 1, 0.0), 10.0)
+        w.submit(b"{not json", 11.0)
+        w.submit(path_to_message(X, Y, 2, 0.0).replace(b'"x": 1.0', b'"x": NaN'), 12.0)
+        w.submit(b'{"schema": "pathtrack.path/9"}', 13.0)
+        items = got.wait(4)
+        assert [a for _, a in items] == [10.0, 11.0, 12.0, 13.0]
+        (ok, seq, path), _ = items[0]
+        assert ok == "ok" and seq == 1 and path.x.size == 50 and abs(path.length_m - 24.5) < 1e-9
+        assert [ans for ans, _ in items[1:]] == [("rejected", "not_json"), ("rejected", "not_json"),
+                                                  ("rejected", "schema")]
+    finally:
+        w.close()
+
+
+def test_a_killed_child_is_replaced_and_nothing_is_lost_uncounted():
+    got = Collector()
+    w = PathWorker(2 * 1024 * 1024, 1.0, got)
+    try:
+        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
+        got.wait(1)
+        first = w.pid
+        os.kill(first, signal.SIGKILL)
+        w._proc.join(5.0)
+        w.submit(path_to_message(X, Y, 2, 0.0), 2.0)          # restarts the child, then parsed
+        items = got.wait(2)
+        assert w.restarts == 1 and w.pid != first
+        assert items[-1][0][:2] == ("ok", 2) and items[-1][1] == 2.0
+    finally:
+        w.close()
+
+
+def test_close_ends_the_child():
+    w = PathWorker(2 * 1024 * 1024, 1.0, Collector())
+    proc = w._proc
+    w.close()
+    assert not proc.is_alive() and proc.exitcode == 0            # left on its own, not terminated
+
+
+def test_a_message_in_flight_when_the_child_dies_is_counted_as_parser_crash():
+    got = Collector()
+    w = PathWorker(2 * 1024 * 1024, 1.0, got)
+    try:
+        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
+        got.wait(1)
+        os.kill(w.pid, signal.SIGSTOP)                          # it cannot answer ...
+        w.submit(path_to_message(X, Y, 2, 0.0), 5.0)
+        os.kill(w.pid, signal.SIGKILL)                          # ... and dies holding the message
+        items = got.wait(2)
+        assert items[1] == (("rejected", "parser_crash"), 5.0)
+    finally:
+        w.close()
