@@ -18,7 +18,6 @@ from collections import Counter
 from pathlib import Path
 
 import cantools
-from cantools.autosar.end_to_end import compute_profile2_crc
 
 FRAME_LENGTH = 8
 REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode")
@@ -45,6 +44,30 @@ def load_dbc(path: str | Path | None = None):
     if not p.is_file():
         raise FileNotFoundError(f"DBC not found: {p}")
     return cantools.database.load_file(str(p), strict=True)
+
+
+def _crc8h2f_table() -> bytes:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return bytes(table)
+
+
+_CRC8H2F = _crc8h2f_table()
+
+
+def profile2_crc(payload: bytes, data_id: int) -> int:
+    """AUTOSAR E2E profile 2 CRC (CRC-8H2F: poly 0x2F, init and final xor 0xFF) over
+    ``payload[1:]`` then the data id: the value cantools' ``compute_profile2_crc`` gives
+    (tests/test_can_codec.py), by table, ~10x cheaper than its bitwise crccheck loop."""
+    table = _CRC8H2F
+    crc = 0xFF
+    for byte in payload[1:]:
+        crc = table[crc ^ byte]
+    return table[crc ^ data_id] ^ 0xFF
 
 
 class _Frame:
@@ -96,7 +119,7 @@ class E2ECodec:
             raise FrameRejected("unknown_id", hex(frame_id))
         if len(data) != FRAME_LENGTH:
             raise FrameRejected("length", f"{f.name} has {len(data)} bytes")
-        if compute_profile2_crc(data, f.data_id) != data[0]:
+        if profile2_crc(data, f.data_id) != data[0]:
             raise FrameRejected("crc", f.name)
         counter = data[1] & 0x0F
         last = self._last_counter[frame_id]
@@ -129,6 +152,6 @@ class E2ECodec:
         values["CRC"] = 0
         values["AliveCounter"] = f.counter
         data = bytearray(f.message.encode(values, scaling=True, strict=strict))
-        data[0] = compute_profile2_crc(bytes(data), f.data_id)
+        data[0] = profile2_crc(data, f.data_id)
         f.counter = (f.counter + 1) % 16
         return f.frame_id, bytes(data)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import signal
 import threading
 from collections import deque
@@ -32,6 +33,7 @@ log = logging.getLogger("pathtrackd")
 def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
     """The child: validate each payload, answer ("ok", seq, path) or ("rejected", reason)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _leave_the_loop_alone()
     while True:
         try:
             payload = requests.recv_bytes()
@@ -48,6 +50,20 @@ def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
             answers.send(answer)
         except (BrokenPipeError, OSError):
             return
+
+
+def _leave_the_loop_alone() -> None:
+    """A worker restarted after the daemon went real-time inherits SCHED_FIFO and the loop's
+    CPU: drop both, so parsing a path can never preempt the control loop."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    try:
+        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+    except OSError:
+        pass
 
 
 class PathWorker:

@@ -127,12 +127,17 @@ class VirtualVehicle:
         self.stations: list[float] = []
         self.xy: list[tuple[float, float]] = []
         self.commands_received = 0
+        self.bus_errors = 0
         self.in_control_cycles = 0
         self.command_stamps: list[float] = []   # receive timestamps of valid commands (s)
 
     def _receive(self, now: float) -> None:
         while True:
-            msg = self.bus.recv(timeout=0.0)
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError:                 # e.g. the interface went down: counted, next step retries
+                self.bus_errors += 1
+                return
             if msg is None:
                 return
             if msg.arbitration_id != self._command_id:    # the bus carries everyone's frames
@@ -219,6 +224,7 @@ class VirtualVehicle:
             win = np.ones_like(st, dtype=bool)
         return {"scenario": self.scenario.name, "cycles": len(e), "in_control_cycles": self.in_control_cycles,
                 "commands_received": self.commands_received,
+                "bus_errors": self.bus_errors,
                 "max_lateral_error_m": float(np.abs(e[win]).max()) if e.size else None,
                 "rms_lateral_error_m": float(np.sqrt(np.mean(e[win] ** 2))) if e.size else None,
                 "max_heading_error_rad": float(np.abs(h[win]).max()) if h.size else None,

@@ -2,8 +2,10 @@
 
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from drivers.can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
+from drivers.can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc, profile2_crc
 
 DB = load_dbc()
 
@@ -104,3 +106,9 @@ def test_counter_wraps_modulo_16():
         fid, data = tx.encode("INS_POSITION", {"PosX": 1.0, "PosY": -2.0})
         rx.decode(fid, data)
     assert rx.lost == 0 and not rx.rejected
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.binary(min_size=2, max_size=8), st.integers(0, 255))
+def test_table_crc_equals_cantools_profile2(payload, data_id):
+    assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)

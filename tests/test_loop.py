@@ -239,3 +239,35 @@ def test_flood_of_paths_all_counted(h):
     while h.link.accepted + sum(h.link.rejected_counts().values()) < before + 100 and time.monotonic() - t0 < 20:
         time.sleep(0.01)
     assert h.link.accepted + sum(h.link.rejected_counts().values()) == before + 100
+
+
+class _FailingOnce:
+    """A real virtual bus whose next recv raises once, as SocketCAN's does (ENETDOWN) when the
+    interface goes down. A stand-in: the kernel's part runs in the vcan guest (test_socketcan.py)."""
+
+    def __init__(self, bus):
+        self.bus, self.fail = bus, True
+
+    def recv(self, timeout=None):
+        if self.fail:
+            self.fail = False
+            raise can.CanOperationError("Failed to receive: Network is down", 100)
+        return self.bus.recv(timeout)
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
+def test_receive_errors_are_counted_and_the_next_poll_reads_again():
+    chan = f"test-recv-error-{free_port()}"
+    rx, tx = can.Bus(interface="virtual", channel=chan), can.Bus(interface="virtual", channel=chan)
+    link = ChassisCan(_FailingOnce(rx), DB, 0.05)
+    codec = E2ECodec(DB, rx=(), tx=("CHASSIS_MOTION",))
+    try:
+        fid, data = codec.encode("CHASSIS_MOTION", {"VehicleSpeed": 5.0, "LongAccel": 0.0, "YawRate": 0.0})
+        tx.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        assert link.poll(now=1.0) == 0 and link.bus_errors == 1
+        assert link.poll(now=1.01) == 1 and link.inputs.values["CHASSIS_MOTION"]["VehicleSpeed"] == 5.0
+    finally:
+        tx.shutdown()
+        link.close()

@@ -6,7 +6,7 @@ from scipy.signal import cont2discrete, dlsim
 
 from daemon.config import Config
 from daemon.core.model import (ErrorModel, LateralParams, augment, continuous_error_model, discretize_bilinear,
-                               steady_state_cornering, steady_state_lateral_velocity)
+                               power_sequence, steady_state_cornering, steady_state_lateral_velocity)
 
 PARAMS = LateralParams.from_vehicle(Config().vehicle)
 
@@ -72,3 +72,14 @@ def test_propagate_equals_scipy_dlsim():
                      np.column_stack([u, w]), x0=x0)
     final = m.ad @ xs[-1] + m.bd * u[-1] + m.ed * w[-1]
     np.testing.assert_allclose(m.propagate(x0, u, w), final, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 14, 40, 41])
+def test_power_sequence_equals_matrix_powers(n):
+    rng = np.random.default_rng(n)
+    a = rng.normal(0, 0.4, (5, 5))
+    m = rng.normal(0, 1.0, (5, 3))
+    r = power_sequence(a, m, n)
+    assert r.shape == (n, 5, 3)
+    for j in range(n):
+        np.testing.assert_allclose(r[j], np.linalg.matrix_power(a, j) @ m, rtol=1e-10, atol=1e-12)

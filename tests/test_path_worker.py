@@ -86,3 +86,28 @@ def test_a_message_in_flight_when_the_child_dies_is_counted_as_parser_crash():
         assert items[1] == (("rejected", "parser_crash"), 5.0)
     finally:
         w.close()
+
+
+def test_a_worker_started_by_a_real_time_parent_drops_fifo_and_the_pinned_cpu():
+    if os.cpu_count() < 2:
+        import pytest
+        pytest.skip("needs two CPUs")
+    before_aff = os.sched_getaffinity(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except PermissionError:
+        import pytest
+        pytest.skip("SCHED_FIFO not permitted here")
+    try:
+        os.sched_setaffinity(0, {0})
+        w = PathWorker(2 * 1024 * 1024, 1.0, Collector())
+    finally:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(0, before_aff)
+    try:
+        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)             # answered: the child is set up
+        time.sleep(0.5)
+        assert os.sched_getscheduler(w.pid) == os.SCHED_OTHER
+        assert len(os.sched_getaffinity(w.pid)) == os.cpu_count()
+    finally:
+        w.close()

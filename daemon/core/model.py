@@ -101,14 +101,30 @@ def steady_state_cornering(a: np.ndarray, b: np.ndarray, e: np.ndarray, speed_mp
     """Equilibrium of the continuous model on constant curvature with e_d = 0.
 
     Solves rows 2 and 4 of ``A x + B delta + E V kappa = 0`` for (e_phi, delta) with
-    e_d = de_d = de_phi = 0. Returns arrays ``(e_phi_ss, delta_ss)`` of the curvatures'
-    shape: e_phi_ss is minus the steady sideslip, delta_ss the feedforward wheel angle
-    (L + K_us V^2) kappa.
+    e_d = de_d = de_phi = 0 (a 2x2 system, by Cramer's rule). Returns arrays
+    ``(e_phi_ss, delta_ss)`` of the curvatures' shape: e_phi_ss is minus the steady
+    sideslip, delta_ss the feedforward wheel angle (L + K_us V^2) kappa.
     """
-    m = np.array([[a[1, 2], b[1]], [a[3, 2], b[3]]])
-    rhs = -np.outer(np.array([e[1], e[3]]), speed_mps * np.asarray(curvature_1pm, dtype=float))
-    sol = np.linalg.solve(m, rhs)
-    return sol[0], sol[1]
+    a12, b1, a32, b3 = float(a[1, 2]), float(b[1]), float(a[3, 2]), float(b[3])
+    e1, e3 = float(e[1]), float(e[3])
+    det = a12 * b3 - b1 * a32
+    v_kappa = speed_mps * np.asarray(curvature_1pm, dtype=float)
+    return (-(b3 * e1 - b1 * e3) / det) * v_kappa, (-(a12 * e3 - a32 * e1) / det) * v_kappa
+
+
+def power_sequence(a: np.ndarray, m: np.ndarray, n: int) -> np.ndarray:
+    """``[A^0 M, A^1 M, ..., A^(n-1) M]`` as an (n, rows, cols) array, by doubling.
+
+    A, A^2, A^4, ... applied to ever longer blocks: ceil(log2 n) products instead of n.
+    """
+    x, power, k = m, a, 1
+    while k < n:                                  # x = [A^0 M, ..., A^(k-1) M] side by side
+        x = np.concatenate([x, power @ x], axis=1)
+        k *= 2
+        if k < n:
+            power = power @ power
+    cols = m.shape[1]
+    return x[:, : cols * n].reshape(m.shape[0], n, cols).transpose(1, 0, 2)
 
 
 class ErrorModel:
@@ -135,9 +151,12 @@ class ErrorModel:
         return self
 
     def propagate(self, x: np.ndarray, wheel_angles: np.ndarray, path_yaw_rates: np.ndarray) -> np.ndarray:
-        """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order."""
-        drive = np.outer(wheel_angles, self.bd) + np.outer(path_yaw_rates, self.ed)
-        ad = self.ad
-        for v in drive:
-            x = ad @ x + v
-        return x
+        """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order.
+
+        x_d = A^d x + sum_i A^(d-1-i) (B u_i + E w_i), the powers by :func:`power_sequence`.
+        """
+        d = len(wheel_angles)
+        if d == 0:
+            return np.asarray(x, dtype=float)
+        r = power_sequence(self.ad, np.column_stack([self.bd, self.ed, self.ad @ x]), d)[::-1]
+        return r[0, :, 2] + r[:, :, 0].T @ wheel_angles + r[:, :, 1].T @ path_yaw_rates

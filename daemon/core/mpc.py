@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 
-from .model import NX, NXI, ErrorModel, steady_state_cornering
+from .model import NX, NXI, ErrorModel, power_sequence, steady_state_cornering
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,9 +56,8 @@ class Prediction:
 
     Xi = free + Theta dU with Theta (NXI*N_p x N_c) the block Toeplitz matrix of A_k^(j-i) B_k
     and free_j = A_k^(j+1) xi0 + sum_{i<=j} A_k^(j-i) C_k w_i. A_k^j [B_k, C_k, A_k xi0]
-    for all j comes from doubling (A, A^2, A^4, ... applied to ever longer blocks:
-    log2(N_p) products instead of N_p); Theta is one gather from it, the disturbance
-    term a convolution.
+    for all j comes from :func:`power_sequence` (doubling); Theta is one gather from it,
+    the disturbance term one product with the Toeplitz matrix of w.
     """
 
     def __init__(self, horizon: int, control_horizon: int):
@@ -73,27 +72,26 @@ class Prediction:
         self._toeplitz = np.where(lag >= 0, lag * NXI + st, NXI * horizon).reshape(NXI * horizon, control_horizon)
         self.theta = np.zeros((NXI * horizon, control_horizon))
         self.free = np.zeros(NXI * horizon)
+        lag_w = np.arange(horizon)[:, None] - np.arange(horizon)[None, :]
+        self._w_toeplitz = np.where(lag_w >= 0, lag_w, horizon)             # W[j, l] = w[j - l]
+        self._w_padded = np.zeros(horizon + 1)
+        self._w_matrix = np.zeros((horizon, horizon))
 
     def build(self, model: ErrorModel, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> None:
         """Theta and the free response (dU = 0); ``path_yaw_rate[j]`` drives step j -> j+1."""
-        ak = model.ak
-        x = self._seed
-        x[:, 0] = model.bk
-        x[:, 1] = model.ck
-        x[:, 2] = ak @ xi0
-        power, k = ak, 1
-        while k < self.n_p:                                   # x = [A^0 M, A^1 M, ..., A^(k-1) M]
-            x = np.concatenate([x, power @ x], axis=1)
-            power = power @ power
-            k *= 2
-        r = x[:, : 3 * self.n_p].reshape(NXI, self.n_p, 3).transpose(1, 0, 2)   # r[j] = A^j M
+        seed = self._seed
+        seed[:, 0] = model.bk
+        seed[:, 1] = model.ck
+        seed[:, 2] = model.ak @ xi0
+        r = power_sequence(model.ak, seed, self.n_p)           # r[j] = A^j [B, C, A xi0]
         self._padded[:-1] = r[:, :, 0].reshape(-1)
         np.take(self._padded, self._toeplitz, out=self.theta)
+        # disturbance: free_j += sum_{i<=j} A^(j-i) C w_i = (W r_C)_j, W[j, l] = w_(j-l) (l <= j)
+        self._w_padded[:-1] = path_yaw_rate
+        np.take(self._w_padded, self._w_toeplitz, out=self._w_matrix)
         free = self.free.reshape(self.n_p, NXI)
-        free[:] = r[:, :, 2]
-        w = np.asarray(path_yaw_rate, dtype=float)
-        for st in range(NX):                                  # C_k's last entry is 0
-            free[:, st] += np.convolve(r[:, st, 1], w)[: self.n_p]
+        np.matmul(self._w_matrix, r[:, :, 1], out=free)
+        free += r[:, :, 2]
 
 
 class MpcController:
@@ -106,11 +104,12 @@ class MpcController:
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon)
         q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
                       cfg.q_heading_error_rate, cfg.q_wheel_angle])
-        self._q_stack = np.tile(q, cfg.prediction_horizon)
+        self._sqrt_q2 = np.sqrt(2.0 * np.tile(q, cfg.prediction_horizon))
         self._r = cfg.r_wheel_angle_increment
         nc = cfg.control_horizon
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
+        self._diag = np.diag_indices(nc)
         self._solver: piqp.DenseSolver | None = None       # the full QP
         self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
         self._start_full = False
@@ -143,13 +142,12 @@ class MpcController:
         curvature = np.asarray(curvature, dtype=float)
         m.build(model, xi0, model.speed_mps * curvature[:-1])
         dev = m.free - self.reference(model, curvature[1:])
-        qth = m.theta * self._q_stack[:, None]
+        w = m.theta * self._sqrt_q2[:, None]              # sqrt(2 Q) Theta
         h = self.hessian
-        np.matmul(qth.T, m.theta, out=h)
-        h[np.diag_indices_from(h)] += self._r
-        h *= 2.0
-        np.matmul(qth.T, dev, out=self.gradient)
-        self.gradient *= 2.0
+        np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
+        h[self._diag] += 2.0 * self._r
+        dev *= self._sqrt_q2
+        np.matmul(w.T, dev, out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
         # reach, so the QP stays feasible and moves u back as fast as allowed.
