@@ -333,14 +333,20 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
     """Longest pause of a 1 ms ticker on the main thread while paths are validated elsewhere.
 
     ``thread``: ``parse_path`` on another thread of this interpreter (as Zenoh's thread
-    would); ``process``: :class:`PathWorker`, the daemon's default. Milliseconds.
+    would); ``process``: :class:`PathWorker`, the daemon's default. Milliseconds, with the
+    daemon's 0.5 ms switch interval.
     """
+    import sys
     import threading
+
+    from daemon.realtime import share_gil_finely
 
     from drivers.path_message import parse_path, path_to_message
     from drivers.path_worker import PathWorker
 
     out = {}
+    interval = sys.getswitchinterval()
+    share_gil_finely()
     for n in points:
         msg = path_to_message(np.arange(n) * 0.5, np.zeros(n), 1, 0.0, 10.0)
         for mode in ("thread", "process"):
@@ -370,6 +376,7 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
             if worker is not None:
                 worker.close()
             out[f"{mode}_{n}"] = {"max_stall_ms": 1e3 * worst, "points": n, "mode": mode, "messages": messages}
+    sys.setswitchinterval(interval)
     return out
 
 

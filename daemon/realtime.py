@@ -18,8 +18,8 @@ GIL_SWITCH_INTERVAL_S = 0.0005   # the loop thread waits at most this long for a
 
 
 def share_gil_finely() -> None:
-    """Shorten CPython's thread switch interval (default 5 ms): path validation on Zenoh's
-    thread holds the interpreter for milliseconds, the control loop must not wait that long."""
+    """Shorten CPython's thread switch interval (default 5 ms): Zenoh's and the path worker's
+    reader threads must hand the interpreter back to the control loop within 0.5 ms."""
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
