@@ -78,6 +78,7 @@ def run_daemon(cfg: Config) -> int:
         notifier.stopping()
         loop.shutdown()
         summary = {**loop.stats.summary(), "deadline_misses": loop.deadline_misses,
+                   "max_command_send_gap_ms": loop.max_send_gap_s * 1e3,
                    "telemetry_skipped": loop.telemetry_skipped, "mode": loop.modes.mode,
                    "modes": [m for _, m, _ in loop.mode_log], "rejected_frames": dict(can_link.codec.rejected),
                    "rejected_paths": link.rejected_counts(), "lost_frames": can_link.codec.lost,

@@ -68,6 +68,8 @@ class ControlLoop:
         self.tracker = PathTracker(cfg)
         self.modes = ModeMachine(cfg.modes)
         self.stats = CycleStats()
+        self._last_send_at: float | None = None
+        self.max_send_gap_s = 0.0            # longest interval between two STEER_COMMAND sends
         self.cycle_index = 0
         self.deadline_misses = 0
         self.telemetry_skipped = 0
@@ -137,7 +139,11 @@ class ControlLoop:
             self.mode_log.append((now, FAULT, "internal_error"))
             log.error("output guard: non-finite command, FAULT")
         self.sw_out, self.request = angle, request
+        sent_at = self.clock()
         self.can.send_command(angle, request)
+        if self._last_send_at is not None:
+            self.max_send_gap_s = max(self.max_send_gap_s, sent_at - self._last_send_at)
+        self._last_send_at = sent_at
 
         self.faults = self._faults(stale, path_age, state)
         if self.cycle_index % self._status_every == 0:

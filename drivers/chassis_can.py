@@ -8,6 +8,7 @@ Times are the caller's monotonic clock (seconds); this module never reads a cloc
 from __future__ import annotations
 
 import math
+import socket
 
 import can
 
@@ -26,9 +27,23 @@ class BusUnavailable(RuntimeError):
 
 def open_bus(interface: str, channel: str, options: dict | None = None) -> can.BusABC:
     try:
-        return can.Bus(interface=interface, channel=channel, **(options or {}))
+        bus = can.Bus(interface=interface, channel=channel, **(options or {}))
     except Exception as err:  # python-can raises many types here
         raise BusUnavailable(f"can.interface={interface} channel={channel}: {err}") from None
+    if interface == "udp_multicast":
+        _enlarge_receive_buffer(bus)
+    return bus
+
+
+def _enlarge_receive_buffer(bus, size: int = 4 * 1024 * 1024) -> None:
+    """udp_multicast (the test transport) loops every process's frames back to its own
+    socket; a burst of a few hundred frames overflows the default 208 KiB receive buffer
+    and the kernel drops datagrams (measured: 210 in one burst, commands among them),
+    which a CAN bus never does. python-can has no option for it, so the socket is reached
+    through a private attribute; if that moves, nothing happens."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
 
 class ChassisInputs:

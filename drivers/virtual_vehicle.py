@@ -232,6 +232,8 @@ class VirtualVehicle:
                 "mass_true_kg": self.params.mass_kg, "rejected_commands": dict(self.codec.rejected),
                 "last_steer_request": self.last_command[2],
                 "max_command_gap_ms": float(np.diff(self.command_stamps).max() * 1e3) if len(self.command_stamps) > 1 else None,
+                "max_command_gap_ends_s": (float(self.command_stamps[int(np.argmax(np.diff(self.command_stamps))) + 1]
+                                                 - self.command_stamps[0]) if len(self.command_stamps) > 1 else None),
                 "injected": dict(self.faults.injected)}
 
 

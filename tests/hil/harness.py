@@ -116,8 +116,20 @@ def main():
         except (IndexError, ValueError):
             result["daemon_error"] = err_d[-2000:]
         result["daemon_log"] = [l for l in err_d.splitlines() if "mode" in l or "realtime" in l or "state" in l][-20:]
+        result["udp_receive_buffer_errors"] = udp_receive_buffer_errors()
         print(json.dumps(result))
     return 0
+
+
+def udp_receive_buffer_errors() -> int | None:
+    """Datagrams this network namespace dropped because a socket's receive buffer was full
+    (``Udp: RcvbufErrors`` of /proc/net/snmp): frames udp_multicast lost, not the daemon."""
+    try:
+        with open("/proc/net/snmp") as fh:
+            rows = [line.split() for line in fh if line.startswith("Udp:")]
+        return int(rows[1][rows[0].index("RcvbufErrors")])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 if __name__ == "__main__":

@@ -102,6 +102,7 @@ def test_can_fault_matrix_across_processes(interface):
     assert {"crc", "length", "counter", "range"} <= set(rej)
     assert rej["crc"] >= 0.5 * v["injected"]["crc"] and rej["length"] == v["injected"]["length"]
     assert v["max_command_gap_ms"] < 20.0                               # the loop kept its period
+    assert d["max_command_send_gap_ms"] < 20.0
     # the 30 ms gap of one frame stays under the 50 ms timeout; 0.5 s without inputs hands back
     assert d["modes"][:4] == ["STANDBY", "ACTIVE", "DEGRADED", "STANDBY"]
     assert "ACTIVE" in d["modes"][4:] and "FAULT" not in d["modes"]     # recovery when inputs return
@@ -112,16 +113,20 @@ def test_can_fault_matrix_across_processes(interface):
 @pytest.mark.parametrize("interface", BUSES)
 def test_unknown_id_flood_and_delayed_burst(interface):
     """35 unknown frames every 10 ms (about the 500 kbit/s bus limit) and a 80 ms stall
-    released as one burst: every unknown frame counted, the stall degrades and recovers.
-    Bound: below the chassis' 50 ms release time (over udp_multicast each frame costs
-    ~15-20 us to unpack; measured longest gap 18-31 ms)."""
+    released as one burst: every unknown frame counted, the stall degrades and recovers,
+    and the loop keeps its period (no command gap of 20 ms) both as sent and as the
+    vehicle received it. The transport must lose nothing for that to mean anything:
+    0 datagrams dropped for a full receive buffer (open_bus enlarges udp_multicast's)."""
     res = harness("dlc", interface, "--inject=unknown:35", "--inject=delay@16-16.08")
     d, v = res["daemon"], res["vehicle"]
     assert d["rejected_frames"]["unknown_id"] >= 0.99 * 35 * (v["cycles"] - 8)
-    assert v["max_command_gap_ms"] < 50.0
+    if interface == "udp_multicast":
+        assert res["udp_receive_buffer_errors"] == 0
+    assert d["max_command_send_gap_ms"] < 20.0 and v["max_command_gap_ms"] < 20.0
     assert d["modes"][:4] == ["STANDBY", "ACTIVE", "DEGRADED", "ACTIVE"] and "FAULT" not in d["modes"]
     assert v["max_lateral_error_m"] < 0.15
-    print(f"flood + burst: longest command gap {v['max_command_gap_ms']:.1f} ms")
+    print(f"flood + burst: longest command gap {v['max_command_gap_ms']:.1f} ms at the vehicle, "
+          f"{d['max_command_send_gap_ms']:.1f} ms as sent")
 
 
 @pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
