@@ -107,9 +107,19 @@ def parse_path(payload: bytes, max_bytes: int, curvature_smoothing_m: float = 1.
     return msg.seq, path
 
 
-def path_to_message(path_x, path_y, seq: int, stamp: float, speed: float | None = None) -> bytes:
-    """A ``pathtrack.path/1`` payload (for publishers, the demo and tests)."""
+def points_json(path_x, path_y, speed: float | None = None) -> bytes:
+    """The ``points`` array of a ``pathtrack.path/1`` message, serialised (4 decimals)."""
     pts = [{"x": round(float(x), 4), "y": round(float(y), 4)} | ({"speed": speed} if speed is not None else {})
            for x, y in zip(path_x, path_y)]
-    return json.dumps({"schema": SCHEMA, "seq": seq, "stamp": stamp, "frame": "map", "points": pts},
-                      allow_nan=False).encode()
+    return json.dumps(pts, allow_nan=False).encode()
+
+
+def message_with_points(points: bytes, seq: int, stamp: float) -> bytes:
+    """A ``pathtrack.path/1`` payload around an already serialised ``points`` array."""
+    head = json.dumps({"schema": SCHEMA, "seq": seq, "stamp": stamp, "frame": "map"}, allow_nan=False)
+    return head[:-1].encode() + b', "points": ' + points + b"}"
+
+
+def path_to_message(path_x, path_y, seq: int, stamp: float, speed: float | None = None) -> bytes:
+    """A ``pathtrack.path/1`` payload (for publishers, the demo and tests)."""
+    return message_with_points(points_json(path_x, path_y, speed), seq, stamp)

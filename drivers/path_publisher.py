@@ -13,27 +13,29 @@ import time
 
 from sim.scenarios import make_scenario
 
-from .path_message import path_to_message
+from .path_message import message_with_points, points_json
 from .zenoh_link import zenoh_config
 
 import zenoh
 
 
 class PathPublisher:
-    """Publishes one path repeatedly with increasing ``seq`` until stopped."""
+    """Publishes one path repeatedly with increasing ``seq`` until stopped (the points are
+    serialised once per path, not per message: in the demo it shares the loop's interpreter)."""
 
     def __init__(self, session, namespace: str, path_x, path_y, rate_hz: float = 10.0, speed: float | None = None):
         self._pub = session.declare_publisher(f"{namespace}/plan/path")
-        self.x, self.y, self.speed = path_x, path_y, speed
+        self.set_path(path_x, path_y, speed)
         self.period = 1.0 / rate_hz
         self.seq = 0
         self.stop = threading.Event()
 
     def set_path(self, path_x, path_y, speed=None) -> None:
         self.x, self.y, self.speed = path_x, path_y, speed
+        self._points = points_json(path_x, path_y, speed)
 
     def publish_once(self) -> None:
-        self._pub.put(path_to_message(self.x, self.y, self.seq, time.time(), self.speed))
+        self._pub.put(message_with_points(self._points, self.seq, time.time()))
         self.seq += 1
 
     def run(self) -> None:
