@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from drivers.path_message import path_to_message
 from drivers.path_worker import PathWorker
@@ -49,21 +50,26 @@ def test_answers_in_order_with_their_arrival_stamps():
         w.close()
 
 
-def test_a_killed_child_is_replaced_and_nothing_is_lost_uncounted():
+@pytest.fixture
+def answered_once():
+    """A worker that has validated one path (so its child is up), and what it answered."""
     got = Collector()
     w = PathWorker(2 * 1024 * 1024, 1.0, got)
-    try:
-        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
-        got.wait(1)
-        first = w.pid
-        os.kill(first, signal.SIGKILL)
-        w._proc.join(5.0)
-        w.submit(path_to_message(X, Y, 2, 0.0), 2.0)          # restarts the child, then parsed
-        items = got.wait(2)
-        assert w.restarts == 1 and w.pid != first
-        assert items[-1][0][:2] == ("ok", 2) and items[-1][1] == 2.0
-    finally:
-        w.close()
+    w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
+    got.wait(1)
+    yield w, got
+    w.close()
+
+
+def test_a_killed_child_is_replaced_and_the_next_path_parsed(answered_once):
+    w, got = answered_once
+    first = w.pid
+    os.kill(first, signal.SIGKILL)
+    w._proc.join(5.0)
+    w.submit(path_to_message(X, Y, 2, 0.0), 2.0)              # restarts the child, then parsed
+    items = got.wait(2)
+    assert w.restarts == 1 and w.pid != first
+    assert items[-1][0][:2] == ("ok", 2) and items[-1][1] == 2.0
 
 
 def test_close_ends_the_child():
@@ -73,30 +79,22 @@ def test_close_ends_the_child():
     assert not proc.is_alive() and proc.exitcode == 0            # left on its own, not terminated
 
 
-def test_a_message_in_flight_when_the_child_dies_is_counted_as_parser_crash():
-    got = Collector()
-    w = PathWorker(2 * 1024 * 1024, 1.0, got)
-    try:
-        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
-        got.wait(1)
-        os.kill(w.pid, signal.SIGSTOP)                          # it cannot answer ...
-        w.submit(path_to_message(X, Y, 2, 0.0), 5.0)
-        os.kill(w.pid, signal.SIGKILL)                          # ... and dies holding the message
-        items = got.wait(2)
-        assert items[1] == (("rejected", "parser_crash"), 5.0)
-    finally:
-        w.close()
+def test_a_message_in_flight_when_the_child_dies_is_counted_as_parser_crash(answered_once):
+    w, got = answered_once
+    os.kill(w.pid, signal.SIGSTOP)                              # it cannot answer ...
+    w.submit(path_to_message(X, Y, 2, 0.0), 5.0)
+    os.kill(w.pid, signal.SIGKILL)                              # ... and dies holding the message
+    items = got.wait(2)
+    assert items[1] == (("rejected", "parser_crash"), 5.0)
 
 
 def test_a_worker_started_by_a_real_time_parent_drops_fifo_and_the_pinned_cpu():
     if os.cpu_count() < 2:
-        import pytest
         pytest.skip("needs two CPUs")
     before_aff = os.sched_getaffinity(0)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
     except PermissionError:
-        import pytest
         pytest.skip("SCHED_FIFO not permitted here")
     try:
         os.sched_setaffinity(0, {0})

@@ -87,22 +87,33 @@ def test_interface_down_counts_send_errors_and_recovers():
         link.close()
 
 
-def test_closed_loop_over_socketcan_on_a_simulated_clock():
+def closed_loop():
+    """The daemon's loop and the virtual vehicle, each on its own AF_CAN socket, on the DLC."""
     cfg = config_from_dict({"can": {"interface": "socketcan", "channel": VCAN},
                             "daemon": {"rt_priority": 0, "lock_memory": False}}, environ={})
     loop = ControlLoop(cfg, ChassisCan(bus(), DB, cfg.can.input_timeout_s), None, Notifier(""))
     vehicle = VirtualVehicle(cfg, bus(), "dlc", db=DB, autonomy_after_s=0.0)
     loop.tracker.set_path(vehicle.scenario.path)
-    now = 10.0
+    return loop, vehicle
+
+
+def drive(loop, vehicle, now: float, cycles: int) -> float:
+    """``cycles`` periods of 10 ms on a simulated clock, from ``now``; returns the new time."""
+    for _ in range(cycles):
+        loop.path_arrival = now                          # a planner that never goes stale (no Zenoh here)
+        vehicle.step(now)
+        time.sleep(0.003)                               # let the frames cross the socket
+        now += 0.005
+        loop.cycle(now)
+        now += 0.005
+        time.sleep(0.003)
+    return now
+
+
+def test_closed_loop_over_socketcan_on_a_simulated_clock():
+    loop, vehicle = closed_loop()
     try:
-        for k in range(300):
-            loop.path_arrival = now                      # a planner that never goes stale (no Zenoh here)
-            vehicle.step(now)
-            time.sleep(0.003)                           # let the frames cross the socket
-            now += 0.005
-            loop.cycle(now)
-            now += 0.005
-            time.sleep(0.003)
+        drive(loop, vehicle, 10.0, 300)
         assert loop.modes.mode == ACTIVE
         assert vehicle.commands_received >= 250 and vehicle.in_control_cycles > 200
         assert max(abs(e) for e in vehicle.errors) < 0.1
@@ -114,37 +125,20 @@ def test_closed_loop_over_socketcan_on_a_simulated_clock():
 def test_interface_down_and_up_mid_drive_degrades_hands_back_and_resumes():
     """Receive side: with vcan0 down no input arrives (and each send fails); the loop keeps
     its cycle, counts what failed, degrades, hands back, and re-engages once frames flow."""
-    cfg = config_from_dict({"can": {"interface": "socketcan", "channel": VCAN},
-                            "daemon": {"rt_priority": 0, "lock_memory": False}}, environ={})
-    loop = ControlLoop(cfg, ChassisCan(bus(), DB, cfg.can.input_timeout_s), None, Notifier(""))
-    vehicle = VirtualVehicle(cfg, bus(), "dlc", db=DB, autonomy_after_s=0.0)
-    loop.tracker.set_path(vehicle.scenario.path)
-    now = 10.0
-
-    def drive(n):
-        nonlocal now
-        for _ in range(n):
-            loop.path_arrival = now
-            vehicle.step(now)
-            time.sleep(0.003)
-            now += 0.005
-            loop.cycle(now)
-            now += 0.005
-            time.sleep(0.003)
-
+    loop, vehicle = closed_loop()
     try:
-        drive(150)
+        now = drive(loop, vehicle, 10.0, 150)
         assert loop.modes.mode == ACTIVE
         sent_before = vehicle.commands_received
         subprocess.run(["ip", "link", "set", VCAN, "down"], check=True)
-        drive(40)                                            # 0.4 s of simulated time without a bus
+        now = drive(loop, vehicle, now, 40)                  # 0.4 s of simulated time without a bus
         subprocess.run(["ip", "link", "set", VCAN, "up"], check=True)
         time.sleep(0.2)
         modes_while_down = [m for t, m, _ in loop.mode_log if t > now - 0.4]
         assert "DEGRADED" in modes_while_down and "STANDBY" in modes_while_down
         assert loop.can.send_errors >= 30                    # one per command cycle, counted
         assert loop.can.bus_errors >= 1                      # the kernel's ENETDOWN on the receive side
-        drive(200)
+        drive(loop, vehicle, now, 200)
         assert loop.modes.mode == ACTIVE                     # re-engaged on fresh inputs
         assert vehicle.commands_received > sent_before + 150
     finally:
