@@ -198,8 +198,9 @@ class ZenohConfig(_Section):
                                "loop's interpreter) or Zenoh's thread")
     config_file: str = Field("", description="Zenoh JSON5 file loaded first (authentication, access control, TLS); "
                                              "mode, endpoints and scouting above override it; empty = none; a "
-                                             "bare name (no '/') is one of the files shipped in config/, e.g. "
-                                             "zenoh-acl.json5, which lets only the planner put <ns>/plan/path")
+                                             "bare name (no '/') is one of the files shipped in config/: "
+                                             "zenoh-acl.json5 or zenoh-mtls-acl.json5 let only the planner put "
+                                             "<ns>/plan/path")
 
 
 class ModesConfig(_Section):

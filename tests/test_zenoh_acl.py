@@ -1,11 +1,15 @@
-"""Zenoh access control on ``<ns>/plan/path`` with the shipped ``config/zenoh-acl.json5``.
+"""Zenoh access control on ``<ns>/plan/path`` with the shipped ``config/zenoh-acl.json5``
+(user-password) and ``config/zenoh-mtls-acl.json5`` (mutual TLS, certificate names).
 
-Real Zenoh sessions on 127.0.0.1 (multicast scouting off): the daemon's side loads the
-shipped file verbatim except for the credentials dictionary's path, which points at a
-file written here instead of systemd's credentials directory.
+Real Zenoh sessions on 127.0.0.1 (multicast scouting off): the daemon's side loads a
+shipped file verbatim except for the credential paths, which point at files written
+here instead of systemd's credentials directory. The TLS case makes its own CA and
+certificates with the openssl command line (skipped where there is none).
 """
 
 import json
+import shutil
+import subprocess
 import time
 
 import pytest
@@ -33,18 +37,28 @@ def acl_copy(tmp_path):
     return f
 
 
-def peer(endpoint, user=None, password=None, tmp_path=None):
-    """A peer connecting to the daemon, authenticating as ``user`` (None: no credentials)."""
-    cfile = ""
+def peer(endpoint, user=None, password=None, tmp_path=None, tls=None):
+    """A peer connecting to the daemon, authenticating as ``user`` (None: no credentials),
+    or with ``tls`` = (CA file, key file, certificate file)."""
+    conf = {}
     if user:
-        cfile = tmp_path / f"peer-{user}-{password}.json5"
-        cfile.write_text(json.dumps({"transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}))
-    return zenoh.open(zenoh_config("peer", [endpoint], [], False, str(cfile) if cfile else ""))
+        conf = {"transport": {"auth": {"usrpwd": {"user": user, "password": password}}}}
+    if tls:
+        ca, key, cert = (str(f) for f in tls)
+        conf = {"transport": {"link": {"tls": {"root_ca_certificate": ca, "enable_mtls": True,
+                                               "connect_private_key": key, "connect_certificate": cert,
+                                               "listen_private_key": key, "listen_certificate": cert,
+                                               "verify_name_on_connect": True}}}}
+    cfile = ""
+    if conf:
+        cfile = tmp_path / f"peer-{time.monotonic_ns()}.json5"
+        cfile.write_text(json.dumps(conf))
+    return zenoh.open(zenoh_config("peer", [endpoint], [], False, str(cfile)))
 
 
 class Daemon:
-    def __init__(self, config_file):
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+    def __init__(self, config_file, scheme="tcp"):
+        self.endpoint = f"{scheme}/127.0.0.1:{free_port()}"
         self.session = open_session(ZenohConfig(listen=[self.endpoint], multicast_scouting=False,
                                                 config_file=str(config_file)))
         self.link = ZenohLink(self.session, NS, 2 * 1024 * 1024, 1.0)
@@ -148,3 +162,72 @@ def test_a_missing_or_invalid_zenoh_config_file_is_a_clear_error(tmp_path):
     bad.write_text("{ access_control: { enabled: 3 } }")
     with pytest.raises(ZenohUnavailable, match="bad.json5"):
         open_session(ZenohConfig(config_file=str(bad), multicast_scouting=False))
+
+
+# ------------------------------------------------------------------ mutual TLS
+SHIPPED_TLS_DIR = "/run/credentials/pathtrackd.service/"
+
+
+def openssl(*args, cwd):
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def make_ca(d, name):
+    openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout",
+            f"{name}.key", "-out", f"{name}.pem", "-days", "2", "-subj", f"/CN={name}", cwd=d)
+
+
+def make_cert(d, ca, cn, stem):
+    """Key and certificate ``stem``.key/.pem for common name ``cn``, signed by ``ca``."""
+    (d / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1,DNS:localhost\n"
+                               "extendedKeyUsage=serverAuth,clientAuth\nbasicConstraints=CA:FALSE\n")
+    openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes", "-keyout", f"{stem}.key",
+            "-out", f"{stem}.csr", "-subj", f"/CN={cn}", cwd=d)
+    openssl("x509", "-req", "-in", f"{stem}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key", "-CAcreateserial",
+            "-out", f"{stem}.pem", "-days", "2", "-extfile", "ext.cnf", cwd=d)
+    return d / f"{ca}.pem", d / f"{stem}.key", d / f"{stem}.pem"
+
+
+@pytest.fixture
+def tls_secured(tmp_path):
+    if shutil.which("openssl") is None:
+        pytest.skip("no openssl command line to make test certificates")
+    make_ca(tmp_path, "vehicle-ca")
+    make_ca(tmp_path, "other-ca")
+    certs = {stem: make_cert(tmp_path, "vehicle-ca", cn, stem)
+             for stem, cn in [("daemon", "pathtrackd"), ("planner", "planner"), ("observer", "observer")]}
+    certs["impostor"] = make_cert(tmp_path, "other-ca", "planner", "impostor")   # right name, wrong CA
+    text = resolve_config_file("zenoh-mtls-acl.json5").read_text()
+    for shipped, mine in [("zenoh-ca.pem", "vehicle-ca.pem"), ("zenoh-daemon.key", "daemon.key"),
+                          ("zenoh-daemon.pem", "daemon.pem")]:
+        assert SHIPPED_TLS_DIR + shipped in text
+        text = text.replace(SHIPPED_TLS_DIR + shipped, str(tmp_path / mine))
+    f = tmp_path / "zenoh-mtls-acl.json5"
+    f.write_text(text)
+    d = Daemon(f, scheme="tls")
+    yield d, certs
+    d.close()
+
+
+def test_mutual_tls_only_the_planner_certificate_may_put_a_path(tls_secured, tmp_path):
+    d, certs = tls_secured
+    observer = d.peer(tmp_path=tmp_path, tls=certs["observer"])
+    impostor = d.peer(tmp_path=tmp_path, tls=certs["impostor"])
+    planner = d.peer(tmp_path=tmp_path, tls=certs["planner"])
+    got = []
+    sub = observer.declare_subscriber(f"{NS}/telemetry", lambda _s: got.append(1))
+    time.sleep(0.5)
+    for seq in range(100, 110):                  # signed by the vehicle's CA, but not the planner
+        observer.put(f"{NS}/plan/path", path_to_message(X, Y, seq, time.time()))
+    for seq in range(200, 210):                  # the planner's name, another CA: no session at all
+        impostor.put(f"{NS}/plan/path", path_to_message(X, Y, seq, time.time()))
+    time.sleep(0.5)
+    assert d.link.accepted == 0 and d.link.rejected_counts() == {}
+    assert put_path_until_accepted(d.link, planner, seq=1)
+    assert d.link.take_path()[0] == 1
+    for i in range(10):
+        d.link.publish_telemetry({"cycle": i})
+        time.sleep(0.02)
+    assert wait_for(lambda: len(got) >= 5)       # the observer still reads telemetry
+    assert list(impostor.liveliness().get(f"{NS}/status", timeout=0.5)) == []
+    sub.undeclare()
