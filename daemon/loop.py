@@ -213,6 +213,7 @@ class ControlLoop:
             "compute_time": compute_s,
             "qp_status": d.qp_status if d else "idle",
             "qp_iterations": d.qp_iterations if d else 0,
+            "qp_stage": d.qp_stage if d else "",
             "faults": sorted(self.faults),
             "rejected_frames": dict(self.can.codec.rejected),
             "rejected_paths": self.zenoh.rejected_counts() if self.zenoh is not None else {},

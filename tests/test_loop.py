@@ -183,6 +183,7 @@ def test_telemetry_on_zenoh(h):
                 "faults", "rejected_frames", "rejected_paths", "lost_frames", "deadline_misses"):
         assert key in rec
     assert rec["schema"] == "pathtrack.telemetry/1" and rec["mode"] == ACTIVE
+    assert rec["qp_status"] == "solved" and rec["qp_stage"] in ("unconstrained", "rate_bounds", "full")
     assert 20 <= len(got) <= 31                                  # 10 Hz over 3 s
 
 

@@ -166,6 +166,7 @@ class PathTracker:
             speed=state.speed_mps,
             qp_status=res.status,
             qp_iterations=res.iterations,
+            qp_stage=res.stage,
             solver_fallback=fallback,
             estimator_updated=updated,
             gate_activations=acted,

@@ -71,6 +71,7 @@ class Diagnostics:
     speed: float = 0.0                    # m/s
     qp_status: str = "none"
     qp_iterations: int = 0
+    qp_stage: str = ""               # MPC: the problem that answered (unconstrained, rate_bounds, full)
     solver_fallback: bool = False
     estimator_updated: bool = False
     gate_activations: tuple[str, ...] = field(default_factory=tuple)
