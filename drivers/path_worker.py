@@ -30,6 +30,18 @@ from .path_message import PathRejected, parse_path
 log = logging.getLogger("pathtrackd")
 
 
+def validate(payload: bytes, max_bytes: int, smoothing_m: float) -> tuple:
+    """``("ok", seq, path)`` or ``("rejected", reason)``; never raises (an unexpected error is
+    ``internal``), so neither the child nor a Zenoh callback can die of one message."""
+    try:
+        seq, path = parse_path(payload, max_bytes, smoothing_m)
+    except PathRejected as err:
+        return ("rejected", err.reason)
+    except Exception:
+        return ("rejected", "internal")
+    return ("ok", seq, path)
+
+
 def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
     """The child: validate each payload, answer ("ok", seq, path) or ("rejected", reason)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -40,14 +52,7 @@ def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
         except (EOFError, OSError):
             return
         try:
-            seq, path = parse_path(payload, max_bytes, smoothing_m)
-            answer = ("ok", seq, path)
-        except PathRejected as err:
-            answer = ("rejected", err.reason)
-        except Exception:                       # never let one message end the service
-            answer = ("rejected", "internal")
-        try:
-            answers.send(answer)
+            answers.send(validate(payload, max_bytes, smoothing_m))
         except (BrokenPipeError, OSError):
             return
 

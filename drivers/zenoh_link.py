@@ -19,8 +19,7 @@ from pathlib import Path
 
 import zenoh
 
-from .path_message import PathRejected, parse_path
-from .path_worker import PathWorker
+from .path_worker import PathWorker, validate
 
 
 class ZenohUnavailable(RuntimeError):
@@ -94,15 +93,7 @@ class ZenohLink:
         if self._worker is not None and len(payload) <= self._max_bytes:
             self._worker.submit(payload, arrival)
             return
-        try:
-            seq, path = parse_path(payload, self._max_bytes, self._smoothing)
-        except PathRejected as err:
-            self._on_answer(("rejected", err.reason), arrival)
-            return
-        except Exception:                       # never let a callback die
-            self._on_answer(("rejected", "internal"), arrival)
-            return
-        self._on_answer(("ok", seq, path), arrival)
+        self._on_answer(validate(payload, self._max_bytes, self._smoothing), arrival)
 
     def _on_answer(self, answer: tuple, arrival: float) -> None:
         """One validation result: count a rejection, or post the path unless its seq repeats."""

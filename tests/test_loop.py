@@ -196,7 +196,17 @@ def send_raw(h, payload: bytes):
         time.sleep(0.001)
 
 
-def test_bad_paths_rejected_counted_and_last_good_kept(h):
+@pytest.mark.parametrize("parser", ["process", "thread"])
+def test_bad_paths_rejected_counted_and_last_good_kept(parser):
+    h = Harness(zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast_scouting": False,
+                       "path_parser": parser})
+    try:
+        _bad_paths_rejected_counted_and_last_good_kept(h)
+    finally:
+        h.close()
+
+
+def _bad_paths_rejected_counted_and_last_good_kept(h):
     import json
     h.run(6.0)
     seq_good = h.loop.path_seq
