@@ -38,6 +38,23 @@ G = 9.80665
 PAYLOAD_GYRATION_M = 1.0
 
 
+def _magic_formula(alpha: float, fz: float, fx: float, mu: float, kb: float, inv_fz0: float,
+                   c: float, e: float) -> float:
+    """Pacejka lateral force (N) of one tyre at slip angle ``alpha`` (rad), load ``fz`` and
+    longitudinal force ``fx`` (N). The load-dependent stiffness C_a0 (F_z/F_z0)(1 - 0.25
+    (F_z/F_z0 - 1)) over C D = C mu F_z gives B = kb (1.25 - 0.25 F_z/F_z0), kb = C_a0 / (F_z0 C mu);
+    the friction ellipse scales D = mu F_z sqrt(1 - (F_x / (mu F_z))^2)."""
+    if fz <= 0.0:
+        return 0.0
+    dmax = mu * fz
+    u = fx / dmax
+    ellipse = 1.0 - u * u
+    if ellipse <= 0.0:
+        return 0.0
+    ba = kb * (1.25 - 0.25 * fz * inv_fz0) * alpha
+    return dmax * math.sqrt(ellipse) * math.sin(c * math.atan(ba - e * (ba - math.atan(ba))))
+
+
 @dataclass(frozen=True)
 class ActuatorParams:
     dead_time_s: float = 0.06
@@ -145,86 +162,78 @@ class VehiclePlant:
         m0 = p.mass_unladen_kg
         self._fz0_front = m0 * G * p.lr_m / L / 2.0
         self._fz0_rear = m0 * G * p.lf_m / L / 2.0
+        self._k = self._constants()
 
-    # -------------------------------------------------------------- tyres
-    def _fy(self, alpha: float, fz: float, fx: float, fz0: float, ca0: float) -> float:
-        p = self.p
-        if fz <= 0.0:
-            return 0.0
-        ratio = fz / fz0
-        ca = ca0 * ratio * (1.0 - 0.25 * (ratio - 1.0))
-        dmax = p.mu * fz
-        ellipse = max(0.0, 1.0 - (fx / dmax) ** 2) if dmax > 0 else 0.0
-        d = dmax * math.sqrt(ellipse)
-        b = ca / (p.mf_c * dmax)
-        ba = b * alpha
-        return d * math.sin(p.mf_c * math.atan(ba - p.mf_e * (ba - math.atan(ba))))
-
-    def _derivs(self, x, y, psi, vx, vy, r, roll, roll_rate, delta, drive_force, brake_force):
-        """Time derivatives of the body states; also returns (a_x, a_y, ltr)."""
-        p = self.p
-        m, L = p.mass_kg, p.lf_m + p.lr_m
-        vxs = max(vx, 0.5)
-        alpha_f = delta - math.atan2(vy + p.lf_m * r, vxs)
-        alpha_r = -math.atan2(vy - p.lr_m * r, vxs)
+    # -------------------------------------------------------------- body
+    def _rhs(self, state, cd, sd, delta, half_drive, brake_force, ax_prev, ay_prev, roll_acc_prev):
+        """Time derivatives of the body states (x, y, psi, v_x, v_y, r, roll, roll rate) and
+        (a_x, a_y, ltr), for a road-wheel angle ``delta`` (rad; its cos and sin passed in),
+        half the drive force (N), the brake force (N) and the previous substep's a_x, a_y
+        and roll acceleration (load transfer). The constants come from :meth:`_constants`,
+        in its order; it runs 20 times per control period, so it is written out flat."""
+        (inv_m, inv_m_rot, inv_iz, lf, lr, half_t, fzf_static, fzr_static, dfz_long_per_ax,
+         ltr_ay, ltr_roll_acc, ltr_roll, lim, mu, c, e, kb_f, kb_r, inv_fz0_f, inv_fz0_r,
+         drag, rolling, grade_force, ms_hs, roll_spring, roll_damp, inv_ix) = self._k
+        _, _, psi, vx, vy, r, roll, roll_rate = state
+        vxs = vx if vx > 0.5 else 0.5
+        alpha_f = delta - math.atan2(vy + lf * r, vxs)
+        alpha_r = -math.atan2(vy - lr * r, vxs)
         # loads: static + longitudinal transfer (from the last a_x) + lateral (roll model LTR)
-        ax_prev, ay_prev = self.s.ax, self.s.ay
-        dfz_long = m * ax_prev * p.cg_height_m / L / 2.0
-        fzf = m * G * p.lr_m / L / 2.0 - dfz_long
-        fzr = m * G * p.lf_m / L / 2.0 + dfz_long
-        ltr = (2.0 * p.sprung_mass_kg / (m * G * p.track_m)
-               * (p.sprung_cg_height_m * (ay_prev - p.roll_arm_m * self.s.roll_acc) + G * p.roll_arm_m * roll))
-        ltr = max(-1.0, min(1.0, ltr))
+        dfz_long = dfz_long_per_ax * ax_prev
+        fzf = fzf_static - dfz_long
+        fzr = fzr_static + dfz_long
+        ltr = ltr_ay * ay_prev - ltr_roll_acc * roll_acc_prev + ltr_roll * roll
+        ltr = -1.0 if ltr < -1.0 else (1.0 if ltr > 1.0 else ltr)
         # positive LTR (left turn) loads the right wheels
         fzfl, fzfr = fzf * (1.0 - ltr), fzf * (1.0 + ltr)
         fzrl, fzrr = fzr * (1.0 - ltr), fzr * (1.0 + ltr)
         # longitudinal forces: drive on the front, brake by load, each within 0.98 mu F_z
-        fz_total = fzfl + fzfr + fzrl + fzrr
-        b = brake_force / fz_total if vx > 0.05 else 0.0
-        lim = 0.98 * p.mu
-        fxfl = max(-lim * fzfl, min(lim * fzfl, 0.5 * drive_force - b * fzfl))
-        fxfr = max(-lim * fzfr, min(lim * fzfr, 0.5 * drive_force - b * fzfr))
-        fxrl = max(-lim * fzrl, -b * fzrl)
-        fxrr = max(-lim * fzrr, -b * fzrr)
-        fyfl = self._fy(alpha_f, fzfl, fxfl, self._fz0_front, p.ca_front_npr)
-        fyfr = self._fy(alpha_f, fzfr, fxfr, self._fz0_front, p.ca_front_npr)
-        fyrl = self._fy(alpha_r, fzrl, fxrl, self._fz0_rear, p.ca_rear_npr)
-        fyrr = self._fy(alpha_r, fzrr, fxrr, self._fz0_rear, p.ca_rear_npr)
-        cd, sd = math.cos(delta), math.sin(delta)
-        fx_f, fy_f = fxfl + fxfr, fyfl + fyfr
-        fx_r, fy_r = fxrl + fxrr, fyrl + fyrr
-        fx_body = fx_f * cd - fy_f * sd + fx_r
-        fy_body = fx_f * sd + fy_f * cd + fy_r
-        resist = (0.5 * p.air_density * p.drag_area_m2 * vx * abs(vx)
-                  + (p.rolling_resistance * m * G * math.cos(p.grade_rad) if vx > 0.05 else 0.0)
-                  + m * G * math.sin(p.grade_rad))
-        half_t = p.track_m / 2.0
-        mz = (p.lf_m * (fx_f * sd + fy_f * cd) - p.lr_m * fy_r
-              + half_t * ((fxfr - fxfl) * cd + (fxrr - fxrl)))
-        dvx = (fx_body - resist) / (m + p.rot_mass_kg) + vy * r
-        dvy = fy_body / m - vx * r
-        dr = mz / p.yaw_inertia_kgm2
-        a_x = dvx - vy * r                              # body-frame acceleration of the CG
-        a_y = dvy + vx * r
-        ms, hs = p.sprung_mass_kg, p.roll_arm_m
-        droll_rate = (ms * hs * a_y + ms * G * hs * roll - p.roll_stiffness_nmprad * roll
-                      - p.roll_damping_nmsprad * roll_rate) / p.roll_inertia_kgm2
-        cp, sp = math.cos(psi), math.sin(psi)
-        return ((vx * cp - vy * sp, vx * sp + vy * cp, r, dvx, dvy, dr, roll_rate, droll_rate), a_x, a_y, ltr)
-
-
-    # -------------------------------------------------------------- actuator
-    def _actuate(self, sw_cmd: float, h: float, target: float) -> None:
-        a = self.p.actuator
-        s = self.s
-        if a.lag_s > 0:
-            desired = s.sw_angle + (target - s.sw_angle) * (1.0 - math.exp(-h / a.lag_s))
+        if brake_force > 0.0 and vx > 0.05:
+            b = brake_force / (fzfl + fzfr + fzrl + fzrr)
+            fxfl, fxfr, fxrl, fxrr = half_drive - b * fzfl, half_drive - b * fzfr, -b * fzrl, -b * fzrr
+            fxrl = fxrl if fxrl > -lim * fzrl else -lim * fzrl
+            fxrr = fxrr if fxrr > -lim * fzrr else -lim * fzrr
         else:
-            desired = target
-        step = max(-a.max_rate_radps * h, min(a.max_rate_radps * h, desired - s.sw_angle))
-        new = max(-a.max_angle_rad, min(a.max_angle_rad, s.sw_angle + step))
-        s.sw_rate = (new - s.sw_angle) / h
-        s.sw_angle = new
+            fxfl = fxfr = half_drive
+            fxrl = fxrr = 0.0
+        fxfl = max(-lim * fzfl, min(lim * fzfl, fxfl))
+        fxfr = max(-lim * fzfr, min(lim * fzfr, fxfr))
+        fy_f = (_magic_formula(alpha_f, fzfl, fxfl, mu, kb_f, inv_fz0_f, c, e)
+                + _magic_formula(alpha_f, fzfr, fxfr, mu, kb_f, inv_fz0_f, c, e))
+        fy_r = (_magic_formula(alpha_r, fzrl, fxrl, mu, kb_r, inv_fz0_r, c, e)
+                + _magic_formula(alpha_r, fzrr, fxrr, mu, kb_r, inv_fz0_r, c, e))
+        fx_f = fxfl + fxfr
+        front_lat = fx_f * sd + fy_f * cd
+        fx_body = fx_f * cd - fy_f * sd + fxrl + fxrr
+        resist = drag * vx * (vx if vx > 0.0 else -vx) + (rolling if vx > 0.05 else 0.0) + grade_force
+        mz = lf * front_lat - lr * fy_r + half_t * ((fxfr - fxfl) * cd + (fxrr - fxrl))
+        vy_r = vy * r
+        vx_r = vx * r
+        dvx = (fx_body - resist) * inv_m_rot + vy_r
+        dvy = (front_lat + fy_r) * inv_m - vx_r
+        a_x = dvx - vy_r                                # body-frame acceleration of the CG
+        a_y = dvy + vx_r
+        droll_rate = (ms_hs * a_y + roll_spring * roll - roll_damp * roll_rate) * inv_ix
+        cp, sp = math.cos(psi), math.sin(psi)
+        return ((vx * cp - vy * sp, vx * sp + vy * cp, r, dvx, dvy, mz * inv_iz, roll_rate, droll_rate),
+                a_x, a_y, ltr)
+
+    def _constants(self) -> tuple:
+        """Everything :meth:`_rhs` needs that does not change during a run, in its order."""
+        p = self.p
+        m, L = p.mass_kg, p.lf_m + p.lr_m
+        ms, hs = p.sprung_mass_kg, p.roll_arm_m
+        ltr_scale = 2.0 * ms / (m * G * p.track_m)
+        c = p.mf_c
+        return (1.0 / m, 1.0 / (m + p.rot_mass_kg), 1.0 / p.yaw_inertia_kgm2, p.lf_m, p.lr_m, p.track_m / 2.0,
+                m * G * p.lr_m / L / 2.0, m * G * p.lf_m / L / 2.0, m * p.cg_height_m / L / 2.0,
+                ltr_scale * p.sprung_cg_height_m, ltr_scale * p.sprung_cg_height_m * hs, ltr_scale * G * hs,
+                0.98 * p.mu, p.mu, c, p.mf_e,
+                p.ca_front_npr / (self._fz0_front * c * p.mu), p.ca_rear_npr / (self._fz0_rear * c * p.mu),
+                1.0 / self._fz0_front, 1.0 / self._fz0_rear,
+                0.5 * p.air_density * p.drag_area_m2, p.rolling_resistance * m * G * math.cos(p.grade_rad),
+                m * G * math.sin(p.grade_rad), ms * hs, ms * G * hs - p.roll_stiffness_nmprad,
+                p.roll_damping_nmsprad, 1.0 / p.roll_inertia_kgm2)
 
     # -------------------------------------------------------------- step
     def step(self, sw_cmd: float, motor_torque_nm: float, brake_force_n: float) -> None:
@@ -240,16 +249,39 @@ class VehiclePlant:
         drive = torque * p.drive_ratio * p.efficiency / p.wheel_radius_m
         brake = max(brake_force_n, 0.0)
         h = self.period_s / self.substeps
+        half_h = 0.5 * h
+        half_drive = 0.5 * drive
+        lag = self.p.actuator
+        blend = 1.0 - math.exp(-h / lag.lag_s) if lag.lag_s > 0 else 1.0
+        max_step, max_angle = lag.max_rate_radps * h, lag.max_angle_rad
+        inv_ratio = 1.0 / p.steering_ratio
+        rhs = self._rhs
+        y0 = (s.x, s.y, s.psi, s.vx, s.vy, s.r, s.roll, s.roll_rate)
+        sw, sw_rate = s.sw_angle, s.sw_rate
+        ax, ay, roll_acc, ltr = s.ax, s.ay, s.roll_acc, s.ltr
         for _ in range(self.substeps):
-            self._actuate(sw_cmd, h, target)
-            delta = s.sw_angle / p.steering_ratio
-            y0 = (s.x, s.y, s.psi, s.vx, s.vy, s.r, s.roll, s.roll_rate)
-            k1, ax, ay, ltr = self._derivs(*y0, delta, drive, brake)
-            y1 = tuple(a + h * b for a, b in zip(y0, k1))
-            k2, ax2, ay2, ltr2 = self._derivs(*y1, delta, drive, brake)
-            (s.x, s.y, s.psi, s.vx, s.vy, s.r, s.roll, s.roll_rate) = (
-                a + 0.5 * h * (b + c) for a, b, c in zip(y0, k1, k2))
-            if s.vx < 0.0 or (brake > 0.0 and s.vx < 0.05):   # no reversing: the brake holds it
-                s.vx = 0.0
-            s.ax, s.ay, s.ltr = 0.5 * (ax + ax2), 0.5 * (ay + ay2), 0.5 * (ltr + ltr2)
-            s.roll_acc = 0.5 * (k1[7] + k2[7])
+            # actuator: first-order lag towards the dead-timed target, then rate and angle limits
+            move = (target - sw) * blend
+            move = max_step if move > max_step else (-max_step if move < -max_step else move)
+            new = sw + move
+            new = max_angle if new > max_angle else (-max_angle if new < -max_angle else new)
+            sw_rate = (new - sw) / h
+            sw = new
+            delta = sw * inv_ratio
+            cd, sd = math.cos(delta), math.sin(delta)
+            k1, ax1, ay1, ltr1 = rhs(y0, cd, sd, delta, half_drive, brake, ax, ay, roll_acc)
+            y1 = (y0[0] + h * k1[0], y0[1] + h * k1[1], y0[2] + h * k1[2], y0[3] + h * k1[3],
+                  y0[4] + h * k1[4], y0[5] + h * k1[5], y0[6] + h * k1[6], y0[7] + h * k1[7])
+            k2, ax2, ay2, ltr2 = rhs(y1, cd, sd, delta, half_drive, brake, ax, ay, roll_acc)
+            vx = y0[3] + half_h * (k1[3] + k2[3])
+            if vx < 0.0 or (brake > 0.0 and vx < 0.05):   # no reversing: the brake holds it
+                vx = 0.0
+            y0 = (y0[0] + half_h * (k1[0] + k2[0]), y0[1] + half_h * (k1[1] + k2[1]),
+                  y0[2] + half_h * (k1[2] + k2[2]), vx, y0[4] + half_h * (k1[4] + k2[4]),
+                  y0[5] + half_h * (k1[5] + k2[5]), y0[6] + half_h * (k1[6] + k2[6]),
+                  y0[7] + half_h * (k1[7] + k2[7]))
+            ax, ay, ltr = 0.5 * (ax1 + ax2), 0.5 * (ay1 + ay2), 0.5 * (ltr1 + ltr2)
+            roll_acc = 0.5 * (k1[7] + k2[7])
+        (s.x, s.y, s.psi, s.vx, s.vy, s.r, s.roll, s.roll_rate) = y0
+        s.sw_angle, s.sw_rate = sw, sw_rate
+        s.ax, s.ay, s.roll_acc, s.ltr = ax, ay, roll_acc, ltr
