@@ -57,13 +57,15 @@ class Sensors:
         self.rng = np.random.default_rng(seed)
         self._a = math.exp(-period_s / params.ins_error_time_constant_s)
         self._b = math.sqrt(1.0 - self._a ** 2)
-        self._ins = np.zeros(3)            # x, y, heading wander
+        self._ins = (0.0, 0.0, 0.0)        # x, y, heading wander
 
     def measure(self, plant, motor_torque_nm: float, brake_active: bool, gear_ratio: float) -> ChassisState:
         """One ChassisState from the plant's true state and the powertrain's commands."""
         p, s, rng = self.p, plant.s, self.rng
-        n = rng.standard_normal(14)
-        self._ins = self._a * self._ins + self._b * np.array([p.pos_std, p.pos_std, p.heading_std]) * n[11:14]
+        n = rng.standard_normal(14).tolist()           # Python floats: cheaper arithmetic, same values
+        a, b = self._a, self._b
+        ins = self._ins = (a * self._ins[0] + b * p.pos_std * n[11], a * self._ins[1] + b * p.pos_std * n[12],
+                           a * self._ins[2] + b * p.heading_std * n[13])
         grade = plant.p.grade_rad
         long_accel = s.ax + 9.80665 * math.sin(grade) + p.long_accel_bias + p.long_accel_std * n[1]
         torque = motor_torque_nm + p.torque_std * n[6]
@@ -73,7 +75,7 @@ class Sensors:
                 long_accel += sign * p.accel_outlier_mps2 * (1.0 + rng.random())
             else:
                 torque += sign * p.torque_outlier_nm * (1.0 + rng.random())
-        psi = s.psi + self._ins[2] + p.heading_white_std * n[9]
+        psi = s.psi + ins[2] + p.heading_white_std * n[9]
         heading = math.atan2(math.sin(psi), math.cos(psi))
         return ChassisState(
             speed_mps=max(0.0, _q(s.vx + p.speed_std * n[0], QUANT["speed"])),
@@ -87,8 +89,8 @@ class Sensors:
             brake_active=brake_active,
             driver_override=False,
             autonomy_enabled=True,
-            pos_x_m=_q(s.x + self._ins[0] + p.pos_white_std * n[7], QUANT["pos"]),
-            pos_y_m=_q(s.y + self._ins[1] + p.pos_white_std * n[8], QUANT["pos"]),
+            pos_x_m=_q(s.x + ins[0] + p.pos_white_std * n[7], QUANT["pos"]),
+            pos_y_m=_q(s.y + ins[1] + p.pos_white_std * n[8], QUANT["pos"]),
             heading_rad=_q(heading, QUANT["heading"]),
             roll_rad=_q(s.roll + p.roll_std * n[10], QUANT["roll"]),
             pitch_rad=0.0,

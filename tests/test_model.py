@@ -5,16 +5,18 @@ import pytest
 from scipy.signal import cont2discrete, dlsim
 
 from daemon.config import Config
-from daemon.core.model import (ErrorModel, LateralParams, augment, continuous_error_model, discretize_bilinear,
-                               power_sequence, steady_state_cornering, steady_state_lateral_velocity)
+from daemon.core.model import (ErrorModel, LateralParams, continuous_error_model, power_sequence,
+                               steady_state_cornering, steady_state_lateral_velocity)
 
 PARAMS = LateralParams.from_vehicle(Config().vehicle)
 
 
 @pytest.mark.parametrize("mass,speed", [(3030.0, 1.0), (3030.0, 13.89), (4030.0, 5.56), (4400.0, 40.0)])
 def test_bilinear_equals_scipy(mass, speed):
+    # the model's closed-form Tustin against scipy's general one
     a, b, e = continuous_error_model(PARAMS, mass, speed)
-    ad, bd, ed = discretize_bilinear(a, b, e, 0.01)
+    m = ErrorModel(PARAMS, 0.01).build(mass, speed)
+    ad, bd, ed = m.ad, m.bd, m.ed
     sad, sbd, _, _, _ = cont2discrete((a, np.column_stack([b, e]), np.eye(4), np.zeros((4, 2))), 0.01,
                                       method="bilinear")
     np.testing.assert_allclose(ad, sad, rtol=1e-12, atol=1e-14)
@@ -34,9 +36,8 @@ def test_error_model_entries_hand_computed():
 
 
 def test_augmented_model_structure():
-    a, b, e = continuous_error_model(PARAMS, 3500.0, 8.0)
-    ad, bd, ed = discretize_bilinear(a, b, e, 0.01)
-    ak, bk, ck = augment(ad, bd, ed)
+    m = ErrorModel(PARAMS, 0.01).build(3500.0, 8.0)
+    ad, bd, ed, ak, bk, ck = m.ad, m.bd, m.ed, m.ak, m.bk, m.ck
     xi = np.array([0.3, -0.1, 0.05, 0.01, 0.02])
     du, w = 0.004, 0.2
     nxt = ak @ xi + bk * du + ck * w
@@ -61,6 +62,10 @@ def test_steady_state_cornering_matches_understeer_formula(mass):
     # and minus the sideslip: v_y = -V e_phi at the steady yaw rate V kappa
     v_y = steady_state_lateral_velocity(PARAMS, mass, speed, speed * kappa)
     np.testing.assert_allclose(v_y, -speed * e_phi, rtol=1e-10)
+    # the model's own (scalar) path gives the same
+    model = ErrorModel(PARAMS, 0.01).build(mass, speed)
+    for got, want in zip(model.steady_state_cornering(kappa), (e_phi, delta)):
+        np.testing.assert_allclose(got, want, rtol=1e-13)
 
 
 def test_propagate_equals_scipy_dlsim():

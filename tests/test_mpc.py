@@ -7,7 +7,7 @@ from scipy import sparse
 
 from daemon.config import Config, MpcConfig
 from daemon.core.model import NXI, ErrorModel, LateralParams
-from daemon.core.mpc import Bounds, MpcController
+from daemon.core.mpc import Bounds, MpcController, Prediction
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)
@@ -23,10 +23,10 @@ def test_prediction_equals_rollout():
     ctrl, model, cfg = make()
     xi0 = np.array([0.4, -0.1, 0.05, 0.02, 0.01])
     kappa = np.linspace(0.0, 0.02, cfg.prediction_horizon + 1)
-    ctrl.build_qp(xi0, model, kappa, WIDE)
+    pred = Prediction(cfg.prediction_horizon, cfg.control_horizon)       # unscaled rows: Theta itself
+    pred.build(model, xi0, model.speed_mps * kappa[:-1])
     rng = np.random.default_rng(3)
     du = rng.normal(0, 0.002, cfg.control_horizon)
-    pred = ctrl.prediction
     stacked = pred.free + pred.theta @ du
     x = xi0.copy()
     for j in range(cfg.prediction_horizon):

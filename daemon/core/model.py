@@ -50,50 +50,52 @@ def steady_state_lateral_velocity(p: LateralParams, mass_kg: float, speed_mps: f
     return yaw_rate_radps * (p.lr_m - mass_kg * p.lf_m * speed_mps ** 2 / (p.car_npr * p.wheelbase_m))
 
 
-def continuous_error_model(p: LateralParams, mass_kg: float, speed_mps: float):
-    """Continuous (A, B, E) of the error model at one mass and speed (Rajamani 2.5)."""
+def _continuous_entries(p: LateralParams, mass_kg: float, speed_mps: float) -> tuple:
+    """The entries of (A, B, E) that are not 0 or 1: (a11, a12, a13, a31, a32, a33, b1, b3, e1, e3)."""
     m, v, iz = mass_kg, speed_mps, p.yaw_inertia_kgm2
     caf, car, lf, lr = p.caf_npr, p.car_npr, p.lf_m, p.lr_m
-    a = np.zeros((NX, NX))
-    a[0, 1] = 1.0
-    a[1, 1] = -(caf + car) / (m * v)
-    a[1, 2] = (caf + car) / m
-    a[1, 3] = (-lf * caf + lr * car) / (m * v)
-    a[2, 3] = 1.0
-    a[3, 1] = -(lf * caf - lr * car) / (iz * v)
-    a[3, 2] = (lf * caf - lr * car) / iz
-    a[3, 3] = -(lf * lf * caf + lr * lr * car) / (iz * v)
-    b = np.array([0.0, caf / m, 0.0, lf * caf / iz])
-    e = np.array([0.0, -(lf * caf - lr * car) / (m * v) - v, 0.0, -(lf * lf * caf + lr * lr * car) / (iz * v)])
-    return a, b, e
+    moment = lf * caf - lr * car
+    inertia = lf * lf * caf + lr * lr * car
+    return (-(caf + car) / (m * v), (caf + car) / m, -moment / (m * v),
+            -moment / (iz * v), moment / iz, -inertia / (iz * v),
+            caf / m, lf * caf / iz, -moment / (m * v) - v, -inertia / (iz * v))
 
 
-def discretize_bilinear(a: np.ndarray, b: np.ndarray, e: np.ndarray, period_s: float):
-    """Tustin: A_d = (I - A T/2)^-1 (I + A T/2), B_d = (I - A T/2)^-1 B T, same for E.
+def continuous_error_model(p: LateralParams, mass_kg: float, speed_mps: float):
+    """Continuous (A, B, E) of the error model at one mass and speed (Rajamani 2.5).
 
-    This is the consistent bilinear transform of the state equation, identical to
-    ``scipy.signal.cont2discrete((A, [B E], C, D), T, method="bilinear")`` for A_d and
-    the input matrices (tests/test_model.py). The paper's B_d = B T is its first-order
-    approximation and is not used.
+    Rows 0 and 2 of A are the integrators e_d' = de_d and e_phi' = de_phi.
     """
-    n = a.shape[0]
-    half = 0.5 * period_s * a
-    lhs = np.eye(n) - half
-    rhs = np.column_stack([np.eye(n) + half, b * period_s, e * period_s])
-    sol = np.linalg.solve(lhs, rhs)
-    return sol[:, :n], sol[:, n], sol[:, n + 1]
+    a11, a12, a13, a31, a32, a33, b1, b3, e1, e3 = _continuous_entries(p, mass_kg, speed_mps)
+    a = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, a11, a12, a13], [0.0, 0.0, 0.0, 1.0], [0.0, a31, a32, a33]])
+    return a, np.array([0.0, b1, 0.0, b3]), np.array([0.0, e1, 0.0, e3])
 
 
-def augment(ad: np.ndarray, bd: np.ndarray, ed: np.ndarray):
-    """Incremental model xi = [x; u(k-1)], input du:
-    xi(k+1) = [[A_d, B_d], [0, 1]] xi + [B_d; 1] du + [E_d; 0] psi_dot_des."""
-    ak = np.zeros((NXI, NXI))
-    ak[:NX, :NX] = ad
-    ak[:NX, NX] = bd
-    ak[NX, NX] = 1.0
-    bk = np.append(bd, 1.0)
-    ck = np.append(ed, 0.0)
-    return ak, bk, ck
+def _bilinear_columns(entries: tuple, period_s: float) -> tuple:
+    """Tustin A_d = (I - A T/2)^-1 (I + A T/2), B_d = (I - A T/2)^-1 B T, E_d likewise, as the
+    six columns of [A_d, B_d, E_d] (tuples of 4).
+
+    Closed form for this A (rows 0 and 2 integrators, column 0 zero): rows 0 and 2 of
+    (I - A h) x = r give x0 = r0 + h x1 and x2 = r2 + h x3, which leaves a 2x2 system in
+    (x1, x3). The same as ``scipy.signal.cont2discrete(..., method="bilinear")``
+    (tests/test_model.py); the paper's B_d = B T is its first-order approximation.
+    """
+    a11, a12, a13, a31, a32, a33, b1, b3, e1, e3 = entries
+    h = 0.5 * period_s
+    p, q = 1.0 - h * a11, -h * (h * a12 + a13)          # [[p, q], [s, t]] [x1, x3] = [r1', r3']
+    s, t = -h * a31, 1.0 - h * (a33 + h * a32)
+    inv_det = 1.0 / (p * t - q * s)
+    ha12, ha32 = h * a12, h * a32
+
+    def solve(r0, r1, r2, r3):
+        r1, r3 = r1 + ha12 * r2, r3 + ha32 * r2
+        x1 = (t * r1 - q * r3) * inv_det
+        x3 = (p * r3 - s * r1) * inv_det
+        return (r0 + h * x1, x1, r2 + h * x3, x3)
+
+    T = period_s
+    return (solve(1.0, 0.0, 0.0, 0.0), solve(h, 1.0 + h * a11, 0.0, h * a31), solve(0.0, ha12, 1.0, ha32),
+            solve(0.0, h * a13, h, 1.0 + h * a33), solve(0.0, b1 * T, 0.0, b3 * T), solve(0.0, e1 * T, 0.0, e3 * T))
 
 
 def steady_state_cornering(a: np.ndarray, b: np.ndarray, e: np.ndarray, speed_mps: float,
@@ -105,33 +107,42 @@ def steady_state_cornering(a: np.ndarray, b: np.ndarray, e: np.ndarray, speed_mp
     ``(e_phi_ss, delta_ss)`` of the curvatures' shape: e_phi_ss is minus the steady
     sideslip, delta_ss the feedforward wheel angle (L + K_us V^2) kappa.
     """
-    a12, b1, a32, b3 = float(a[1, 2]), float(b[1]), float(a[3, 2]), float(b[3])
-    e1, e3 = float(e[1]), float(e[3])
+    return _steady_state(float(a[1, 2]), float(a[3, 2]), float(b[1]), float(b[3]), float(e[1]), float(e[3]),
+                         speed_mps, curvature_1pm)
+
+
+def _steady_state(a12, a32, b1, b3, e1, e3, speed_mps, curvature_1pm):
     det = a12 * b3 - b1 * a32
     v_kappa = speed_mps * np.asarray(curvature_1pm, dtype=float)
     return (-(b3 * e1 - b1 * e3) / det) * v_kappa, (-(a12 * e3 - a32 * e1) / det) * v_kappa
 
 
 def power_sequence(a: np.ndarray, m: np.ndarray, n: int) -> np.ndarray:
-    """``[A^0 M, A^1 M, ..., A^(n-1) M]`` as an (n, rows, cols) array, by doubling.
+    """``[A^0 M, A^1 M, ..., A^(n-1) M]`` as an (n, rows, cols) array (a view), by doubling.
 
-    A, A^2, A^4, ... applied to ever longer blocks: ceil(log2 n) products instead of n.
+    A, A^2, A^4, ... applied to ever longer blocks: ceil(log2 n) products instead of n,
+    each written into its place in one column-major buffer (the blocks side by side).
     """
-    x, power, k = m, a, 1
-    while k < n:                                  # x = [A^0 M, ..., A^(k-1) M] side by side
-        x = np.concatenate([x, power @ x], axis=1)
-        k *= 2
+    rows, cols = m.shape
+    x = np.empty((rows, cols * n), order="F")
+    x[:, :cols] = m
+    power, k = a, 1
+    while k < n:                                  # x[:, :k cols] = [A^0 M, ..., A^(k-1) M]
+        w = min(k, n - k)
+        np.matmul(power, x[:, : w * cols], out=x[:, k * cols:(k + w) * cols])
+        k += w
         if k < n:
             power = power @ power
-    cols = m.shape[1]
-    return x[:, : cols * n].reshape(m.shape[0], n, cols).transpose(1, 0, 2)
+    return x.reshape(rows, cols, n, order="F").transpose(2, 0, 1)
 
 
 class ErrorModel:
     """The error model at this cycle's (mass, speed): continuous, discrete and augmented.
 
     Built once per cycle by the tracker and shared by the delay propagation and the
-    lateral controller, so nothing is discretised twice.
+    lateral controller, so nothing is discretised twice. ``ad``, ``bd``, ``ed`` are views
+    into ``ak``, ``ck``; every build makes new arrays (nothing held from an earlier cycle
+    changes). The continuous ``a``, ``b``, ``e`` are made on demand (tests, diagnostics).
     """
 
     def __init__(self, params: LateralParams, period_s: float):
@@ -139,24 +150,49 @@ class ErrorModel:
         self.period_s = period_s
         self.mass_kg = float("nan")
         self.speed_mps = float("nan")
-        self.a = self.b = self.e = None
+        self._entries: tuple | None = None
+        self._columns: tuple | None = None
         self.ad = self.bd = self.ed = None
         self.ak = self.bk = self.ck = None
 
     def build(self, mass_kg: float, speed_mps: float) -> "ErrorModel":
         self.mass_kg, self.speed_mps = float(mass_kg), float(speed_mps)
-        self.a, self.b, self.e = continuous_error_model(self.params, mass_kg, speed_mps)
-        self.ad, self.bd, self.ed = discretize_bilinear(self.a, self.b, self.e, self.period_s)
-        self.ak, self.bk, self.ck = augment(self.ad, self.bd, self.ed)
+        self._entries = _continuous_entries(self.params, self.mass_kg, self.speed_mps)
+        c0, c1, c2, c3, bd, ed = self._columns = _bilinear_columns(self._entries, self.period_s)
+        # incremental model xi = [x; u(k-1)], input du:
+        # xi(k+1) = [[A_d, B_d], [0, 1]] xi + [B_d; 1] du + [E_d; 0] psi_dot_des
+        self.ak = np.array([[c0[i], c1[i], c2[i], c3[i], bd[i]] for i in range(NX)] + [[0.0, 0.0, 0.0, 0.0, 1.0]])
+        self.bk = np.array(bd + (1.0,))
+        self.ck = np.array(ed + (0.0,))
+        self.ad, self.bd, self.ed = self.ak[:NX, :NX], self.ak[:NX, NX], self.ck[:NX]
         return self
 
-    def propagate(self, x: np.ndarray, wheel_angles: np.ndarray, path_yaw_rates: np.ndarray) -> np.ndarray:
-        """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order.
+    @property
+    def a(self) -> np.ndarray:
+        return continuous_error_model(self.params, self.mass_kg, self.speed_mps)[0]
 
-        x_d = A^d x + sum_i A^(d-1-i) (B u_i + E w_i), the powers by :func:`power_sequence`.
-        """
-        d = len(wheel_angles)
-        if d == 0:
-            return np.asarray(x, dtype=float)
-        r = power_sequence(self.ad, np.column_stack([self.bd, self.ed, self.ad @ x]), d)[::-1]
-        return r[0, :, 2] + r[:, :, 0].T @ wheel_angles + r[:, :, 1].T @ path_yaw_rates
+    @property
+    def b(self) -> np.ndarray:
+        return continuous_error_model(self.params, self.mass_kg, self.speed_mps)[1]
+
+    @property
+    def e(self) -> np.ndarray:
+        return continuous_error_model(self.params, self.mass_kg, self.speed_mps)[2]
+
+    def steady_state_cornering(self, curvature_1pm: np.ndarray):
+        """:func:`steady_state_cornering` of this model at its speed."""
+        _, a12, _, _, a32, _, b1, b3, e1, e3 = self._entries
+        return _steady_state(a12, a32, b1, b3, e1, e3, self.speed_mps, curvature_1pm)
+
+    def propagate(self, x, wheel_angles, path_yaw_rates) -> np.ndarray:
+        """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order:
+        x <- A_d x + B_d u_i + E_d w_i, stepped in scalars (a few steps of a 4-state model
+        cost less so than as numpy calls)."""
+        c0, c1, c2, c3, b, e = self._columns
+        x0, x1, x2, x3 = np.asarray(x, dtype=float).tolist()
+        for u, w in zip(np.asarray(wheel_angles, dtype=float).tolist(), np.asarray(path_yaw_rates, dtype=float).tolist()):
+            x0, x1, x2, x3 = (c0[0] * x0 + c1[0] * x1 + c2[0] * x2 + c3[0] * x3 + b[0] * u + e[0] * w,
+                              c0[1] * x0 + c1[1] * x1 + c2[1] * x2 + c3[1] * x3 + b[1] * u + e[1] * w,
+                              c0[2] * x0 + c1[2] * x1 + c2[2] * x2 + c3[2] * x3 + b[2] * u + e[2] * w,
+                              c0[3] * x0 + c1[3] * x1 + c2[3] * x2 + c3[3] * x3 + b[3] * u + e[3] * w)
+        return np.array((x0, x1, x2, x3))

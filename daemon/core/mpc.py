@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import piqp
 
-from .model import NX, NXI, ErrorModel, power_sequence, steady_state_cornering
+from .model import NX, NXI, ErrorModel, power_sequence
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,25 +56,33 @@ class Prediction:
 
     Xi = free + Theta dU with Theta (NXI*N_p x N_c) the block Toeplitz matrix of A_k^(j-i) B_k
     and free_j = A_k^(j+1) xi0 + sum_{i<=j} A_k^(j-i) C_k w_i. A_k^j [B_k, C_k, A_k xi0]
-    for all j comes from :func:`power_sequence` (doubling); Theta is one gather from it,
-    the disturbance term one product with the Toeplitz matrix of w.
+    for all j comes from :func:`power_sequence` (doubling); Theta is one strided copy of
+    it, the disturbance term one product with the Toeplitz matrix of w.
+
+    ``row_scale`` (NXI values, default ones) scales each state's rows of Theta:
+    ``theta`` holds S Theta with S = diag(row_scale) repeated per step (the MPC passes
+    sqrt(2 Q), so its Hessian is theta' theta). ``free`` is never scaled.
     """
 
-    def __init__(self, horizon: int, control_horizon: int):
+    def __init__(self, horizon: int, control_horizon: int, row_scale: np.ndarray | None = None):
         self.n_p = horizon
         self.n_c = control_horizon
+        self._row_scale = np.ones(NXI) if row_scale is None else np.asarray(row_scale, dtype=float)
         self._seed = np.zeros((NXI, 3))
-        self._padded = np.zeros(NXI * horizon + 1)           # impulse response of B, then a 0
-        j = np.arange(horizon)[:, None, None]
-        st = np.arange(NXI)[None, :, None]
-        i = np.arange(control_horizon)[None, None, :]
-        lag = j - i
-        self._toeplitz = np.where(lag >= 0, lag * NXI + st, NXI * horizon).reshape(NXI * horizon, control_horizon)
-        self.theta = np.zeros((NXI * horizon, control_horizon))
+        # Theta[r, i] = z[NXI N_p + r - NXI i] for z = [zeros(NXI N_p), scaled A^j B stacked]:
+        # a strided view of z, copied into theta in one pass (block Toeplitz, no index array)
+        rows = NXI * horizon
+        self._impulse = np.zeros(2 * rows)
+        self._theta_view = np.lib.stride_tricks.as_strided(
+            self._impulse[rows:], shape=(rows, control_horizon),
+            strides=(self._impulse.itemsize, -NXI * self._impulse.itemsize), writeable=False)
+        self.theta = np.zeros((rows, control_horizon), order="F")
         self.free = np.zeros(NXI * horizon)
-        lag_w = np.arange(horizon)[:, None] - np.arange(horizon)[None, :]
-        self._w_toeplitz = np.where(lag_w >= 0, lag_w, horizon)             # W[j, l] = w[j - l]
-        self._w_padded = np.zeros(horizon + 1)
+        # W[j, l] = w[j - l] (l <= j, else 0): the same kind of view of [zeros(N_p), w]
+        self._w_padded = np.zeros(2 * horizon)
+        self._w_view = np.lib.stride_tricks.as_strided(
+            self._w_padded[horizon:], shape=(horizon, horizon),
+            strides=(self._w_padded.itemsize, -self._w_padded.itemsize), writeable=False)
         self._w_matrix = np.zeros((horizon, horizon))
 
     def build(self, model: ErrorModel, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> None:
@@ -82,13 +90,13 @@ class Prediction:
         seed = self._seed
         seed[:, 0] = model.bk
         seed[:, 1] = model.ck
-        seed[:, 2] = model.ak @ xi0
+        np.matmul(model.ak, xi0, out=seed[:, 2])
         r = power_sequence(model.ak, seed, self.n_p)           # r[j] = A^j [B, C, A xi0]
-        self._padded[:-1] = r[:, :, 0].reshape(-1)
-        np.take(self._padded, self._toeplitz, out=self.theta)
+        np.multiply(r[:, :, 0], self._row_scale, out=self._impulse[NXI * self.n_p:].reshape(self.n_p, NXI))
+        np.copyto(self.theta, self._theta_view)
         # disturbance: free_j += sum_{i<=j} A^(j-i) C w_i = (W r_C)_j, W[j, l] = w_(j-l) (l <= j)
-        self._w_padded[:-1] = path_yaw_rate
-        np.take(self._w_padded, self._w_toeplitz, out=self._w_matrix)
+        self._w_padded[self.n_p:] = path_yaw_rate
+        np.copyto(self._w_matrix, self._w_view)
         free = self.free.reshape(self.n_p, NXI)
         np.matmul(self._w_matrix, r[:, :, 1], out=free)
         free += r[:, :, 2]
@@ -101,15 +109,18 @@ class MpcController:
 
     def __init__(self, cfg):
         self.cfg = cfg
-        self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon)
         q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
                       cfg.q_heading_error_rate, cfg.q_wheel_angle])
         self._sqrt_q2 = np.sqrt(2.0 * np.tile(q, cfg.prediction_horizon))
-        self._r = cfg.r_wheel_angle_increment
+        self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon, np.sqrt(2.0 * q))
         nc = cfg.control_horizon
+        self._two_r = 2.0 * cfg.r_wheel_angle_increment * np.eye(nc)
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
-        self._diag = np.diag_indices(nc)
+        self._reach = np.zeros(nc)
+        self._cum = np.zeros(nc)
+        self._ref = np.zeros((cfg.prediction_horizon, NXI))
+        self._dev = np.zeros(NXI * cfg.prediction_horizon)
         self._solver: piqp.DenseSolver | None = None       # the full QP
         self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
         self._start_full = False
@@ -125,12 +136,12 @@ class MpcController:
         self.x_u = np.zeros(nc)
 
     def reference(self, model: ErrorModel, curvature: np.ndarray) -> np.ndarray:
-        """Stacked xi_ref(k+1..k+N_p) for curvatures at those steps (zeros in 'zero' mode)."""
-        ref = np.zeros((self.prediction.n_p, NXI))
+        """Stacked xi_ref(k+1..k+N_p) for curvatures at those steps (zeros in 'zero' mode).
+
+        A view of a buffer the next call overwrites."""
+        ref = self._ref
         if self.cfg.reference == "steady_state":
-            e_phi, delta = steady_state_cornering(model.a, model.b, model.e, model.speed_mps, curvature)
-            ref[:, 2] = e_phi
-            ref[:, NX] = delta
+            ref[:, 2], ref[:, NX] = model.steady_state_cornering(curvature)
         return ref.reshape(-1)
 
     def build_qp(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> None:
@@ -139,22 +150,23 @@ class MpcController:
         ``curvature`` holds N_p + 1 values (1/m) at the stations of steps 0..N_p.
         """
         m = self.prediction
-        curvature = np.asarray(curvature, dtype=float)
         m.build(model, xi0, model.speed_mps * curvature[:-1])
-        dev = m.free - self.reference(model, curvature[1:])
-        w = m.theta * self._sqrt_q2[:, None]              # sqrt(2 Q) Theta
+        dev = self._dev
+        np.subtract(m.free, self.reference(model, curvature[1:]), out=dev)
+        dev *= self._sqrt_q2
+        w = m.theta                                       # sqrt(2 Q) Theta
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
-        h[self._diag] += 2.0 * self._r
-        dev *= self._sqrt_q2
+        h += self._two_r
         np.matmul(w.T, dev, out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
         # reach, so the QP stays feasible and moves u back as fast as allowed.
         u_prev = float(xi0[NX])
-        reach = bounds.du_max * self._steps
-        np.subtract(np.minimum(bounds.u_min, u_prev + reach), u_prev, out=self.h_l)
-        np.subtract(np.maximum(bounds.u_max, u_prev - reach), u_prev, out=self.h_u)
+        reach = np.multiply(self._steps, bounds.du_max, out=self._reach)
+        np.minimum(reach, bounds.u_min - u_prev, out=self.h_l)       # min(u_min, u_prev + reach) - u_prev
+        np.negative(reach, out=self.h_u)
+        np.maximum(self.h_u, bounds.u_max - u_prev, out=self.h_u)    # max(u_max, u_prev - reach) - u_prev
         self.x_l.fill(-bounds.du_max)
         self.x_u.fill(bounds.du_max)
 
@@ -188,17 +200,17 @@ class MpcController:
             self.reset()
             return LateralResult(0.0, name, iters, False, "full")
         self._start_full = True
-        lx = np.cumsum(x)
-        if np.all(lx - self.h_l > self._tol) and np.all(self.h_u - lx > self._tol):
+        lx = np.cumsum(x, out=self._cum)
+        if (lx - self.h_l).min() > self._tol and (self.h_u - lx).min() > self._tol:
             self._start_full = False            # no angle bound touched: relaxed stages again
         return self._accept(x, iters, "full")
 
     def _within_rate(self, x: np.ndarray) -> bool:
-        return bool(np.all(x >= self.x_l) and np.all(x <= self.x_u))
+        return bool((x >= self.x_l).all() and (x <= self.x_u).all())
 
     def _within_angle(self, x: np.ndarray) -> bool:
-        lx = np.cumsum(x)
-        return bool(np.all(lx >= self.h_l - self._tol) and np.all(lx <= self.h_u + self._tol))
+        lx = np.cumsum(x, out=self._cum)
+        return bool((lx - self.h_l).min() >= -self._tol and (self.h_u - lx).min() >= -self._tol)
 
     def _accept(self, x: np.ndarray, iters: int, stage: str) -> LateralResult:
         self.last_du[:] = x

@@ -85,6 +85,7 @@ class ReferencePath:
         self.length_m = float(self.s[-1])
         self._dx, self._dy = dx, dy
         self._seg_len2 = seg_len * seg_len
+        self._inv_seg_len2 = 1.0 / self._seg_len2
         self._seg_heading = seg_heading
 
         if heading is None:
@@ -142,8 +143,14 @@ class ReferencePath:
         """
         dx, dy = self._dx[lo:hi], self._dy[lo:hi]
         rx, ry = px - self.x[lo:hi], py - self.y[lo:hi]
-        t = np.clip((rx * dx + ry * dy) / self._seg_len2[lo:hi], 0.0, 1.0)
-        d2 = (rx - t * dx) ** 2 + (ry - t * dy) ** 2
+        t = rx * dx
+        t += ry * dy
+        t *= self._inv_seg_len2[lo:hi]
+        np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
+        rx -= t * dx                                   # (rx, ry) now from the nearest point
+        ry -= t * dy
+        d2 = rx * rx
+        d2 += ry * ry
         if heading is not None:
             mismatch = np.abs(np.angle(np.exp(1j * (self._seg_heading[lo:hi] - heading))))
             masked = np.where(mismatch <= max_mismatch, d2, np.inf)
@@ -175,8 +182,8 @@ class PathProjector:
         nseg = p.x.size - 1
         if self.station_m is None:
             return 0, nseg
-        lo = int(np.searchsorted(p.s, self.station_m - self.search_behind_m, side="right")) - 1
-        hi = int(np.searchsorted(p.s, self.station_m + self.search_ahead_m, side="left")) + 1
+        lo = int(p.s.searchsorted(self.station_m - self.search_behind_m, side="right")) - 1
+        hi = int(p.s.searchsorted(self.station_m + self.search_ahead_m, side="left")) + 1
         return max(lo, 0), min(max(hi, lo + 1), nseg)
 
     def project(self, px: float, py: float, heading: float):
@@ -203,7 +210,8 @@ class PathProjector:
         fx = p.x[seg] + t * p._dx[seg]
         fy = p.y[seg] + t * p._dy[seg]
         rx, ry = px - fx, py - fy
-        psi_path = p.heading_at(station)
+        # heading and curvature interpolated within the segment (as np.interp at the station)
+        psi_path = wrap_angle(p.heading_unwrapped[seg] + t * (p.heading_unwrapped[seg + 1] - p.heading_unwrapped[seg]))
         if 0.0 < t < 1.0:
             inv = 1.0 / math.sqrt(p._seg_len2[seg])
             e_d = (p._dx[seg] * ry - p._dy[seg] * rx) * inv
@@ -211,7 +219,7 @@ class PathProjector:
             side = math.cos(psi_path) * ry - math.sin(psi_path) * rx
             e_d = math.copysign(math.hypot(rx, ry), side)
         e_phi = wrap_angle(heading - psi_path)
-        kappa = float(np.interp(station, p.s, p.curvature))
+        kappa = float(p.curvature[seg] + t * (p.curvature[seg + 1] - p.curvature[seg]))
         return TrackingErrors(
             lateral_error_m=e_d,
             lateral_error_rate_mps=lateral_velocity_mps * math.cos(e_phi) + speed_mps * math.sin(e_phi),

@@ -123,7 +123,7 @@ class PathTracker:
         xi[0], xi[1] = err.lateral_error_m, err.lateral_error_rate_mps
         xi[2], xi[3] = err.heading_error_rad, err.heading_error_rate_radps
         if d:  # the wheel will first see this cycle's decision after d periods
-            xi[:NX] = model.propagate(xi[:NX], np.fromiter(self._pending, float, d), speed * curvature[:d])
+            xi[:NX] = model.propagate(xi[:NX], list(self._pending), speed * curvature[:d])
         xi[NX] = self.u_prev_rad
         if mark:
             mark("model_build")
