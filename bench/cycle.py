@@ -186,6 +186,7 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
         s.settings.eps_abs = mpc_cfg.eps_abs
         s.settings.eps_rel = mpc_cfg.eps_rel
         s.settings.preconditioner_iter = mpc_cfg.preconditioner_iter
+        s.settings.preconditioner_reuse_on_update = mpc_cfg.preconditioner_reuse
 
     # the production path: MpcController.solve_qp (unconstrained, rate bounds, full; PIQP dense)
     def staged(ctrl, q, i):
@@ -307,6 +308,7 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
                 dense = piqp.DenseSolver()
                 dense.settings.max_iter = 200
                 dense.settings.preconditioner_iter = mcfg.preconditioner_iter
+                dense.settings.preconditioner_reuse_on_update = mcfg.preconditioner_reuse
                 dense.setup(ctrl.hessian, ctrl.gradient, None, None, g_dense, *args)
             else:
                 dense.update(P=ctrl.hessian, c=ctrl.gradient, h_l=args[0], h_u=args[1], x_l=args[2], x_u=args[3])
@@ -319,6 +321,7 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
                 sparse_s = piqp.SparseSolver()
                 sparse_s.settings.max_iter = 200
                 sparse_s.settings.preconditioner_iter = mcfg.preconditioner_iter
+                sparse_s.settings.preconditioner_reuse_on_update = mcfg.preconditioner_reuse
                 sparse_s.setup(p, ctrl.gradient, None, None, g_csc, *args)
             else:
                 sparse_s.update(P=p, c=ctrl.gradient, h_l=args[0], h_u=args[1], x_l=args[2], x_u=args[3])

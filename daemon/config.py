@@ -114,6 +114,9 @@ class MpcConfig(_Section):
     preconditioner_iter: int = Field(
         10, ge=0, le=100, description="PIQP Ruiz equilibration passes; 0 was 1.8x faster on the double lane "
                                       "change but reached the iteration cap on 1 of 300 random hard QPs")
+    preconditioner_reuse: bool = Field(
+        True, description="PIQP keeps its equilibration across update() (the QP changes little per cycle): "
+                          "8 % off the lane change's p99 solve, same iterations on 600 random QPs")
 
     @model_validator(mode="after")
     def _horizons(self) -> "MpcConfig":

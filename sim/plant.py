@@ -196,8 +196,10 @@ class VehiclePlant:
         else:
             fxfl = fxfr = half_drive
             fxrl = fxrr = 0.0
-        fxfl = max(-lim * fzfl, min(lim * fzfl, fxfl))
-        fxfr = max(-lim * fzfr, min(lim * fzfr, fxfr))
+        cap = lim * fzfl
+        fxfl = cap if fxfl > cap else (-cap if fxfl < -cap else fxfl)
+        cap = lim * fzfr
+        fxfr = cap if fxfr > cap else (-cap if fxfr < -cap else fxfr)
         fy_f = (_magic_formula(alpha_f, fzfl, fxfl, mu, kb_f, inv_fz0_f, c, e)
                 + _magic_formula(alpha_f, fzfr, fxfr, mu, kb_f, inv_fz0_f, c, e))
         fy_r = (_magic_formula(alpha_r, fzrl, fxrl, mu, kb_r, inv_fz0_r, c, e)

@@ -225,6 +225,7 @@ class MpcController:
             s.settings.eps_abs = self.cfg.eps_abs
             s.settings.eps_rel = self.cfg.eps_rel
             s.settings.preconditioner_iter = self.cfg.preconditioner_iter
+            s.settings.preconditioner_reuse_on_update = self.cfg.preconditioner_reuse
             if full:
                 s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
                 self._solver = s
