@@ -187,6 +187,17 @@ def test_after_an_angle_bound_binds_the_next_cycle_starts_with_the_full_qp():
     assert ctrl.solve(*_args(cases["inactive"], model)).stage == "unconstrained"  # no angle bound touched
 
 
+def test_after_a_rate_bound_binds_the_next_cycle_starts_with_the_rate_bounds():
+    ctrl, model, cfg = make(speed=13.89)
+    cases = {k: (xi, np.full(cfg.prediction_horizon + 1, kap), b) for k, (xi, kap, b, _, _) in CASES.items()}
+    assert ctrl.solve(*_args(cases["rate_active"], model)).stage == "rate_bounds"
+    assert ctrl.solve(*_args(cases["rate_active"], model)).stage == "rate_bounds"
+    inactive = ctrl.solve(*_args(cases["inactive"], model))
+    assert inactive.stage == "rate_bounds"                         # started there: same optimum, no bound touched
+    np.testing.assert_allclose(ctrl.last_du, osqp_solution(ctrl), atol=5e-6)
+    assert ctrl.solve(*_args(cases["inactive"], model)).stage == "unconstrained"
+
+
 def _args(case, model):
     xi, kappa, bounds = case
     return xi, model, kappa, bounds

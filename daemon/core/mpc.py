@@ -11,9 +11,10 @@ the unconstrained minimiser (one linear solve), then PIQP with the rate bounds o
 then PIQP with every constraint. A relaxed solution that satisfies the constraints it
 left out is the optimum of the full QP (it is feasible there, and no feasible point
 does better), so the answer is the same as solving the full QP every cycle, only
-cheaper when constraints are inactive (measured: ``pathtrackd bench``). After a cycle
-that needed the full QP, the next starts there. Each ``piqp.DenseSolver`` is set up
-once and re-solved with ``update``.
+cheaper when constraints are inactive (measured: ``pathtrackd bench``). A cycle starts
+at the stage whose constraints the previous answer touched, and returns to the relaxed
+stages once they are clear. Each ``piqp.DenseSolver`` is set up once and re-solved
+with ``update``.
 """
 
 from __future__ import annotations
@@ -123,7 +124,7 @@ class MpcController:
         self._dev = np.zeros(NXI * cfg.prediction_horizon)
         self._solver: piqp.DenseSolver | None = None       # the full QP
         self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
-        self._start_full = False
+        self._start = 0                     # index into STAGES of the next cycle's first problem
         self._tol = cfg.eps_abs
         self.stage_hook = None              # optional stage_hook(name), see PathTracker
         self.last_du = np.zeros(nc)
@@ -181,29 +182,39 @@ class MpcController:
         return res
 
     def solve_qp(self) -> LateralResult:
-        """Solve the QP held in ``hessian``, ``gradient`` and the bounds, relaxed stages first."""
+        """Solve the QP held in ``hessian``, ``gradient`` and the bounds, relaxed stages first.
+
+        A cycle starts at the stage whose constraints the last answer touched (they move
+        little per 10 ms) and goes back to the more relaxed stages once they are clear.
+        """
         iters = 0
-        if not self._start_full:
+        if self._start == 0:
             try:
                 x = np.linalg.solve(self.hessian, -self.gradient)
             except np.linalg.LinAlgError:       # only with a broken Hessian; PIQP will say so
                 x = None
             if x is not None and self._within_rate(x) and self._within_angle(x):
-                return self._accept(x, 0, "unconstrained")
+                return self._accept(x, 0, 0)
+        if self._start <= 1:
             x, name, n = self._piqp(False)
             iters += n
             if x is not None and self._within_angle(x):
-                return self._accept(x, iters, "rate_bounds")
+                self._start = 1 if self._touches_rate(x) else 0
+                return self._accept(x, iters, 1)
         x, name, n = self._piqp(True)
         iters += n
         if x is None:
             self.reset()
             return LateralResult(0.0, name, iters, False, "full")
-        self._start_full = True
         lx = np.cumsum(x, out=self._cum)
         if (lx - self.h_l).min() > self._tol and (self.h_u - lx).min() > self._tol:
-            self._start_full = False            # no angle bound touched: relaxed stages again
-        return self._accept(x, iters, "full")
+            self._start = 1 if self._touches_rate(x) else 0     # no angle bound touched
+        else:
+            self._start = 2
+        return self._accept(x, iters, 2)
+
+    def _touches_rate(self, x: np.ndarray) -> bool:
+        return bool((x - self.x_l).min() <= self._tol or (self.x_u - x).min() <= self._tol)
 
     def _within_rate(self, x: np.ndarray) -> bool:
         return bool((x >= self.x_l).all() and (x <= self.x_u).all())
@@ -212,9 +223,9 @@ class MpcController:
         lx = np.cumsum(x, out=self._cum)
         return bool((lx - self.h_l).min() >= -self._tol and (self.h_u - lx).min() >= -self._tol)
 
-    def _accept(self, x: np.ndarray, iters: int, stage: str) -> LateralResult:
+    def _accept(self, x: np.ndarray, iters: int, stage: int) -> LateralResult:
         self.last_du[:] = x
-        return LateralResult(float(x[0]), "solved", iters, True, stage)
+        return LateralResult(float(x[0]), "solved", iters, True, self.STAGES[stage])
 
     def _piqp(self, full: bool):
         """PIQP on the full QP or the rate-bounded relaxation: ``(x or None, status, iterations)``."""
@@ -250,4 +261,4 @@ class MpcController:
     def reset(self) -> None:
         """Drop the solvers' internal state; the next solve sets them up afresh (Autoware)."""
         self._solver = self._rate_solver = None
-        self._start_full = False
+        self._start = 0
