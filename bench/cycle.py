@@ -7,6 +7,8 @@ plant, its sensor readings encoded into the five CAN frames by the vehicle side 
 the codec (not timed), then timed on the controller side exactly as the loop does it:
 decode (DBC + E2E) -> errors -> estimator -> model build -> QP update -> QP solve ->
 compensator, limiter and gate -> encode STEER_COMMAND -> telemetry record as JSON.
+"Decode to encode" is the issue's control cycle; "whole cycle" adds the telemetry
+record, which the bench makes every cycle (the daemon every 10th, after the command).
 """
 
 from __future__ import annotations
@@ -76,6 +78,7 @@ class CycleBench:
         codec, inputs = loop.can.codec, loop.can.inputs
         times = np.zeros((cycles, len(STAGES)))
         total = np.zeros(cycles)
+        to_encode = np.zeros(cycles)
         alloc = []
         idx = {name: i for i, name in enumerate(STAGES)}
         row = [None]
@@ -120,6 +123,7 @@ class CycleBench:
                 loop.diag = diag
                 codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": cmd.steering_wheel_angle_rad, "SteerRequest": 1})
                 mark("encode")
+                to_encode[k] = last[0] - t0
                 json.dumps(loop.telemetry(0.0, err, state), separators=(",", ":"))
                 mark("telemetry")
                 total[k] = time.perf_counter() - t0
@@ -137,7 +141,7 @@ class CycleBench:
         finally:
             gc.callbacks.remove(on_gc)
             tracker.stage_hook = tracker.controller.stage_hook = None
-        return {"times": times, "total": total, "alloc": alloc, "gc_pauses": gc_pauses}
+        return {"times": times, "total": total, "to_encode": to_encode, "alloc": alloc, "gc_pauses": gc_pauses}
 
     def close(self):
         self.loop.can.close()
@@ -413,6 +417,7 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
         tracemalloc.stop()
         out = {
             "cycle": pct(res["total"]),
+            "decode_to_encode": pct(res["to_encode"]),
             "stages": {name: pct(res["times"][:, i]) for i, name in enumerate(STAGES)},
             "allocations": {"peak_bytes_per_cycle_p50": float(np.median(allocs)),
                             "peak_bytes_per_cycle_max": float(np.max(allocs))},
@@ -435,7 +440,8 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
 def format_report(r: dict) -> str:
     lines = [f"pathtrackd bench: {r['cycles']} cycles of the double lane change (50 km/h, 1000 kg, mu 0.5)", "",
              f"{'stage':<22s}{'p50 us':>10s}{'p99 us':>10s}{'p99.9 us':>10s}{'max us':>10s}"]
-    for name, p in list(r["stages"].items()) + [("whole cycle", r["cycle"])]:
+    for name, p in list(r["stages"].items()) + [("decode to encode", r["decode_to_encode"]),
+                                                 ("whole cycle", r["cycle"])]:
         lines.append(f"{name:<22s}{p['p50_us']:>10.1f}{p['p99_us']:>10.1f}{p['p999_us']:>10.1f}{p['max_us']:>10.1f}")
     a, g = r["allocations"], r["gc"]
     lines += ["", f"allocations: peak {a['peak_bytes_per_cycle_p50'] / 1024:.1f} KiB per cycle (p50), "

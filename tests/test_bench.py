@@ -15,6 +15,8 @@ def test_bench_json_shape():
     r = json.loads(out.stdout)
     keys = {"p50_us", "p99_us", "p999_us", "max_us"}
     assert keys <= set(r["cycle"]) and r["cycle"]["p50_us"] > 0
+    # decode to encode is part of the whole cycle (which adds the telemetry record)
+    assert 0 < r["decode_to_encode"]["p50_us"] < r["cycle"]["p50_us"]
     assert set(r["stages"]) == {"decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve",
                                 "compensator_limiter", "encode", "telemetry"}
     assert all(keys <= set(v) for v in r["stages"].values())
