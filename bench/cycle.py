@@ -341,7 +341,8 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
 
     ``thread``: ``parse_path`` on another thread of this interpreter (as Zenoh's thread
     would); ``process``: :class:`PathWorker`, the daemon's default. Milliseconds, with the
-    daemon's 0.5 ms switch interval.
+    daemon's 0.5 ms switch interval and, as in the daemon, the cyclic gc off (otherwise a
+    collection of the bench's own heap of captured QPs lands in the figure).
     """
     import sys
     import threading
@@ -354,6 +355,9 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
     out = {}
     interval = sys.getswitchinterval()
     share_gil_finely()
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
     for n in points:
         msg = path_to_message(np.arange(n) * 0.5, np.zeros(n), 1, 0.0, 10.0)
         for mode in ("thread", "process"):
@@ -384,6 +388,8 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
                 worker.close()
             out[f"{mode}_{n}"] = {"max_stall_ms": 1e3 * worst, "points": n, "mode": mode, "messages": messages}
     sys.setswitchinterval(interval)
+    if gc_was_enabled:
+        gc.enable()
     return out
 
 

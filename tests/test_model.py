@@ -88,3 +88,14 @@ def test_power_sequence_equals_matrix_powers(n):
     assert r.shape == (n, 5, 3)
     for j in range(n):
         np.testing.assert_allclose(r[j], np.linalg.matrix_power(a, j) @ m, rtol=1e-10, atol=1e-12)
+
+
+def test_each_build_makes_new_arrays():
+    # a caller holding last cycle's matrices must not see them change under it
+    m = ErrorModel(PARAMS, 0.01)
+    first = m.build(3030.0, 10.0).ak
+    kept = first.copy()
+    second = m.build(4400.0, 25.0).ak
+    assert second is not first and not np.shares_memory(first, second)
+    np.testing.assert_array_equal(first, kept)
+    assert not np.allclose(first, second)

@@ -201,3 +201,15 @@ def test_after_a_rate_bound_binds_the_next_cycle_starts_with_the_rate_bounds():
 def _args(case, model):
     xi, kappa, bounds = case
     return xi, model, kappa, bounds
+
+
+def test_prediction_row_scale_scales_each_states_rows():
+    _, model, cfg = make()
+    xi0 = np.array([0.4, -0.1, 0.05, 0.02, 0.01])
+    w = np.linspace(0.0, 0.2, cfg.prediction_horizon)
+    plain, scaled = Prediction(40, 40), Prediction(40, 40, np.array([2.0, 0.0, 3.0, 0.5, 1.0]))
+    plain.build(model, xi0, w)
+    scaled.build(model, xi0, w)
+    s = np.tile([2.0, 0.0, 3.0, 0.5, 1.0], 40)
+    np.testing.assert_allclose(scaled.theta, s[:, None] * plain.theta, rtol=1e-14, atol=0)
+    np.testing.assert_array_equal(scaled.free, plain.free)         # the free response is never scaled

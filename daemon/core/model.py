@@ -136,6 +136,11 @@ def power_sequence(a: np.ndarray, m: np.ndarray, n: int) -> np.ndarray:
     return x.reshape(rows, cols, n, order="F").transpose(2, 0, 1)
 
 
+def _floats(values) -> list:
+    """A sequence (list, tuple or 1-D array) as Python floats."""
+    return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
+
+
 class ErrorModel:
     """The error model at this cycle's (mass, speed): continuous, discrete and augmented.
 
@@ -189,8 +194,8 @@ class ErrorModel:
         x <- A_d x + B_d u_i + E_d w_i, stepped in scalars (a few steps of a 4-state model
         cost less so than as numpy calls)."""
         c0, c1, c2, c3, b, e = self._columns
-        x0, x1, x2, x3 = np.asarray(x, dtype=float).tolist()
-        for u, w in zip(np.asarray(wheel_angles, dtype=float).tolist(), np.asarray(path_yaw_rates, dtype=float).tolist()):
+        x0, x1, x2, x3 = _floats(x)
+        for u, w in zip(_floats(wheel_angles), _floats(path_yaw_rates)):
             x0, x1, x2, x3 = (c0[0] * x0 + c1[0] * x1 + c2[0] * x2 + c3[0] * x3 + b[0] * u + e[0] * w,
                               c0[1] * x0 + c1[1] * x1 + c2[1] * x2 + c3[1] * x3 + b[1] * u + e[1] * w,
                               c0[2] * x0 + c1[2] * x1 + c2[2] * x2 + c3[2] * x3 + b[2] * u + e[2] * w,

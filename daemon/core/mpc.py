@@ -115,10 +115,11 @@ class MpcController:
         self._sqrt_q2 = np.sqrt(2.0 * np.tile(q, cfg.prediction_horizon))
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon, np.sqrt(2.0 * q))
         nc = cfg.control_horizon
-        self._two_r = 2.0 * cfg.r_wheel_angle_increment * np.eye(nc)
+        self._two_r = 2.0 * cfg.r_wheel_angle_increment
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
-        self._reach = np.zeros(nc)
+        self._reach = np.zeros(nc)         # du_max * (1..N_c), for du_max = self._du_max
+        self._du_max = 0.0
         self._cum = np.zeros(nc)
         self._ref = np.zeros((cfg.prediction_horizon, NXI))
         self._dev = np.zeros(NXI * cfg.prediction_horizon)
@@ -130,6 +131,7 @@ class MpcController:
         self.last_du = np.zeros(nc)
         # last problem, kept for diagnostics and tests
         self.hessian = np.zeros((nc, nc), order="F")
+        self._hessian_diagonal = self.hessian.reshape(-1, order="F")[:: nc + 1]      # a view
         self.gradient = np.zeros(nc)
         self.h_l = np.zeros(nc)
         self.h_u = np.zeros(nc)
@@ -158,13 +160,16 @@ class MpcController:
         w = m.theta                                       # sqrt(2 Q) Theta
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
-        h += self._two_r
+        self._hessian_diagonal += self._two_r
         np.matmul(w.T, dev, out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
         # reach, so the QP stays feasible and moves u back as fast as allowed.
         u_prev = float(xi0[NX])
-        reach = np.multiply(self._steps, bounds.du_max, out=self._reach)
+        if bounds.du_max != self._du_max:
+            self._du_max = bounds.du_max
+            np.multiply(self._steps, bounds.du_max, out=self._reach)
+        reach = self._reach
         np.minimum(reach, bounds.u_min - u_prev, out=self.h_l)       # min(u_min, u_prev + reach) - u_prev
         np.negative(reach, out=self.h_u)
         np.maximum(self.h_u, bounds.u_max - u_prev, out=self.h_u)    # max(u_max, u_prev - reach) - u_prev

@@ -156,8 +156,8 @@ class ReferencePath:
             masked = np.where(mismatch <= max_mismatch, d2, np.inf)
             if np.isfinite(masked).any():
                 d2 = masked
-        k = int(np.argmin(d2))
-        return lo + k, float(t[k]), math.sqrt(float(d2[k]))
+        k = int(d2.argmin())
+        return lo + k, t.item(k), math.sqrt(d2.item(k))
 
 
 class PathProjector:
@@ -175,6 +175,7 @@ class PathProjector:
         self.search_ahead_m = search_ahead_m
         self.max_heading_mismatch_rad = max_heading_mismatch_rad
         self.station_m: float | None = None
+        self._steps_ahead = np.arange(0, dtype=float)      # 0, 1, .. for curvature_preview
 
     def window(self) -> tuple[int, int]:
         """Segment index range [lo, hi) searched by the next projection."""
@@ -193,7 +194,8 @@ class PathProjector:
         first = self.station_m is None
         seg, t, _ = p.nearest_segment(px, py, lo, hi, heading if first else None,
                                       self.max_heading_mismatch_rad)
-        station = float(p.s[seg] + t * (p.s[seg + 1] - p.s[seg]))
+        s0, s1 = p.s.item(seg), p.s.item(seg + 1)
+        station = s0 + t * (s1 - s0)
         self.station_m = station
         return seg, t, station
 
@@ -207,19 +209,19 @@ class PathProjector:
         """
         p = self.path
         seg, t, station = self.project(px, py, heading)
-        fx = p.x[seg] + t * p._dx[seg]
-        fy = p.y[seg] + t * p._dy[seg]
-        rx, ry = px - fx, py - fy
+        dx, dy = p._dx.item(seg), p._dy.item(seg)              # Python floats: scalar arithmetic
+        rx, ry = px - (p.x.item(seg) + t * dx), py - (p.y.item(seg) + t * dy)
         # heading and curvature interpolated within the segment (as np.interp at the station)
-        psi_path = wrap_angle(p.heading_unwrapped[seg] + t * (p.heading_unwrapped[seg + 1] - p.heading_unwrapped[seg]))
+        h0, h1 = p.heading_unwrapped.item(seg), p.heading_unwrapped.item(seg + 1)
+        psi_path = wrap_angle(h0 + t * (h1 - h0))
         if 0.0 < t < 1.0:
-            inv = 1.0 / math.sqrt(p._seg_len2[seg])
-            e_d = (p._dx[seg] * ry - p._dy[seg] * rx) * inv
+            e_d = (dx * ry - dy * rx) / math.sqrt(p._seg_len2.item(seg))
         else:  # projection on a vertex: signed distance, side from the path tangent there
             side = math.cos(psi_path) * ry - math.sin(psi_path) * rx
             e_d = math.copysign(math.hypot(rx, ry), side)
         e_phi = wrap_angle(heading - psi_path)
-        kappa = float(p.curvature[seg] + t * (p.curvature[seg + 1] - p.curvature[seg]))
+        k0, k1 = p.curvature.item(seg), p.curvature.item(seg + 1)
+        kappa = k0 + t * (k1 - k0)
         return TrackingErrors(
             lateral_error_m=e_d,
             lateral_error_rate_mps=lateral_velocity_mps * math.cos(e_phi) + speed_mps * math.sin(e_phi),
@@ -232,5 +234,7 @@ class PathProjector:
 
     def curvature_preview(self, station_m: float, speed_mps: float, period_s: float, steps: int) -> np.ndarray:
         """Curvature at the stations reached after 0..steps-1 periods at constant speed."""
-        stations = station_m + speed_mps * period_s * np.arange(steps)
-        return self.path.curvature_at(stations)
+        steps_ahead = self._steps_ahead
+        if steps_ahead.size != steps:
+            steps_ahead = self._steps_ahead = np.arange(steps, dtype=float)
+        return np.interp(steps_ahead * (speed_mps * period_s) + station_m, self.path.s, self.path.curvature)
