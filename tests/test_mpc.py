@@ -211,5 +211,6 @@ def test_prediction_row_scale_scales_each_states_rows():
     plain.build(model, xi0, w)
     scaled.build(model, xi0, w)
     s = np.tile([2.0, 0.0, 3.0, 0.5, 1.0], 40)
-    np.testing.assert_allclose(scaled.theta, s[:, None] * plain.theta, rtol=1e-14, atol=0)
+    assert list(scaled.states) == [0, 2, 3, 4]                      # state 1's rows (scale 0) are left out
+    np.testing.assert_allclose(scaled.theta, (s[:, None] * plain.theta)[s != 0], rtol=1e-14, atol=0)
     np.testing.assert_array_equal(scaled.free, plain.free)         # the free response is never scaled

@@ -61,22 +61,28 @@ class Prediction:
     it, the disturbance term one product with the Toeplitz matrix of w.
 
     ``row_scale`` (NXI values, default ones) scales each state's rows of Theta:
-    ``theta`` holds S Theta with S = diag(row_scale) repeated per step (the MPC passes
-    sqrt(2 Q), so its Hessian is theta' theta). ``free`` is never scaled.
+    ``theta`` holds S Theta with S = diag(row_scale) repeated per step, without the rows
+    of states scaled by 0 (``states`` lists the kept ones, in order). The MPC passes
+    sqrt(2 Q), so its Hessian is theta' theta and unweighted states cost nothing.
+    ``free`` is never scaled and has every state.
     """
 
     def __init__(self, horizon: int, control_horizon: int, row_scale: np.ndarray | None = None):
         self.n_p = horizon
         self.n_c = control_horizon
-        self._row_scale = np.ones(NXI) if row_scale is None else np.asarray(row_scale, dtype=float)
+        scale = np.ones(NXI) if row_scale is None else np.asarray(row_scale, dtype=float)
+        self.states = np.flatnonzero(scale)
+        k = self.states.size
+        self.pick = slice(None) if k == NXI else self.states      # indexes the kept states (a view if all)
+        self.scale = scale[self.states]
         self._seed = np.zeros((NXI, 3))
-        # Theta[r, i] = z[NXI N_p + r - NXI i] for z = [zeros(NXI N_p), scaled A^j B stacked]:
-        # a strided view of z, copied into theta in one pass (block Toeplitz, no index array)
-        rows = NXI * horizon
+        # Theta[r, i] = z[k N_p + r - k i] for z = [zeros(k N_p), scaled A^j B stacked]: a
+        # strided view of z, copied into theta in one pass (block Toeplitz, no index array)
+        rows = k * horizon
         self._impulse = np.zeros(2 * rows)
         self._theta_view = np.lib.stride_tricks.as_strided(
             self._impulse[rows:], shape=(rows, control_horizon),
-            strides=(self._impulse.itemsize, -NXI * self._impulse.itemsize), writeable=False)
+            strides=(self._impulse.itemsize, -k * self._impulse.itemsize), writeable=False)
         self.theta = np.zeros((rows, control_horizon), order="F")
         self.free = np.zeros(NXI * horizon)
         # W[j, l] = w[j - l] (l <= j, else 0): the same kind of view of [zeros(N_p), w]
@@ -93,7 +99,8 @@ class Prediction:
         seed[:, 1] = model.ck
         np.matmul(model.ak, xi0, out=seed[:, 2])
         r = power_sequence(model.ak, seed, self.n_p)           # r[j] = A^j [B, C, A xi0]
-        np.multiply(r[:, :, 0], self._row_scale, out=self._impulse[NXI * self.n_p:].reshape(self.n_p, NXI))
+        k = self.scale.size
+        np.multiply(r[:, self.pick, 0], self.scale, out=self._impulse[k * self.n_p:].reshape(self.n_p, k))
         np.copyto(self.theta, self._theta_view)
         # disturbance: free_j += sum_{i<=j} A^(j-i) C w_i = (W r_C)_j, W[j, l] = w_(j-l) (l <= j)
         self._w_padded[self.n_p:] = path_yaw_rate
@@ -112,8 +119,8 @@ class MpcController:
         self.cfg = cfg
         q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
                       cfg.q_heading_error_rate, cfg.q_wheel_angle])
-        self._sqrt_q2 = np.sqrt(2.0 * np.tile(q, cfg.prediction_horizon))
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon, np.sqrt(2.0 * q))
+        self._sqrt_q2 = self.prediction.scale          # sqrt(2 q) of the weighted states
         nc = cfg.control_horizon
         self._two_r = 2.0 * cfg.r_wheel_angle_increment
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
@@ -122,7 +129,8 @@ class MpcController:
         self._du_max = 0.0
         self._cum = np.zeros(nc)
         self._ref = np.zeros((cfg.prediction_horizon, NXI))
-        self._dev = np.zeros(NXI * cfg.prediction_horizon)
+        self._deviation = np.zeros(NXI * cfg.prediction_horizon)                     # free - ref
+        self._dev = np.zeros((cfg.prediction_horizon, self.prediction.states.size))   # weighted states, scaled
         self._solver: piqp.DenseSolver | None = None       # the full QP
         self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
         self._start = 0                     # index into STAGES of the next cycle's first problem
@@ -154,14 +162,13 @@ class MpcController:
         """
         m = self.prediction
         m.build(model, xi0, model.speed_mps * curvature[:-1])
-        dev = self._dev
-        np.subtract(m.free, self.reference(model, curvature[1:]), out=dev)
-        dev *= self._sqrt_q2
-        w = m.theta                                       # sqrt(2 Q) Theta
+        deviation = np.subtract(m.free, self.reference(model, curvature[1:]), out=self._deviation)
+        dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], self._sqrt_q2, out=self._dev)
+        w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
         self._hessian_diagonal += self._two_r
-        np.matmul(w.T, dev, out=self.gradient)            # 2 Theta' Q dev
+        np.matmul(w.T, dev.reshape(-1), out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
         # reach, so the QP stays feasible and moves u back as fast as allowed.
