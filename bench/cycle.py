@@ -342,7 +342,8 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
     ``thread``: ``parse_path`` on another thread of this interpreter (as Zenoh's thread
     would); ``process``: :class:`PathWorker`, the daemon's default. Milliseconds, with the
     daemon's 0.5 ms switch interval and, as in the daemon, the cyclic gc off (otherwise a
-    collection of the bench's own heap of captured QPs lands in the figure).
+    collection of the bench's own heap of captured QPs lands in the figure) and the child
+    up before the first path (it starts with the daemon; its imports are not timed).
     """
     import sys
     import threading
@@ -364,6 +365,11 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
             done = threading.Event()
             answers = []
             worker = PathWorker(len(msg) + 1, 1.0, lambda a, t: answers.append(a)) if mode == "process" else None
+            if worker is not None:             # as in the daemon: the child is up before paths arrive
+                worker.submit(path_to_message(np.arange(10) * 0.5, np.zeros(10), 0, 0.0, 10.0), 0.0)
+                while not answers:
+                    time.sleep(0.01)
+                answers.clear()
 
             def feed():
                 for _ in range(messages):
