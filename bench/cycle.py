@@ -159,6 +159,19 @@ def _triu_pattern(n):
     return pattern, r[order], c[order]
 
 
+def _piqp_step(solver, cls, settings: dict, p, c, g, h_l, h_u, x_l, x_u):
+    """Set up a PIQP ``cls`` solver with ``settings`` (first call, ``solver`` None) or update
+    it, then solve; returns ``(solver, solved)``."""
+    if solver is None:
+        solver = cls()
+        for key, value in settings.items():
+            setattr(solver.settings, key, value)
+        solver.setup(p, c, None, None, g, h_l, h_u, x_l, x_u)
+    else:
+        solver.update(P=p, c=c, h_l=h_l, h_u=h_u, x_l=x_l, x_u=x_u)
+    return solver, solver.solve() == piqp.PIQP_SOLVED
+
+
 def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
     """Solve the same captured QPs with the production path (staged, PIQP dense), PIQP on the full QP
     (dense, sparse), OSQP (warm), DAQP, Clarabel; differences are from the production answers."""
@@ -185,12 +198,9 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
         results[name] = {"p50_us": p["p50_us"], "p99_us": p["p99_us"],
                          "max_abs_diff": max(diffs) if diffs else None, "failures": fails}
 
-    def piqp_settings(s):
-        s.settings.max_iter = mpc_cfg.max_iterations
-        s.settings.eps_abs = mpc_cfg.eps_abs
-        s.settings.eps_rel = mpc_cfg.eps_rel
-        s.settings.preconditioner_iter = mpc_cfg.preconditioner_iter
-        s.settings.preconditioner_reuse_on_update = mpc_cfg.preconditioner_reuse
+    settings = {"max_iter": mpc_cfg.max_iterations, "eps_abs": mpc_cfg.eps_abs, "eps_rel": mpc_cfg.eps_rel,
+                "preconditioner_iter": mpc_cfg.preconditioner_iter,
+                "preconditioner_reuse_on_update": mpc_cfg.preconditioner_reuse}
 
     # the production path: MpcController.solve_qp (unconstrained, rate bounds, full; PIQP dense)
     def staged(ctrl, q, i):
@@ -203,14 +213,8 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
     # PIQP dense on the full QP every time (setup once, update + solve)
     def dense(state, q, i):
         h, g, hl, hu, xl, xu, _ = q
-        if state[0] is None:
-            s = piqp.DenseSolver()
-            piqp_settings(s)
-            s.setup(np.asfortranarray(h), g, None, None, g_dense, hl, hu, xl, xu)
-            state[0] = s
-        else:
-            state[0].update(P=np.asfortranarray(h), c=g, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
-        ok = state[0].solve() == piqp.PIQP_SOLVED
+        state[0], ok = _piqp_step(state[0], piqp.DenseSolver, settings, np.asfortranarray(h), g, g_dense,
+                                  hl, hu, xl, xu)
         return state[0].result.x.copy() if ok else None
     record("piqp_dense", dense, lambda: [None])
 
@@ -218,14 +222,7 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
         h, g, hl, hu, xl, xu, _ = q
         p = pattern.copy()
         p.data = h[pr, pc]
-        if state[0] is None:
-            s = piqp.SparseSolver()
-            piqp_settings(s)
-            s.setup(p, g, None, None, g_csc, hl, hu, xl, xu)
-            state[0] = s
-        else:
-            state[0].update(P=p, c=g, h_l=hl, h_u=hu, x_l=xl, x_u=xu)
-        ok = state[0].solve() == piqp.PIQP_SOLVED
+        state[0], ok = _piqp_step(state[0], piqp.SparseSolver, settings, p, g, g_csc, hl, hu, xl, xu)
         return state[0].result.x.copy() if ok else None
     record("piqp_sparse", sp, lambda: [None])
 
@@ -299,6 +296,8 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
         g_dense = np.asfortranarray(np.tril(np.ones((n, n))))
         g_csc = sparse.csc_matrix(g_dense)
         dense = sparse_s = None
+        settings = {"max_iter": 200, "preconditioner_iter": mcfg.preconditioner_iter,
+                    "preconditioner_reuse_on_update": mcfg.preconditioner_reuse}
         t_build, t_dense, t_sparse = [], [], []
         for xi, mass, speed, station, bound in picks:
             kappa = path.curvature_at(station + speed * cfg.control.period_s * np.arange(n + 1))
@@ -308,28 +307,12 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
             t_build.append(time.perf_counter() - t0)
             args = (ctrl.h_l, ctrl.h_u, ctrl.x_l, ctrl.x_u)
             t0 = time.perf_counter()
-            if dense is None:
-                dense = piqp.DenseSolver()
-                dense.settings.max_iter = 200
-                dense.settings.preconditioner_iter = mcfg.preconditioner_iter
-                dense.settings.preconditioner_reuse_on_update = mcfg.preconditioner_reuse
-                dense.setup(ctrl.hessian, ctrl.gradient, None, None, g_dense, *args)
-            else:
-                dense.update(P=ctrl.hessian, c=ctrl.gradient, h_l=args[0], h_u=args[1], x_l=args[2], x_u=args[3])
-            dense.solve()
+            dense, _ = _piqp_step(dense, piqp.DenseSolver, settings, ctrl.hessian, ctrl.gradient, g_dense, *args)
             t_dense.append(time.perf_counter() - t0)
             p = pattern.copy()
             p.data = ctrl.hessian[pr, pc]
             t0 = time.perf_counter()
-            if sparse_s is None:
-                sparse_s = piqp.SparseSolver()
-                sparse_s.settings.max_iter = 200
-                sparse_s.settings.preconditioner_iter = mcfg.preconditioner_iter
-                sparse_s.settings.preconditioner_reuse_on_update = mcfg.preconditioner_reuse
-                sparse_s.setup(p, ctrl.gradient, None, None, g_csc, *args)
-            else:
-                sparse_s.update(P=p, c=ctrl.gradient, h_l=args[0], h_u=args[1], x_l=args[2], x_u=args[3])
-            sparse_s.solve()
+            sparse_s, _ = _piqp_step(sparse_s, piqp.SparseSolver, settings, p, ctrl.gradient, g_csc, *args)
             t_sparse.append(time.perf_counter() - t0)
         out[str(n)] = {"build_p50_us": pct(t_build)["p50_us"], "piqp_dense_p50_us": pct(t_dense)["p50_us"],
                        "piqp_sparse_p50_us": pct(t_sparse)["p50_us"]}
