@@ -191,8 +191,8 @@ class ErrorModel:
 
     def propagate(self, x, wheel_angles, path_yaw_rates) -> np.ndarray:
         """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order:
-        x <- A_d x + B_d u_i + E_d w_i, stepped in scalars (a few steps of a 4-state model
-        cost less so than as numpy calls)."""
+        x <- A_d x + B_d u_i + E_d w_i, stepped in Python floats (for a few steps of a
+        4-state model that is cheaper than numpy calls)."""
         c0, c1, c2, c3, b, e = self._columns
         x0, x1, x2, x3 = _floats(x)
         for u, w in zip(_floats(wheel_angles), _floats(path_yaw_rates)):
