@@ -259,11 +259,14 @@ class MpcController:
             s.update(P=self.hessian, c=self.gradient, h_l=self.h_l, h_u=self.h_u, x_l=self.x_l, x_u=self.x_u)
         else:
             s.update(P=self.hessian, c=self.gradient, x_l=self.x_l, x_u=self.x_u)
-        name = _status_name(s.solve())
+        status = s.solve()
         res = s.result
         n = int(res.info.iter)
-        if name == "solved" and np.all(np.isfinite(res.x)):
-            return res.x, name, n
+        if status == piqp.PIQP_SOLVED:
+            x = res.x                          # a view of the solver's memory, valid until its next solve
+            if np.isfinite(x).all():
+                return x, "solved", n
+        name = _status_name(status)
         if full:
             self._solver = None
         else:
