@@ -26,7 +26,7 @@ import piqp
 
 from daemon.config import Config, MpcConfig, config_from_dict
 from daemon.core.model import ErrorModel, LateralParams
-from daemon.core.mpc import Bounds, MpcController
+from daemon.core.mpc import Bounds, MpcController, piqp_settings
 from daemon.loop import ControlLoop
 from daemon.realtime import Notifier
 from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
@@ -198,9 +198,7 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
         results[name] = {"p50_us": p["p50_us"], "p99_us": p["p99_us"],
                          "max_abs_diff": max(diffs) if diffs else None, "failures": fails}
 
-    settings = {"max_iter": mpc_cfg.max_iterations, "eps_abs": mpc_cfg.eps_abs, "eps_rel": mpc_cfg.eps_rel,
-                "preconditioner_iter": mpc_cfg.preconditioner_iter,
-                "preconditioner_reuse_on_update": mpc_cfg.preconditioner_reuse}
+    settings = piqp_settings(mpc_cfg)          # the production solver's settings
 
     # the production path: MpcController.solve_qp (unconstrained, rate bounds, full; PIQP dense)
     def staged(ctrl, q, i):

@@ -47,6 +47,13 @@ class Bounds:
     du_max: float
 
 
+def piqp_settings(cfg) -> dict:
+    """PIQP settings (attribute name -> value) of an :class:`~daemon.config.MpcConfig`."""
+    return {"max_iter": cfg.max_iterations, "eps_abs": cfg.eps_abs, "eps_rel": cfg.eps_rel,
+            "preconditioner_iter": cfg.preconditioner_iter,
+            "preconditioner_reuse_on_update": cfg.preconditioner_reuse}
+
+
 def _status_name(status) -> str:
     name = getattr(status, "name", str(status))
     return "solved" if name == "PIQP_SOLVED" else name.removeprefix("PIQP_").lower()
@@ -120,13 +127,11 @@ class MpcController:
         q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
                       cfg.q_heading_error_rate, cfg.q_wheel_angle])
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon, np.sqrt(2.0 * q))
-        self._sqrt_q2 = self.prediction.scale          # sqrt(2 q) of the weighted states
         nc = cfg.control_horizon
         self._two_r = 2.0 * cfg.r_wheel_angle_increment
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
-        self._reach = np.zeros(nc)         # du_max * (1..N_c), for du_max = self._du_max
-        self._du_max = 0.0
+        self._reach = np.zeros(nc)         # du_max * (1..N_c)
         self._cum = np.zeros(nc)
         self._ref = np.zeros((cfg.prediction_horizon, NXI))
         self._deviation = np.zeros(NXI * cfg.prediction_horizon)                     # free - ref
@@ -163,7 +168,7 @@ class MpcController:
         m = self.prediction
         m.build(model, xi0, model.speed_mps * curvature[:-1])
         deviation = np.subtract(m.free, self.reference(model, curvature[1:]), out=self._deviation)
-        dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], self._sqrt_q2, out=self._dev)
+        dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], m.scale, out=self._dev)   # sqrt(2 q) dev
         w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
@@ -173,10 +178,7 @@ class MpcController:
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
         # reach, so the QP stays feasible and moves u back as fast as allowed.
         u_prev = float(xi0[NX])
-        if bounds.du_max != self._du_max:
-            self._du_max = bounds.du_max
-            np.multiply(self._steps, bounds.du_max, out=self._reach)
-        reach = self._reach
+        reach = np.multiply(self._steps, bounds.du_max, out=self._reach)
         np.minimum(reach, bounds.u_min - u_prev, out=self.h_l)       # min(u_min, u_prev + reach) - u_prev
         np.negative(reach, out=self.h_u)
         np.maximum(self.h_u, bounds.u_max - u_prev, out=self.h_u)    # max(u_max, u_prev - reach) - u_prev
@@ -218,15 +220,15 @@ class MpcController:
         if x is None:
             self.reset()
             return LateralResult(0.0, name, iters, False, "full")
-        lx = np.cumsum(x, out=self._cum)
-        if (lx - self.h_l).min() > self._tol and (self.h_u - lx).min() > self._tol:
-            self._start = 1 if self._touches_rate(x) else 0     # no angle bound touched
-        else:
-            self._start = 2
+        self._start = 2 if self._touches_angle(x) else (1 if self._touches_rate(x) else 0)
         return self._accept(x, iters, 2)
 
     def _touches_rate(self, x: np.ndarray) -> bool:
         return bool((x - self.x_l).min() <= self._tol or (self.x_u - x).min() <= self._tol)
+
+    def _touches_angle(self, x: np.ndarray) -> bool:
+        lx = np.cumsum(x, out=self._cum)
+        return bool((lx - self.h_l).min() <= self._tol or (self.h_u - lx).min() <= self._tol)
 
     def _within_rate(self, x: np.ndarray) -> bool:
         return bool((x >= self.x_l).all() and (x <= self.x_u).all())
@@ -244,11 +246,8 @@ class MpcController:
         s = self._solver if full else self._rate_solver
         if s is None:
             s = piqp.DenseSolver()
-            s.settings.max_iter = self.cfg.max_iterations
-            s.settings.eps_abs = self.cfg.eps_abs
-            s.settings.eps_rel = self.cfg.eps_rel
-            s.settings.preconditioner_iter = self.cfg.preconditioner_iter
-            s.settings.preconditioner_reuse_on_update = self.cfg.preconditioner_reuse
+            for key, value in piqp_settings(self.cfg).items():
+                setattr(s.settings, key, value)
             if full:
                 s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
                 self._solver = s

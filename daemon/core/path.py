@@ -129,10 +129,6 @@ class ReferencePath:
         """Curvature (1/m) at arc lengths ``stations``; held constant past either end."""
         return np.interp(stations, self.s, self.curvature)
 
-    def heading_at(self, station: float) -> float:
-        """Heading (rad, wrapped) at one arc length."""
-        return wrap_angle(float(np.interp(station, self.s, self.heading_unwrapped)))
-
     def nearest_segment(self, px: float, py: float, lo: int, hi: int,
                         heading: float | None = None, max_mismatch: float = math.pi):
         """Nearest point of segments ``lo..hi-1`` to (px, py).
@@ -175,7 +171,6 @@ class PathProjector:
         self.search_ahead_m = search_ahead_m
         self.max_heading_mismatch_rad = max_heading_mismatch_rad
         self.station_m: float | None = None
-        self._steps_ahead = np.arange(0, dtype=float)      # 0, 1, .. for curvature_preview
 
     def window(self) -> tuple[int, int]:
         """Segment index range [lo, hi) searched by the next projection."""
@@ -234,7 +229,4 @@ class PathProjector:
 
     def curvature_preview(self, station_m: float, speed_mps: float, period_s: float, steps: int) -> np.ndarray:
         """Curvature at the stations reached after 0..steps-1 periods at constant speed."""
-        steps_ahead = self._steps_ahead
-        if steps_ahead.size != steps:
-            steps_ahead = self._steps_ahead = np.arange(steps, dtype=float)
-        return np.interp(steps_ahead * (speed_mps * period_s) + station_m, self.path.s, self.path.curvature)
+        return self.path.curvature_at(station_m + speed_mps * period_s * np.arange(steps))
