@@ -33,6 +33,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 G = 9.80665
 PAYLOAD_GYRATION_M = 1.0
@@ -53,6 +54,38 @@ def _magic_formula(alpha: float, fz: float, fx: float, mu: float, kb: float, inv
         return 0.0
     ba = kb * (1.25 - 0.25 * fz * inv_fz0) * alpha
     return dmax * math.sqrt(ellipse) * math.sin(c * math.atan(ba - e * (ba - math.atan(ba))))
+
+
+class _BodyConstants(NamedTuple):
+    """The plant's run constants for :meth:`VehiclePlant._rhs` (SI; inverses precomputed)."""
+
+    inv_m: float
+    inv_m_rot: float            # 1 / (m + rotating-inertia mass)
+    inv_iz: float
+    lf: float
+    lr: float
+    half_t: float               # half track
+    fzf_static: float           # static load per front tyre (N)
+    fzr_static: float
+    dfz_long_per_ax: float      # load moved per tyre per m/s^2 of a_x
+    ltr_ay: float               # LTR = ltr_ay a_y - ltr_roll_acc roll'' + ltr_roll roll
+    ltr_roll_acc: float
+    ltr_roll: float
+    lim: float                  # longitudinal force cap per N of load (0.98 mu)
+    mu: float
+    c: float                    # magic-formula C and E
+    e: float
+    kb_f: float                 # see _magic_formula
+    kb_r: float
+    inv_fz0_f: float
+    inv_fz0_r: float
+    drag: float                 # 0.5 rho C_d A
+    rolling: float              # rolling resistance force (N)
+    grade_force: float
+    ms_hs: float
+    roll_spring: float          # m_s g h_s - k (net roll stiffness, N m/rad, negative)
+    roll_damp: float
+    inv_ix: float
 
 
 @dataclass(frozen=True)
@@ -169,8 +202,9 @@ class VehiclePlant:
         """Time derivatives of the body states (x, y, psi, v_x, v_y, r, roll, roll rate) and
         (a_x, a_y, ltr), for a road-wheel angle ``delta`` (rad; its cos and sin passed in),
         half the drive force (N), the brake force (N) and the previous substep's a_x, a_y
-        and roll acceleration (load transfer). The constants come from :meth:`_constants`,
-        in its order; it runs 20 times per control period, so it is written out flat."""
+        and roll acceleration (load transfer). The constants are :class:`_BodyConstants`,
+        unpacked in their field order; it runs 20 times per control period, so it is
+        written out flat."""
         (inv_m, inv_m_rot, inv_iz, lf, lr, half_t, fzf_static, fzr_static, dfz_long_per_ax,
          ltr_ay, ltr_roll_acc, ltr_roll, lim, mu, c, e, kb_f, kb_r, inv_fz0_f, inv_fz0_r,
          drag, rolling, grade_force, ms_hs, roll_spring, roll_damp, inv_ix) = self._k
@@ -220,22 +254,25 @@ class VehiclePlant:
         return ((vx * cp - vy * sp, vx * sp + vy * cp, r, dvx, dvy, mz * inv_iz, roll_rate, droll_rate),
                 a_x, a_y, ltr)
 
-    def _constants(self) -> tuple:
-        """Everything :meth:`_rhs` needs that does not change during a run, in its order."""
+    def _constants(self) -> "_BodyConstants":
+        """Everything :meth:`_rhs` needs that does not change during a run."""
         p = self.p
         m, L = p.mass_kg, p.lf_m + p.lr_m
         ms, hs = p.sprung_mass_kg, p.roll_arm_m
         ltr_scale = 2.0 * ms / (m * G * p.track_m)
         c = p.mf_c
-        return (1.0 / m, 1.0 / (m + p.rot_mass_kg), 1.0 / p.yaw_inertia_kgm2, p.lf_m, p.lr_m, p.track_m / 2.0,
-                m * G * p.lr_m / L / 2.0, m * G * p.lf_m / L / 2.0, m * p.cg_height_m / L / 2.0,
-                ltr_scale * p.sprung_cg_height_m, ltr_scale * p.sprung_cg_height_m * hs, ltr_scale * G * hs,
-                0.98 * p.mu, p.mu, c, p.mf_e,
-                p.ca_front_npr / (self._fz0_front * c * p.mu), p.ca_rear_npr / (self._fz0_rear * c * p.mu),
-                1.0 / self._fz0_front, 1.0 / self._fz0_rear,
-                0.5 * p.air_density * p.drag_area_m2, p.rolling_resistance * m * G * math.cos(p.grade_rad),
-                m * G * math.sin(p.grade_rad), ms * hs, ms * G * hs - p.roll_stiffness_nmprad,
-                p.roll_damping_nmsprad, 1.0 / p.roll_inertia_kgm2)
+        return _BodyConstants(
+            inv_m=1.0 / m, inv_m_rot=1.0 / (m + p.rot_mass_kg), inv_iz=1.0 / p.yaw_inertia_kgm2,
+            lf=p.lf_m, lr=p.lr_m, half_t=p.track_m / 2.0,
+            fzf_static=m * G * p.lr_m / L / 2.0, fzr_static=m * G * p.lf_m / L / 2.0,
+            dfz_long_per_ax=m * p.cg_height_m / L / 2.0,
+            ltr_ay=ltr_scale * p.sprung_cg_height_m, ltr_roll_acc=ltr_scale * p.sprung_cg_height_m * hs,
+            ltr_roll=ltr_scale * G * hs, lim=0.98 * p.mu, mu=p.mu, c=c, e=p.mf_e,
+            kb_f=p.ca_front_npr / (self._fz0_front * c * p.mu), kb_r=p.ca_rear_npr / (self._fz0_rear * c * p.mu),
+            inv_fz0_f=1.0 / self._fz0_front, inv_fz0_r=1.0 / self._fz0_rear,
+            drag=0.5 * p.air_density * p.drag_area_m2, rolling=p.rolling_resistance * m * G * math.cos(p.grade_rad),
+            grade_force=m * G * math.sin(p.grade_rad), ms_hs=ms * hs, roll_spring=ms * G * hs - p.roll_stiffness_nmprad,
+            roll_damp=p.roll_damping_nmsprad, inv_ix=1.0 / p.roll_inertia_kgm2)
 
     # -------------------------------------------------------------- step
     def step(self, sw_cmd: float, motor_torque_nm: float, brake_force_n: float) -> None:
@@ -253,9 +290,9 @@ class VehiclePlant:
         h = self.period_s / self.substeps
         half_h = 0.5 * h
         half_drive = 0.5 * drive
-        lag = self.p.actuator
-        blend = 1.0 - math.exp(-h / lag.lag_s) if lag.lag_s > 0 else 1.0
-        max_step, max_angle = lag.max_rate_radps * h, lag.max_angle_rad
+        act = p.actuator
+        blend = 1.0 - math.exp(-h / act.lag_s) if act.lag_s > 0 else 1.0
+        max_step, max_angle = act.max_rate_radps * h, act.max_angle_rad
         inv_ratio = 1.0 / p.steering_ratio
         rhs = self._rhs
         y0 = (s.x, s.y, s.psi, s.vx, s.vy, s.r, s.roll, s.roll_rate)
