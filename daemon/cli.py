@@ -66,6 +66,14 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plant_scale(text: str | None) -> dict:
+    from sim.plant import parse_plant_scale
+    try:
+        return parse_plant_scale(text)
+    except ValueError as err:
+        raise ConfigError(f"--plant-scale: {err}") from None
+
+
 def _cmd_sim(args: argparse.Namespace) -> int:
     try:
         from sim.runner import RunOptions, run
@@ -73,6 +81,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         print(f"pathtrackd: sim unavailable ({err})", file=sys.stderr)
         return 1
     base = load_config(args.vehicle)
+    scale = _plant_scale(args.plant_scale)
+    if args.plant:
+        load_config(args.plant, environ={})        # a bad plant file: exit 2 before anything runs
+    if args.scenario == "robustness":
+        args.sensors = args.sensors or "field"
+        return _robustness(args, base)
     if args.scenario == "all":
         from sim.report import markdown_table, run_all
         results = run_all(args.plot, seed=args.seed, progress=not args.json)
@@ -84,9 +98,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             if args.plot:
                 print(f"table and figures written to {args.plot}/")
         return 0
+    args.sensors = args.sensors or "rtk"
     opts = RunOptions(args.scenario, controller=args.controller, estimator=args.estimator, load_kg=args.load,
                       mu=args.mu, speed_kmh=args.speed, delay_ms=args.delay_ms, seed=args.seed, shape=args.shape,
-                      outlier_probability=args.outliers)
+                      outlier_probability=args.outliers, plant_file=args.plant, plant_scale=scale,
+                      sensors=args.sensors)
     result = run(opts, base)
     if args.plot:
         from pathlib import Path
@@ -102,6 +118,63 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         width = max(len(k) for k in result.metrics)
         for key, value in result.metrics.items():
             print(f"{key:<{width}}  {value:.4g}" if isinstance(value, float) else f"{key:<{width}}  {value}")
+    return 0
+
+
+def _robustness(args: argparse.Namespace, base: Config) -> int:
+    from sim import robustness as rb
+    if args.vehicle or args.plant or args.plant_scale or args.sensors != "field":
+        raise ConfigError("sim robustness: the matrix runs the built-in config against its own plant box with "
+                          "the field sensors; --vehicle, --plant, --plant-scale and --sensors do not apply")
+    quick = args.quick
+    case_list = rb.cases(plants=(rb.NOMINAL, (1.4, 0.6), (0.6, 1.4), (1.2, 0.7)) if quick else rb.PLANTS,
+                         loads=(1000.0,) if quick else rb.LOADS_KG,
+                         speeds=(29.0,) if quick else rb.STRAIGHT_SPEEDS_MPS,
+                         nominal_seeds=1 if quick else rb.NOMINAL_SEEDS)
+    rows = rb.run_matrix(case_list, workers=args.workers, progress=not args.json)
+    summary = rb.summarize(rows)
+    if args.plot:
+        from pathlib import Path
+        out = Path(args.plot)
+        out.mkdir(parents=True, exist_ok=True)
+        rb.plot_matrix(rows, out / "robustness.png")
+        (out / "robustness.md").write_text(rb.markdown_table(summary))
+        (out / "robustness.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
+    if args.json:
+        json.dump({"summary": summary, "runs": rows}, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(rb.markdown_table(summary))
+        if args.plot:
+            print(f"table, figure and runs written to {args.plot}/")
+    return 0
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from sim.analyze import ClosedLoop
+    from sim.plant import ActuatorParams, plant_params
+    cfg = load_config(args.config)
+    scale = _plant_scale(args.plant_scale)
+    plant_cfg = load_config(args.plant, environ={}) if args.plant else cfg
+    act = ActuatorParams(dead_time_s=args.delay_ms / 1000.0, lag_s=args.lag_ms / 1000.0)
+    pp = plant_params(plant_cfg.vehicle, args.load, 1.0, act, scale=scale)
+    loop = ClosedLoop(cfg, pp, args.controller)
+    res = loop.analyse(args.speed)
+    critical = loop.critical_speed(hi=args.max_speed)
+    out = {"speed_mps": args.speed, "controller": args.controller, "plant_scale": scale, "load_kg": args.load,
+           "mass_used_kg": loop.mass_used, "spectral_radius": res.spectral_radius,
+           "least_damped_mode_hz": res.mode_hz, "least_damped_mode_damping": res.mode_damping,
+           "critical_speed_mps": critical, "critical_speed_searched_to_mps": args.max_speed, "states": res.states}
+    if args.json:
+        json.dump(out, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        print(f"linear closed loop at {args.speed:g} m/s, {args.controller}, plant scale "
+              f"{scale or 'none'}, payload {args.load:g} kg ({res.states} states)")
+        print(f"  spectral radius        {res.spectral_radius:.4f}  ({'stable' if res.spectral_radius < 1 else 'UNSTABLE'})")
+        print(f"  least-damped mode      {res.mode_hz:.2f} Hz, damping ratio {res.mode_damping:.3f}")
+        print("  critical speed         " + (f"{critical:.1f} m/s" if critical is not None
+                                              else f"none up to {args.max_speed:g} m/s"))
     return 0
 
 
@@ -150,9 +223,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-scaling", action="store_true", help="skip the horizon scaling")
     p.set_defaults(func=_cmd_bench)
 
-    p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments")
-    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "all"])
-    p.add_argument("--vehicle", metavar="FILE", help="vehicle TOML (default: built-in EV18)")
+    p = sub.add_parser("analyze", help="linear closed loop on a straight road: spectral radius, least-damped mode, "
+                                       "critical speed")
+    p.add_argument("--config", metavar="FILE", help="controller's vehicle TOML (default: built-in EV18)")
+    p.add_argument("--plant", metavar="FILE", help="the plant's vehicle TOML (default: the controller's)")
+    p.add_argument("--plant-scale", metavar="NAME=FACTOR,...", help="plant parameter factors (see sim --plant-scale)")
+    p.add_argument("--speed", type=float, default=29.0, metavar="MPS", help="speed of the analysis (default 29)")
+    p.add_argument("--load", type=float, default=1000.0, metavar="KG", help="plant payload (default 1000)")
+    p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc"], default="mffrls-mpc",
+                   help="mffrls-mpc: model at the plant's true mass (a converged estimate); mpc, lqr: nominal mass")
+    p.add_argument("--delay-ms", type=float, default=60.0, metavar="MS", help="plant actuator dead time (default 60)")
+    p.add_argument("--lag-ms", type=float, default=80.0, metavar="MS", help="plant actuator lag (default 80)")
+    p.add_argument("--max-speed", type=float, default=60.0, metavar="MPS", help="critical-speed search bound (default 60)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.set_defaults(func=_cmd_analyze)
+
+    p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments; 'robustness' runs the matrix "
+                                   "of plants that are not the config")
+    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "straight", "winding", "all", "robustness"])
+    p.add_argument("--vehicle", metavar="FILE", help="controller's vehicle TOML (default: built-in EV18)")
+    p.add_argument("--plant", metavar="FILE", help="the plant's vehicle TOML (default: the controller's)")
+    p.add_argument("--plant-scale", metavar="NAME=FACTOR,...",
+                   help="multiply plant parameters: front_stiffness, rear_stiffness, yaw_inertia, cg_position, "
+                        "steering_ratio, dead_time, lag, rate, mass")
+    p.add_argument("--sensors", choices=["rtk", "field"], default=None,
+                   help="sensor profile: rtk (smooth, default) or field (cm/mrad white INS noise, position jumps; "
+                        "the robustness matrix's)")
+    p.add_argument("--quick", action="store_true", help="robustness: a fast subset (4 plants, +1000 kg, one seed)")
+    p.add_argument("--workers", type=int, default=2, metavar="N", help="robustness: parallel runs (default 2)")
     p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc"], default="mffrls-mpc")
     p.add_argument("--estimator", choices=["mffrls", "rls"], default="mffrls")
     p.add_argument("--load", type=float, metavar="KG", help="payload (default per scenario)")

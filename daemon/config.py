@@ -104,6 +104,9 @@ class MpcConfig(_Section):
     q_heading_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_phi ((s/rad)^2)")
     q_wheel_angle: float = Field(10.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2)")
     r_wheel_angle_increment: float = Field(8.0, gt=0, le=1e6, description="R on du per step (1/rad^2)")
+    r_schedule_speed_mps: float = Field(
+        0.0, ge=0, le=60, description="above this speed R grows with (V / it)^2 (0 = R constant): the weights "
+                                      "of a low-speed tuning, gentler at high speed")
     reference: Literal["zero", "steady_state"] = Field(
         "steady_state", description="state reference: 'zero' (paper) or the steady-cornering equilibrium "
                             "(e_phi = -sideslip, wheel angle = feedforward) of the previewed curvature")
@@ -140,6 +143,56 @@ class EstimatorConfig(_Section):
     min_excitation_mps2: float = Field(0.3, ge=0, le=5, description="no update while a_x + g f is below")
     max_steering_wheel_angle_rad: float = Field(1.0, gt=0, le=20, description="no update while steering more")
     max_long_accel_mps2: float = Field(6.0, gt=0, le=15, description="no update above (implausible)")
+    max_lat_accel_mps2: float = Field(
+        0.5, gt=0, le=15, description="no update while |a_y| is above (cornering adds tyre drag the model lacks)")
+    max_yaw_rate_radps: float = Field(0.05, gt=0, le=3, description="no update while |yaw rate| is above")
+    min_excited_samples: int = Field(
+        10, ge=1, le=1000, description="an update needs this many consecutive excited samples (a lone spike never enters)")
+    max_step_kg: float = Field(25.0, gt=0, le=5000, description="bound on one sample's change of the estimate")
+    confident_variance_kg2: float = Field(
+        2500.0, gt=0, le=1e8, description="the MPC uses the estimate once its variance is below this (std 50 kg), "
+                                          "the nominal mass until then")
+    learn_understeer: bool = Field(True, description="learn the understeer gradient in steady cornering")
+    understeer_forgetting_factor: float = Field(
+        0.9995, gt=0.9, le=1.0, description="lambda per accepted sample of the understeer learner (-)")
+    understeer_min_speed_mps: float = Field(6.0, gt=0, le=40, description="no understeer sample below this speed")
+    understeer_min_lat_accel_mps2: float = Field(
+        0.8, ge=0, le=15, description="no understeer sample below this |a_y|: near zero the accelerometer's noise "
+                                      "is the regressor and drags K_us towards 0 (a straight road teaches nothing)")
+    understeer_max_lat_accel_mps2: float = Field(
+        4.0, gt=0, le=15, description="no understeer sample above this |a_y| (tyres no longer linear)")
+    understeer_max_steering_wheel_rate_radps: float = Field(
+        0.3, gt=0, le=10, description="steady cornering: |steering-wheel rate| below this ...")
+    understeer_steady_samples: int = Field(50, ge=1, le=1000, description="... for this many samples in a row")
+    understeer_range_radpmps2: float = Field(
+        0.01, gt=0, le=0.1, description="learned K_us clamped to the config's value +- this (rad per m/s^2)")
+    understeer_residual_std_rad: float = Field(
+        0.005, gt=0, le=0.1, description="assumed std of delta - L r / V about K_us a_y + offset (rad); above the "
+                                         "per-sample noise (~1.5 mrad) because 100 Hz samples are correlated")
+    understeer_initial_std_radpmps2: float = Field(
+        0.003, gt=0, le=0.1, description="prior std of the learned K_us (rad per m/s^2)")
+    understeer_confident_std_radpmps2: float = Field(
+        0.0004, gt=0, le=0.1, description="the model uses the learned K_us once its std is below this")
+    understeer_restore_std_radpmps2: float = Field(
+        0.0003, gt=0, le=0.1, description="a K_us restored from the state file gets at least this std (tyres and "
+                                          "load may have changed while the vehicle was off)")
+
+
+class ErrorFilterConfig(_Section):
+    """Kinematic Kalman filter on the tracking errors (daemon/core/error_filter.py)."""
+
+    enabled: bool = Field(True, description="filter the errors (false: raw projection, steady-state v_y)")
+    lateral_error_std_m: float = Field(0.03, gt=0, le=5, description="std of e_d as the INS position gives it")
+    heading_error_std_rad: float = Field(0.003, gt=0, le=0.5, description="std of e_phi as the INS heading gives it")
+    lat_accel_std_mps2: float = Field(0.15, gt=0, le=10, description="std of the lateral accelerometer")
+    yaw_rate_std_radps: float = Field(0.005, gt=0, le=1, description="std of the yaw rate")
+    lateral_velocity_walk_mps: float = Field(
+        0.05, ge=0, le=10, description="random walk of v_y beyond the kinematics (m/s per sqrt(s)): roll, grade")
+    bias_walk_mps2: float = Field(0.01, ge=0, le=10, description="random walk of the accelerometer bias (m/s^2 per sqrt(s))")
+    initial_lateral_velocity_std_mps: float = Field(0.3, gt=0, le=10, description="prior std of v_y")
+    initial_bias_std_mps2: float = Field(0.3, gt=0, le=10, description="prior std of the accelerometer bias")
+    gate_sigma: float = Field(5.0, gt=1, le=100, description="skip a measurement beyond this many std of its innovation")
+    max_rejected: int = Field(20, ge=1, le=1000, description="after this many skips in a row the measurement is taken")
 
 
 class LimiterConfig(_Section):
@@ -233,6 +286,7 @@ class Config(_Section):
     steering: SteeringConfig = SteeringConfig()
     mpc: MpcConfig = MpcConfig()
     estimator: EstimatorConfig = EstimatorConfig()
+    error_filter: ErrorFilterConfig = ErrorFilterConfig()
     limiter: LimiterConfig = LimiterConfig()
     gate: GateConfig = GateConfig()
     control: ControlConfig = ControlConfig()

@@ -57,6 +57,12 @@ def run_daemon(cfg: Config) -> int:
             restored = loop.tracker.estimator.mass_kg
             log.info("state file %s: restored mass %.0f kg (variance %.0f kg^2)", cfg.daemon.state_file,
                      restored, loop.tracker.estimator.variance_kg2)
+            if "understeer_gradient_radpmps2" in rec:
+                us = loop.tracker.understeer
+                us.restore(rec["understeer_gradient_radpmps2"], rec["understeer_variance"],
+                           cfg.estimator.understeer_restore_std_radpmps2 ** 2)
+                log.info("state file %s: restored understeer gradient %.5f rad/(m/s^2) (std %.5f)",
+                         cfg.daemon.state_file, us.k_us, us.variance ** 0.5)
         else:
             log.warning("state file %s: %s; starting from the prior %.0f kg", cfg.daemon.state_file, why,
                         loop.tracker.estimator.mass_kg)

@@ -89,7 +89,7 @@ class ControlLoop:
         self.stop_requested = False
         self.state_writer = state_writer
         self._save_every = max(1, int(round(cfg.daemon.state_save_period_s / self.period)))
-        self._saved_updates = -1
+        self._saved_updates: tuple[int, int] | None = None
 
     # ------------------------------------------------------------------ one cycle
     def cycle(self, now: float, lateness_s: float = 0.0) -> None:
@@ -208,6 +208,12 @@ class ControlLoop:
             "compensation": zero(d.compensation if d else 0.0),
             "mass_estimate": zero(est.mass_kg),
             "mass_variance": zero(est.variance_kg2),
+            "mass_used": zero(self.tracker.mass_used_kg),
+            "mass_source": "estimate" if self.tracker.mass_from_estimate else "nominal",
+            "understeer_gradient": zero(self.tracker.understeer.k_us),
+            "understeer_variance": zero(self.tracker.understeer.variance),
+            "understeer_source": "learned" if self.tracker.understeer_learned else "config",
+            "error_filter_rejected": self.tracker.error_filter.rejected if self.tracker.error_filter else 0,
             "front_wheel_angle_limit": zero(d.front_wheel_angle_limit if d else None),
             "speed": zero(st.speed_mps if st else None),
             "compute_time": compute_s,
@@ -277,11 +283,13 @@ class ControlLoop:
         json.dumps(self.telemetry(0.0, err, state), allow_nan=False)
 
     def save_state(self) -> None:
-        """Hand the estimate to the state writer when it has learned something since the last save."""
-        est = self.tracker.estimator
-        if est.updates != self._saved_updates and self.state_writer is not None:
-            self.state_writer.submit(state_record(self.cfg.vehicle.id, est.mass_kg, est.variance_kg2, est.updates))
-            self._saved_updates = est.updates
+        """Hand the estimates to the state writer when they have learned something since the last save."""
+        est, us = self.tracker.estimator, self.tracker.understeer
+        learned = (est.updates, us.updates)
+        if learned != self._saved_updates and self.state_writer is not None:
+            self.state_writer.submit(state_record(self.cfg.vehicle.id, est.mass_kg, est.variance_kg2, est.updates,
+                                                  (us.k_us, us.variance)))
+            self._saved_updates = learned
 
     def _collect_in_slack(self) -> None:
         """Garbage collection, by generation, only in a cycle's slack time (gc is disabled).

@@ -1,4 +1,5 @@
-"""Persisted learned state (the mass estimate and its variance), openpilot-paramsd style.
+"""Persisted learned state (the mass estimate, the learned understeer gradient, their variances),
+openpilot-paramsd style.
 
 Written atomically (temp file in the same directory, fsync, rename, fsync of the
 directory) from a writer thread, so a slow disk never stalls the control loop and a
@@ -37,9 +38,22 @@ def write_atomic(path: Path, payload: bytes) -> None:
         os.close(dfd)
 
 
-def state_record(vehicle_id: str, mass_kg: float, variance_kg2: float, updates: int) -> dict:
-    return {"schema": SCHEMA, "vehicle_id": vehicle_id, "mass_kg": mass_kg, "mass_variance_kg2": variance_kg2,
-            "updates": updates, "saved_unix_s": time.time()}
+MAX_UNDERSTEER_RADPMPS2 = 0.1        # |K_us| beyond this is no vehicle's (rad per m/s^2)
+
+
+def state_record(vehicle_id: str, mass_kg: float, variance_kg2: float, updates: int,
+                 understeer: tuple[float, float] | None = None) -> dict:
+    """The file's record; ``understeer`` = (K_us rad per m/s^2, its variance), optional
+    (a file without it restores the mass alone, the gradient starts from the config)."""
+    rec = {"schema": SCHEMA, "vehicle_id": vehicle_id, "mass_kg": mass_kg, "mass_variance_kg2": variance_kg2,
+           "updates": updates, "saved_unix_s": time.time()}
+    if understeer is not None:
+        rec["understeer_gradient_radpmps2"], rec["understeer_variance"] = understeer
+    return rec
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def load_state(path: str | Path, vehicle) -> tuple[dict | None, str]:
@@ -60,10 +74,16 @@ def load_state(path: str | Path, vehicle) -> tuple[dict | None, str]:
     if rec.get("vehicle_id") != vehicle.id:
         return None, f"vehicle mismatch ({str(rec.get('vehicle_id'))[:32]!r} != {vehicle.id!r})"
     mass, var = rec.get("mass_kg"), rec.get("mass_variance_kg2")
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in (mass, var)):
+    if not all(_number(v) for v in (mass, var)):
         return None, "non-finite or missing values"
     if not vehicle.mass_min_kg <= mass <= vehicle.mass_max_kg or var < 0:
         return None, f"implausible values (mass {mass} kg, variance {var})"
+    if "understeer_gradient_radpmps2" in rec or "understeer_variance" in rec:
+        k_us, k_var = rec.get("understeer_gradient_radpmps2"), rec.get("understeer_variance")
+        if not (_number(k_us) and _number(k_var)):
+            return None, "non-finite or missing values (understeer)"
+        if abs(k_us) > MAX_UNDERSTEER_RADPMPS2 or k_var < 0:
+            return None, f"implausible values (understeer gradient {k_us}, variance {k_var})"
     return rec, "ok"
 
 

@@ -25,9 +25,9 @@ import numpy as np
 from daemon.config import Config, load_config
 from daemon.core.path import PathProjector
 from sim.driver import SpeedDriver
-from sim.plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from sim.plant import ActuatorParams, PlantState, VehiclePlant, parse_plant_scale, plant_params
 from sim.scenarios import make_scenario
-from sim.sensors import SensorParams, Sensors
+from sim.sensors import Sensors, sensor_params
 
 from .can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
 from .chassis_can import open_bus
@@ -90,8 +90,13 @@ class FaultPlan:
 class VirtualVehicle:
     def __init__(self, cfg: Config, bus: can.BusABC, scenario: str = "dlc", load_kg: float | None = None,
                  mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
-                 outlier_probability: float = 0.0):
+                 outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk"):
+        """``cfg`` is the vehicle file of the PLANT (its truth), which need not be the controller's;
+        ``plant_scale`` multiplies its parameters (:data:`sim.plant.PLANT_SCALES`), ``sensors``
+        names the sensor profile (:data:`sim.sensors.SENSOR_PROFILES`)."""
         self.cfg = cfg
+        self.plant_scale = dict(plant_scale or {})
+        self.sensor_profile = sensors
         self.bus = bus
         db = db or load_dbc(cfg.can.dbc_file)
         self.codec = E2ECodec(db, rx=("STEER_COMMAND",), tx=INPUT_FRAMES)
@@ -111,12 +116,13 @@ class VirtualVehicle:
         mu = sc.default_mu if mu is None else mu
         act = ActuatorParams(max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
                              max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
-        self.params = plant_params(cfg.vehicle, load, mu, act)
+        self.params = plant_params(cfg.vehicle, load, mu, act, scale=self.plant_scale)
         p = sc.path
         self.plant = VehiclePlant(self.params, cfg.control.period_s,
                                   state=PlantState(x=float(p.x[0]), y=float(p.y[0]), psi=float(p.heading[0]),
                                                    vx=sc.profile.start_mps))
-        self.sensors = Sensors(SensorParams(outlier_probability=outlier_probability), seed, cfg.control.period_s)
+        self.sensors = Sensors(sensor_params(self.sensor_profile, outlier_probability=outlier_probability), seed,
+                               cfg.control.period_s)
         self.driver = SpeedDriver(self.params, sc.profile)
         self.truth = PathProjector(p)
         self.t = 0.0
@@ -239,8 +245,10 @@ class VirtualVehicle:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m drivers.virtual_vehicle", description=__doc__.splitlines()[0])
-    ap.add_argument("--config", help="vehicle TOML (default built-in)")
-    ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
+    ap.add_argument("--config", "--plant", dest="config", help="the plant's vehicle TOML (default built-in)")
+    ap.add_argument("--plant-scale", metavar="NAME=FACTOR,...", help="multiply plant parameters (sim.plant.PLANT_SCALES)")
+    ap.add_argument("--sensors", choices=["rtk", "field"], default="rtk", help="sensor profile (default rtk)")
+    ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass", "straight", "winding"])
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default="239.74.163.2")
     ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE")
@@ -254,7 +262,8 @@ def main(argv=None) -> int:
     cfg = load_config(args.config)
     from daemon.cli import parse_can_options
     bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
-    vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed)
+    vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed,
+                        plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors)
     vv.faults = FaultPlan(args.inject, args.seed)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

@@ -131,34 +131,108 @@ class PlantParams:
     mf_e: float = -0.5
 
 
-def plant_params(vehicle, load_kg: float, mu: float, actuator: ActuatorParams | None = None,
-                 grade_rad: float = 0.0, drive_ratio: float = 9.5, max_motor_torque_nm: float = 900.0) -> PlantParams:
-    """The plant for a :class:`daemon.config.VehicleConfig` carrying ``load_kg`` on a road of ``mu``."""
-    v = vehicle
-    from daemon.core.limiter import sprung_cg_height
+PLANT_SCALES = {
+    # name: what the factor multiplies (the plant's truth; the controller keeps its config)
+    "front_stiffness": "cornering stiffness of each front tyre",
+    "rear_stiffness": "cornering stiffness of each rear tyre",
+    "yaw_inertia": "yaw inertia of the unladen vehicle",
+    "cg_position": "CG to front axle distance l_f (l_r = wheelbase - l_f)",
+    "steering_ratio": "steering-wheel to road-wheel ratio",
+    "dead_time": "actuator dead time",
+    "lag": "actuator lag time constant",
+    "rate": "actuator rate limit",
+    "mass": "unladen mass (payload comes on top)",
+}
 
-    m = v.mass_unladen_kg + load_kg
+
+def parse_plant_scale(text: str | None) -> dict[str, float]:
+    """``NAME=FACTOR,...`` (names of :data:`PLANT_SCALES`) as a dict; raises ValueError naming the bad item."""
+    out: dict[str, float] = {}
+    for item in filter(None, (part.strip() for part in (text or "").split(","))):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in PLANT_SCALES:
+            raise ValueError(f"plant scale {item!r}: expected NAME=FACTOR with NAME one of {', '.join(PLANT_SCALES)}")
+        try:
+            factor = float(value)
+        except ValueError:
+            raise ValueError(f"plant scale {item!r}: {value!r} is not a number") from None
+        if not (math.isfinite(factor) and 0.05 <= factor <= 20.0):
+            raise ValueError(f"plant scale {item!r}: factor must lie within 0.05..20")
+        out[name] = factor
+    return out
+
+
+def _sprung_cg_height(vehicle, mass_kg: float) -> float:
+    """The plant's own H_s (m): linear in payload between the file's unladen and laden
+    heights (extrapolated above the rated payload). Written here, not taken from the
+    controller's limiter: the truth shares no code with the controller."""
+    v = vehicle
+    if v.payload_max_kg <= 0:
+        return v.sprung_cg_height_unladen_m
+    frac = max(mass_kg - v.mass_unladen_kg, 0.0) / v.payload_max_kg
+    return v.sprung_cg_height_unladen_m + frac * (v.sprung_cg_height_laden_m - v.sprung_cg_height_unladen_m)
+
+
+def plant_params(vehicle, load_kg: float, mu: float, actuator: ActuatorParams | None = None,
+                 grade_rad: float = 0.0, drive_ratio: float = 9.5, max_motor_torque_nm: float = 900.0,
+                 scale: dict[str, float] | None = None) -> PlantParams:
+    """The plant for a :class:`daemon.config.VehicleConfig` carrying ``load_kg`` on a road of ``mu``.
+
+    ``scale`` multiplies named parameters (:data:`PLANT_SCALES`), so the truth can differ
+    from the file the controller is configured with."""
+    v = vehicle
+    f = {name: 1.0 for name in PLANT_SCALES}
+    for name, factor in (scale or {}).items():
+        if name not in PLANT_SCALES:
+            raise ValueError(f"unknown plant scale {name!r}")
+        f[name] = float(factor)
+    act = actuator or ActuatorParams()
+    act = ActuatorParams(dead_time_s=act.dead_time_s * f["dead_time"], lag_s=act.lag_s * f["lag"],
+                         max_rate_radps=act.max_rate_radps * f["rate"], max_angle_rad=act.max_angle_rad)
+    m_unladen = v.mass_unladen_kg * f["mass"]
+    m = m_unladen + load_kg
     m_s = m - v.unsprung_mass_kg
-    h_s_big = sprung_cg_height(v, m)
+    h_s_big = _sprung_cg_height(v, v.mass_unladen_kg + load_kg)
     cg_h = (m_s * h_s_big + v.unsprung_mass_kg * v.wheel_radius_m) / m
+    wheelbase = v.cg_to_front_axle_m + v.cg_to_rear_axle_m
+    lf = min(v.cg_to_front_axle_m * f["cg_position"], 0.9 * wheelbase)
     # roll: 5 deg/g roll gradient unladen, damping ratio 0.4 (assumptions for a van)
-    m_s0 = v.mass_unladen_kg - v.unsprung_mass_kg
+    m_s0 = m_unladen - v.unsprung_mass_kg
     k_roll = m_s0 * v.roll_arm_m / (math.radians(5.0) / G) + m_s0 * G * v.roll_arm_m
     i_roll = m_s * (0.7 ** 2 + v.roll_arm_m ** 2)
     c_roll = 2 * 0.4 * math.sqrt(max(k_roll - m_s * G * v.roll_arm_m, 1.0) * i_roll)
     rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * drive_ratio ** 2) / v.wheel_radius_m ** 2
     return PlantParams(
-        mass_kg=m, mass_unladen_kg=v.mass_unladen_kg, sprung_mass_kg=m_s,
-        yaw_inertia_kgm2=v.yaw_inertia_kgm2 + load_kg * PAYLOAD_GYRATION_M ** 2,
-        lf_m=v.cg_to_front_axle_m, lr_m=v.cg_to_rear_axle_m, track_m=v.track_width_m,
+        mass_kg=m, mass_unladen_kg=m_unladen, sprung_mass_kg=m_s,
+        yaw_inertia_kgm2=v.yaw_inertia_kgm2 * f["yaw_inertia"] + load_kg * PAYLOAD_GYRATION_M ** 2,
+        lf_m=lf, lr_m=wheelbase - lf, track_m=v.track_width_m,
         cg_height_m=cg_h, sprung_cg_height_m=h_s_big, roll_arm_m=v.roll_arm_m,
         roll_inertia_kgm2=i_roll, roll_stiffness_nmprad=k_roll, roll_damping_nmsprad=c_roll,
-        ca_front_npr=v.cornering_stiffness_front_npr, ca_rear_npr=v.cornering_stiffness_rear_npr,
+        ca_front_npr=v.cornering_stiffness_front_npr * f["front_stiffness"],
+        ca_rear_npr=v.cornering_stiffness_rear_npr * f["rear_stiffness"],
         mu=mu, wheel_radius_m=v.wheel_radius_m, drive_ratio=drive_ratio, efficiency=v.driveline_efficiency,
         rot_mass_kg=rot, drag_area_m2=v.drag_coefficient * v.frontal_area_m2, air_density=v.air_density_kgpm3,
-        rolling_resistance=v.rolling_resistance, grade_rad=grade_rad, steering_ratio=v.steering_ratio,
-        max_motor_torque_nm=max_motor_torque_nm, actuator=actuator or ActuatorParams(),
+        rolling_resistance=v.rolling_resistance, grade_rad=grade_rad, steering_ratio=v.steering_ratio * f["steering_ratio"],
+        max_motor_torque_nm=max_motor_torque_nm, actuator=act,
     )
+
+
+def axle_stiffness(p: PlantParams) -> tuple[float, float]:
+    """(front, rear) axle cornering stiffness (N/rad, two tyres each) at the static loads:
+    the load-dependent stiffness C_a0 (F_z/F_z0)(1 - 0.25 (F_z/F_z0 - 1)) of
+    :func:`_magic_formula`, F_z0 the unladen static load."""
+    def axle(ca0: float, load_ratio: float) -> float:
+        return 2.0 * ca0 * load_ratio * (1.0 - 0.25 * (load_ratio - 1.0))
+    ratio = p.mass_kg / p.mass_unladen_kg            # payload at the unladen CG: both axles alike
+    return axle(p.ca_front_npr, ratio), axle(p.ca_rear_npr, ratio)
+
+
+def linear_understeer_gradient(p: PlantParams) -> float:
+    """The plant's linear K_us (rad per m/s^2) at its static axle loads:
+    K_us = m / L (l_r / C_af - l_f / C_ar) with :func:`axle_stiffness`."""
+    caf, car = axle_stiffness(p)
+    return p.mass_kg / (p.lf_m + p.lr_m) * (p.lr_m / caf - p.lf_m / car)
 
 
 @dataclass

@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from daemon.config import Config, config_from_dict
+from daemon.config import Config, config_from_dict, load_config
 from daemon.core.path import PathProjector
 from daemon.core.tracker import PathTracker
 
 from .driver import SpeedDriver
-from .plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from .plant import ActuatorParams, PlantState, VehiclePlant, linear_understeer_gradient, plant_params
 from .scenarios import Scenario, make_scenario
-from .sensors import SensorParams, Sensors
+from .sensors import Sensors, sensor_params
 
 CONTROLLERS = ("lqr", "mpc", "mffrls-mpc")
 MASS_TOLERANCE = 0.02          # mass_converged_s: first time after which the error stays within 2 %
@@ -39,6 +39,10 @@ class RunOptions:
     shape: str = "iso"
     outlier_probability: float = 0.01
     overrides: dict = field(default_factory=dict)   # config overrides, TOML-shaped
+    plant_file: str | None = None      # vehicle file of the plant (default: the controller's)
+    plant_scale: dict = field(default_factory=dict)  # plant parameter factors, see sim.plant.PLANT_SCALES
+    sensors: str = "rtk"               # sensor profile, see sim.sensors.SENSOR_PROFILES
+    constant_speed: bool = False       # start at the target speed (no acceleration phase)
 
 
 @dataclass
@@ -68,21 +72,41 @@ def mass_converged_time(t: np.ndarray, estimate: np.ndarray, true_mass: float) -
     return float(t[bad[-1] + 1])
 
 
+def oscillation(t: np.ndarray, e_d: np.ndarray, window_s: float = 5.0, floor_m: float = 0.03) -> bool:
+    """A sustained (or growing) oscillation at the end of a run: over the last ``window_s``
+    the lateral error still exceeds ``floor_m`` and has not decayed below half its peak
+    over the window before."""
+    last = t >= t[-1] - window_s
+    before = (t >= t[-1] - 2 * window_s) & ~last
+    peak_last = float(np.abs(e_d[last]).max())
+    peak_before = float(np.abs(e_d[before]).max()) if before.any() else 0.0
+    return peak_last > floor_m and peak_last >= 0.5 * peak_before
+
+
+def plant_for(opts: RunOptions, base: Config, load_kg: float, mu: float, period_s: float):
+    """The plant's parameters: its own vehicle file (or the controller's), scaled by
+    ``opts.plant_scale``, the actuator of ``opts``."""
+    plant_cfg = load_config(opts.plant_file, environ={}) if opts.plant_file else base
+    st = plant_cfg.steering
+    act = ActuatorParams(dead_time_s=opts.delay_ms / 1000.0, lag_s=opts.lag_ms / 1000.0,
+                         max_rate_radps=st.max_steering_wheel_rate_radps, max_angle_rad=st.max_steering_wheel_angle_rad)
+    return plant_params(plant_cfg.vehicle, load_kg, mu, act, scale=opts.plant_scale)
+
+
 def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     base = base or Config()
     cfg = _config(base, opts)
     sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape)
+    if opts.constant_speed:
+        sc.profile.start_mps = sc.profile.target_mps
     load = sc.default_load_kg if opts.load_kg is None else opts.load_kg
     mu = sc.default_mu if opts.mu is None else opts.mu
     period = cfg.control.period_s
-    act = ActuatorParams(dead_time_s=opts.delay_ms / 1000.0, lag_s=opts.lag_ms / 1000.0,
-                         max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
-                         max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
-    pp = plant_params(cfg.vehicle, load, mu, act)
+    pp = plant_for(opts, base, load, mu, period)
     path = sc.path
     start = PlantState(x=float(path.x[0]), y=float(path.y[0]), psi=float(path.heading[0]), vx=sc.profile.start_mps)
     plant = VehiclePlant(pp, period, state=start)
-    sensors = Sensors(SensorParams(outlier_probability=opts.outlier_probability), opts.seed, period)
+    sensors = Sensors(sensor_params(opts.sensors, outlier_probability=opts.outlier_probability), opts.seed, period)
     driver = SpeedDriver(pp, sc.profile)
     tracker = PathTracker(cfg)
     tracker.set_path(path)
@@ -90,7 +114,8 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
 
     n = int(round(sc.duration_s / period))
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
-                                   "ltr", "speed", "compute_s", "compensation", "limit")}
+                                   "ltr", "speed", "compute_s", "compensation", "limit", "mass_used",
+                                   "e_d_seen", "e_phi_seen", "k_us", "v_y", "k_us_learner", "k_us_learned")}
     torque, brake, braking = 0.0, 0.0, False
     wall0 = time.perf_counter()
     fallbacks = 0
@@ -110,6 +135,9 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         tr["sw_cmd"][k], tr["sw_meas"][k] = cmd.steering_wheel_angle_rad, s.sw_angle
         tr["mass"][k], tr["ltr"][k], tr["speed"][k] = diag.mass_estimate, s.ltr, s.vx
         tr["compensation"][k], tr["limit"][k] = diag.compensation, diag.front_wheel_angle_limit
+        tr["mass_used"][k], tr["k_us"][k], tr["v_y"][k] = diag.mass_used, diag.understeer_gradient, s.vy
+        tr["e_d_seen"][k], tr["e_phi_seen"][k] = diag.lateral_error, diag.heading_error
+        tr["k_us_learner"][k], tr["k_us_learned"][k] = tracker.understeer.k_us, diag.understeer_source == "learned"
         torque, brake, braking = driver.command(t, s.vx, period)
         plant.step(cmd.steering_wheel_angle_rad, torque, brake)
     wall = time.perf_counter() - wall0
@@ -118,6 +146,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     if not win.any():
         win[:] = True
     rate = np.diff(tr["sw_meas"]) / period
+    cmd_rate = np.diff(tr["sw_cmd"]) / period
     true_mass = pp.mass_kg
     est = tr["mass"][-1]
     metrics = {
@@ -135,6 +164,13 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         "friction_limit_mps2": float(mu * 9.80665),
         "max_ltr": float(np.abs(tr["ltr"]).max()),
         "steering_rate_rms": float(np.sqrt(np.mean(rate[win[1:]] ** 2))),
+        "steering_cmd_rate_rms": float(np.sqrt(np.mean(cmd_rate[win[1:]] ** 2))),
+        "oscillation": oscillation(tr["t"], tr["e_d"]),
+        "plant_understeer_gradient": float(linear_understeer_gradient(pp)),
+        "understeer_gradient": float(tr["k_us_learner"][-1]),
+        "understeer_std": float(math.sqrt(tracker.understeer.variance)),
+        "model_understeer_gradient": float(tr["k_us"][-1]),
+        "mass_used_kg": float(tr["mass_used"][-1]),
         "mass_true_kg": float(true_mass),
         "mass_estimate_kg": float(est),
         "mass_error_pct": float(100.0 * (est / true_mass - 1.0)),

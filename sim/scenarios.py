@@ -118,6 +118,39 @@ def roundabout_scenario(speed_kmh: float | None = None) -> Scenario:
                     notes={"circle_length_m": circle})
 
 
+def straight_scenario(speed_kmh: float | None = None) -> Scenario:
+    """Straight road at high speed (the robustness matrix): from 15 m/s accelerate at
+    1 m/s^2 to the target (default 29 m/s), then hold it for 15 s. Nothing but sensor
+    noise excites the lateral loop, so a growing or sustained oscillation is the loop's own."""
+    v = (speed_kmh * KMH) if speed_kmh else 29.0
+    start = min(15.0, v)
+    duration = (v - start) / 1.0 + 15.0
+    length = v * duration + 200.0
+    x = np.arange(0.0, length, 2.0)
+    return Scenario("straight", ReferencePath(x, np.zeros_like(x)), SpeedProfile(start, v, 1.0), duration,
+                    metric_from_m=2.0 * start, default_load_kg=1000.0, default_mu=1.0,
+                    notes={"oscillation_window_s": 5.0})
+
+
+def winding_scenario(speed_kmh: float | None = None) -> Scenario:
+    """Mixed driving for the understeer learner: about 60 s at 15 m/s (or ``speed_kmh``) on a
+    road of left and right curves (R 60..150 m, lateral acceleration 1.5..3.8 m/s^2),
+    joined by 20 m clothoids and short straights."""
+    v = (speed_kmh or 54.0) * KMH
+    segs = [(40.0, 0, 0)]
+    for radius, arc in ((120.0, 70.0), (-80.0, 60.0), (150.0, 60.0), (-60.0, 45.0), (90.0, 60.0),
+                        (-120.0, 70.0), (70.0, 50.0), (-150.0, 60.0)):
+        k = 1.0 / radius
+        segs += [(20.0, 0, k), (arc, k, k), (20.0, k, 0), (15.0, 0, 0)]
+    x, y = turtle(segs, spacing_m=0.5)
+    path = ReferencePath(x, y)
+    return Scenario("winding", path, SpeedProfile(v, v, 1.0), min(path.length_m / v - 2.0, 62.0),
+                    default_load_kg=0.0, default_mu=1.0)
+
+
+SCENARIOS = ("mass", "dlc", "roundabout", "straight", "winding")
+
+
 def make_scenario(name: str, speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18):
     if name == "mass":
         return mass_scenario(speed_kmh)
@@ -125,4 +158,8 @@ def make_scenario(name: str, speed_kmh: float | None = None, shape: str = "iso",
         return dlc_scenario(speed_kmh, shape, vehicle_width_m)
     if name == "roundabout":
         return roundabout_scenario(speed_kmh)
-    raise ValueError(f"unknown scenario '{name}' (mass, dlc, roundabout)")
+    if name == "straight":
+        return straight_scenario(speed_kmh)
+    if name == "winding":
+        return winding_scenario(speed_kmh)
+    raise ValueError(f"unknown scenario '{name}' ({', '.join(SCENARIOS)})")

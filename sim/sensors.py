@@ -41,6 +41,26 @@ class SensorParams:
     outlier_probability: float = 0.01  # per sample, on the longitudinal accelerometer and the torque
     accel_outlier_mps2: float = 2.0    # magnitude range: 1x..2x this
     torque_outlier_nm: float = 300.0
+    pos_outlier_probability: float = 0.0   # per sample: the INS position jumps for one sample
+    pos_outlier_m: float = 0.5             # jump magnitude range: 1x..2x this, random direction
+    lat_accel_bias: float = 0.0
+
+
+# Sensor profiles (``--sensors``): today's smooth RTK-grade INS, and a field-grade one as
+# a van's INS reports it: a few cm and mrad of white noise on top of the slow wander, the
+# odd position jump, a lateral accelerometer with a bias (mounting, roll).
+SENSOR_PROFILES = {
+    "rtk": {},
+    "field": {"pos_white_std": 0.02, "heading_white_std": 0.002, "pos_outlier_probability": 0.002,
+              "pos_outlier_m": 0.5, "lat_accel_std": 0.1, "lat_accel_bias": 0.1, "yaw_rate_std": 0.003},
+}
+
+
+def sensor_params(profile: str = "rtk", **overrides) -> SensorParams:
+    """The :class:`SensorParams` of a named profile (:data:`SENSOR_PROFILES`), with overrides."""
+    if profile not in SENSOR_PROFILES:
+        raise ValueError(f"unknown sensor profile {profile!r} ({', '.join(SENSOR_PROFILES)})")
+    return SensorParams(**{**SENSOR_PROFILES[profile], **overrides})
 
 
 def _q(value: float, step: float) -> float:
@@ -75,6 +95,12 @@ class Sensors:
                 long_accel += sign * p.accel_outlier_mps2 * (1.0 + rng.random())
             else:
                 torque += sign * p.torque_outlier_nm * (1.0 + rng.random())
+        pos_x = s.x + ins[0] + p.pos_white_std * n[7]
+        pos_y = s.y + ins[1] + p.pos_white_std * n[8]
+        if p.pos_outlier_probability > 0.0 and rng.random() < p.pos_outlier_probability:
+            jump, bearing = p.pos_outlier_m * (1.0 + rng.random()), 2.0 * math.pi * rng.random()
+            pos_x += jump * math.cos(bearing)
+            pos_y += jump * math.sin(bearing)
         psi = s.psi + ins[2] + p.heading_white_std * n[9]
         heading = math.atan2(math.sin(psi), math.cos(psi))
         return ChassisState(
@@ -83,14 +109,14 @@ class Sensors:
             yaw_rate_radps=_q(s.r + p.yaw_rate_bias + p.yaw_rate_std * n[2], QUANT["yaw_rate"]),
             steering_wheel_angle_rad=_q(s.sw_angle + p.sw_angle_std * n[3], QUANT["sw_angle"]),
             steering_wheel_rate_radps=_q(s.sw_rate, QUANT["sw_rate"]),
-            lat_accel_mps2=_q(s.ay + p.lat_accel_std * n[4], QUANT["lat_accel"]),
+            lat_accel_mps2=_q(s.ay + p.lat_accel_bias + p.lat_accel_std * n[4], QUANT["lat_accel"]),
             motor_torque_nm=_q(torque, QUANT["torque"]),
             gear_ratio=gear_ratio,
             brake_active=brake_active,
             driver_override=False,
             autonomy_enabled=True,
-            pos_x_m=_q(s.x + ins[0] + p.pos_white_std * n[7], QUANT["pos"]),
-            pos_y_m=_q(s.y + ins[1] + p.pos_white_std * n[8], QUANT["pos"]),
+            pos_x_m=_q(pos_x, QUANT["pos"]),
+            pos_y_m=_q(pos_y, QUANT["pos"]),
             heading_rad=_q(heading, QUANT["heading"]),
             roll_rad=_q(s.roll + p.roll_std * n[10], QUANT["roll"]),
             pitch_rad=0.0,

@@ -79,13 +79,15 @@ class LinearSingleTrack:
     vy: float = 0.0
     r: float = 0.0
     delta: float = 0.0
+    ay: float = 0.0               # lateral acceleration of the last substep (the accelerometer)
 
     def __post_init__(self):
         self._queue = [0.0] * self.dead_time_steps
 
     def state(self, ratio: float) -> ChassisState:
         return chassis(speed_mps=self.speed_mps, yaw_rate_radps=self.r, steering_wheel_angle_rad=self.delta * ratio,
-                       pos_x_m=self.x, pos_y_m=self.y, heading_rad=math.atan2(math.sin(self.psi), math.cos(self.psi)))
+                       lat_accel_mps2=self.ay, pos_x_m=self.x, pos_y_m=self.y,
+                       heading_rad=math.atan2(math.sin(self.psi), math.cos(self.psi)))
 
     def advance(self, delta_cmd: float, period_s: float = 0.01, substeps: int = 10) -> None:
         self._queue.append(delta_cmd)
@@ -99,7 +101,8 @@ class LinearSingleTrack:
                 self.delta = target
             fyf = p.caf_npr * (self.delta - (self.vy + p.lf_m * self.r) / v)
             fyr = -p.car_npr * (self.vy - p.lr_m * self.r) / v
-            self.vy += h * ((fyf + fyr) / m - v * self.r)
+            self.ay = (fyf + fyr) / m
+            self.vy += h * (self.ay - v * self.r)
             self.r += h * (p.lf_m * fyf - p.lr_m * fyr) / p.yaw_inertia_kgm2
             self.x += h * (v * math.cos(self.psi) - self.vy * math.sin(self.psi))
             self.y += h * (v * math.sin(self.psi) + self.vy * math.cos(self.psi))

@@ -53,6 +53,8 @@ def test_outliers_mffrls_within_two_percent_rls_not():
     chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, steering_wheel_angle_rad=3.0),
     chassis(speed_mps=10.0, long_accel_mps2=-0.5, motor_torque_nm=30.0),                     # coasting
     chassis(speed_mps=10.0, long_accel_mps2=float("nan"), motor_torque_nm=400.0),
+    chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, lat_accel_mps2=1.5),    # cornering
+    chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, yaw_rate_radps=0.2),
 ])
 def test_does_not_move_without_valid_excitation(sample):
     est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
@@ -88,3 +90,51 @@ def test_clamped_to_physical_range_and_restore():
     assert est.mass_kg == VEH.mass_max_kg and est.variance_kg2 == 0.0
     est.restore(3500.0, 1e12)
     assert est.mass_kg == 3500.0 and est.variance_kg2 == EstimatorConfig().initial_variance_kg2
+
+
+def test_a_lone_spike_at_constant_speed_never_enters():
+    """Cruising (not excited) with one accelerometer or torque spike in every 20 samples:
+    each spike is excited alone, shorter than min_excited_samples, so nothing moves."""
+    est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
+    cruise = chassis(speed_mps=15.0, long_accel_mps2=0.0, motor_torque_nm=60.0)
+    spike = chassis(speed_mps=15.0, long_accel_mps2=2.5, motor_torque_nm=60.0)
+    for k in range(5000):
+        est.update(spike if k % 20 == 0 else cruise)
+    assert est.updates == 0 and est.mass_kg == PRIOR
+    # without the persistence condition the same spikes do move it
+    loose = MassEstimator(VEH, EstimatorConfig(min_excited_samples=1), PRIOR)
+    for k in range(5000):
+        loose.update(spike if k % 20 == 0 else cruise)
+    assert abs(loose.mass_kg - PRIOR) > 0.05 * PRIOR
+
+
+def test_one_sample_moves_the_estimate_by_at_most_max_step():
+    cfg = EstimatorConfig()
+    est = MassEstimator(VEH, cfg, PRIOR)
+    before = []
+    for s in longitudinal_drive(VEH, 4400.0, seconds=3.0, accel_noise=0.0, torque_noise_nm=0.0):
+        before.append(est.mass_kg)
+        est.update(s)
+    steps = np.abs(np.diff(before))
+    assert steps.max() == pytest.approx(cfg.max_step_kg)     # the bound binds at the start ...
+    assert est.mass_kg == pytest.approx(4400.0, rel=0.01)     # ... and it still converges
+
+
+def test_confidence_and_the_mass_the_tracker_uses():
+    from daemon.config import config_from_dict
+    from daemon.core.tracker import PathTracker
+    t = PathTracker(config_from_dict({}, environ={}))
+    assert not t.estimator.confident and t.mass_used_kg == t.cfg.control.nominal_mass_kg
+    for s in longitudinal_drive(VEH, 4030.0, seconds=0.15):
+        t.observe(s)
+    assert t.estimator.mass_kg != PRIOR and not t.estimator.confident
+    assert t.mass_used_kg == t.cfg.control.nominal_mass_kg and not t.mass_from_estimate
+    for s in longitudinal_drive(VEH, 4030.0, seconds=3.0):
+        t.observe(s)
+    assert t.estimator.confident and t.mass_from_estimate
+    assert t.mass_used_kg == t.estimator.mass_kg == pytest.approx(4030.0, rel=0.02)
+    # the baselines keep the nominal mass whatever the estimate
+    mpc = PathTracker(config_from_dict({"control": {"controller": "mpc"}}, environ={}))
+    for s in longitudinal_drive(VEH, 4030.0, seconds=3.0):
+        mpc.observe(s)
+    assert mpc.estimator.confident and mpc.mass_used_kg == mpc.cfg.control.nominal_mass_kg

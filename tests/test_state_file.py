@@ -53,3 +53,20 @@ def test_write_atomic_leaves_old_or_new(tmp_path):
     write_atomic(f, b"old")
     write_atomic(f, b"new")
     assert f.read_bytes() == b"new"
+
+
+def test_understeer_gradient_round_trips_and_is_checked(tmp_path):
+    f = tmp_path / "state.json"
+    f.write_text(json.dumps(state_record("ev18", 4000.0, 10.0, 5, (0.0021, 1e-8))))
+    rec, why = load_state(f, VEH)
+    assert why == "ok" and rec["understeer_gradient_radpmps2"] == 0.0021 and rec["understeer_variance"] == 1e-8
+    for k_us, var, reason in ((float("nan"), 1e-8, "non-finite"), (0.5, 1e-8, "implausible"),
+                              (0.002, -1.0, "implausible"), ("0.002", 1e-8, "non-finite")):
+        text = json.dumps(state_record("ev18", 4000.0, 10.0, 5, (k_us, var)))
+        f.write_text(text)
+        rec, why = load_state(f, VEH)
+        assert rec is None and why.startswith(reason), (k_us, var, why)
+    # an older file without the gradient still restores the mass
+    f.write_text(json.dumps(state_record("ev18", 4000.0, 10.0, 5)))
+    rec, why = load_state(f, VEH)
+    assert why == "ok" and "understeer_gradient_radpmps2" not in rec

@@ -91,7 +91,9 @@ def test_engage_without_step_and_output_within_rate():
 
 
 def test_solver_failure_holds_previous_command_flagged_and_counted():
-    cfg = config_from_dict({}, environ={})
+    # without the error filter a non-finite heading reaches the QP (with it, it is skipped:
+    # tests/test_error_filter.py)
+    cfg = config_from_dict({"error_filter": {"enabled": False}}, environ={})
     t = PathTracker(cfg)
     t.set_path(ReferencePath(*straight_then_arc()))
     t.engage(chassis(pos_y_m=0.3))

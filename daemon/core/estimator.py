@@ -51,10 +51,16 @@ class MassEstimator:
         self.p = self._p_max
         self.updates = 0
         self.last_weight = 1.0
+        self._excited_run = 0              # consecutive excited samples so far
 
     @property
     def variance_kg2(self) -> float:
         return self._noise_var * self.p
+
+    @property
+    def confident(self) -> bool:
+        """True once the variance is below ``confident_variance_kg2``."""
+        return self.variance_kg2 <= self.cfg.confident_variance_kg2
 
     def restore(self, mass_kg: float, variance_kg2: float) -> None:
         """Start from a persisted estimate (clamped to the physical range and prior variance)."""
@@ -74,6 +80,8 @@ class MassEstimator:
                 and s.speed_mps >= c.min_speed_mps
                 and s.motor_torque_nm >= c.min_drive_torque_nm
                 and abs(s.steering_wheel_angle_rad) <= c.max_steering_wheel_angle_rad
+                and abs(s.lat_accel_mps2) <= c.max_lat_accel_mps2
+                and abs(s.yaw_rate_radps) <= c.max_yaw_rate_radps
                 and abs(s.long_accel_mps2) <= c.max_long_accel_mps2
                 and s.long_accel_mps2 + GRAVITY_MPS2 * v.rolling_resistance >= c.min_excitation_mps2)
 
@@ -92,9 +100,15 @@ class MassEstimator:
     def update(self, s: ChassisState) -> bool:
         """Feed one cycle; returns True when an RLS update was made."""
         if not (math.isfinite(s.motor_torque_nm) and math.isfinite(s.long_accel_mps2)
-                and math.isfinite(s.speed_mps) and math.isfinite(s.gear_ratio)):
+                and math.isfinite(s.speed_mps) and math.isfinite(s.gear_ratio)
+                and math.isfinite(s.lat_accel_mps2) and math.isfinite(s.yaw_rate_radps)):
+            self._excited_run = 0
             return False
         if not self.excited(s):
+            self._excited_run = 0
+            return False
+        self._excited_run += 1
+        if self._excited_run < self.cfg.min_excited_samples:
             return False
         self._rls(*self.regression_sample(s))
         return True
@@ -105,7 +119,8 @@ class MassEstimator:
         h = self.cfg.huber_threshold_n
         w = 1.0 if (not self.robust or abs(gamma) <= h) else h / abs(gamma)
         k = self.p * phi / (lam + phi * self.p * phi)
-        mass = self.mass_kg + k * w * gamma
+        step = self.cfg.max_step_kg
+        mass = self.mass_kg + min(max(k * w * gamma, -step), step)
         p = (1.0 - k * w * phi) * self.p / lam
         if not (math.isfinite(mass) and math.isfinite(p)):
             self.reset()

@@ -39,6 +39,14 @@ class LateralParams:
         """K_us (rad per m/s^2): delta_ss = (L + K_us V^2) kappa; positive = understeer."""
         return mass_kg / self.wheelbase_m * (self.lr_m / self.caf_npr - self.lf_m / self.car_npr)
 
+    def with_understeer(self, k_us: float, mass_kg: float, max_factor: float = 3.0) -> "LateralParams":
+        """These parameters with the rear axle stiffness that gives ``k_us`` at ``mass_kg``:
+        Car = l_f / (l_r / Caf - K_us L / m), kept within [1/max_factor, max_factor] of its value."""
+        lo, hi = self.car_npr / max_factor, self.car_npr * max_factor
+        denom = self.lr_m / self.caf_npr - k_us * self.wheelbase_m / mass_kg
+        car = self.lf_m / denom if denom > self.lf_m / hi else hi
+        return LateralParams(self.yaw_inertia_kgm2, self.lf_m, self.lr_m, self.caf_npr, min(max(car, lo), hi))
+
 
 def steady_state_lateral_velocity(p: LateralParams, mass_kg: float, speed_mps: float,
                                   yaw_rate_radps: float) -> float:
@@ -151,7 +159,8 @@ class ErrorModel:
     """
 
     def __init__(self, params: LateralParams, period_s: float):
-        self.params = params
+        self.params = params              # the configured parameters
+        self.built_params = params        # those of the last build (the learned K_us may differ)
         self.period_s = period_s
         self.mass_kg = float("nan")
         self.speed_mps = float("nan")
@@ -160,9 +169,11 @@ class ErrorModel:
         self.ad = self.bd = self.ed = None
         self.ak = self.bk = self.ck = None
 
-    def build(self, mass_kg: float, speed_mps: float) -> "ErrorModel":
+    def build(self, mass_kg: float, speed_mps: float, params: LateralParams | None = None) -> "ErrorModel":
+        """The model at this mass (kg) and speed (m/s), with ``params`` in place of the configured ones."""
         self.mass_kg, self.speed_mps = float(mass_kg), float(speed_mps)
-        self._entries = _continuous_entries(self.params, self.mass_kg, self.speed_mps)
+        self.built_params = params or self.params
+        self._entries = _continuous_entries(self.built_params, self.mass_kg, self.speed_mps)
         c0, c1, c2, c3, bd, ed = self._columns = _bilinear_columns(self._entries, self.period_s)
         # incremental model xi = [x; u(k-1)], input du:
         # xi(k+1) = [[A_d, B_d], [0, 1]] xi + [B_d; 1] du + [E_d; 0] psi_dot_des
@@ -174,15 +185,15 @@ class ErrorModel:
 
     @property
     def a(self) -> np.ndarray:
-        return continuous_error_model(self.params, self.mass_kg, self.speed_mps)[0]
+        return continuous_error_model(self.built_params, self.mass_kg, self.speed_mps)[0]
 
     @property
     def b(self) -> np.ndarray:
-        return continuous_error_model(self.params, self.mass_kg, self.speed_mps)[1]
+        return continuous_error_model(self.built_params, self.mass_kg, self.speed_mps)[1]
 
     @property
     def e(self) -> np.ndarray:
-        return continuous_error_model(self.params, self.mass_kg, self.speed_mps)[2]
+        return continuous_error_model(self.built_params, self.mass_kg, self.speed_mps)[2]
 
     def steady_state_cornering(self, curvature_1pm: np.ndarray):
         """:func:`steady_state_cornering` of this model at its speed."""

@@ -151,6 +151,14 @@ class MpcController:
         self.x_l = np.zeros(nc)
         self.x_u = np.zeros(nc)
 
+    def r_scale(self, speed_mps: float) -> float:
+        """Speed schedule of R: max(1, (V / V_s)^2) with V_s = ``r_schedule_speed_mps`` (0 = off).
+
+        Raising R by s is lowering all of Q by 1/s: above V_s the loop's gains fall with
+        V^2, as the error dynamics' own gains (V e_phi, V^2 kappa) rise with it."""
+        v_s = self.cfg.r_schedule_speed_mps
+        return max(1.0, (speed_mps / v_s) ** 2) if v_s > 0 else 1.0
+
     def reference(self, model: ErrorModel, curvature: np.ndarray) -> np.ndarray:
         """Stacked xi_ref(k+1..k+N_p) for curvatures at those steps (zeros in 'zero' mode).
 
@@ -172,7 +180,7 @@ class MpcController:
         w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
-        self._hessian_diagonal += self._two_r
+        self._hessian_diagonal += self._two_r * self.r_scale(model.speed_mps)
         np.matmul(w.T, dev.reshape(-1), out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can

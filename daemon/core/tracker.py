@@ -15,6 +15,7 @@ import numpy as np
 
 from ..config import Config
 from .compensator import SteerCompensator
+from .error_filter import ErrorStateFilter
 from .estimator import MassEstimator
 from .gate import OutputGate
 from .limiter import RolloverLimiter
@@ -23,6 +24,7 @@ from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velo
 from .mpc import Bounds, MpcController
 from .path import PathProjector, ReferencePath
 from .types import ChassisState, Diagnostics, SteerCommand, TrackingErrors
+from .understeer import UndersteerEstimator
 
 
 class PathTracker:
@@ -45,6 +47,9 @@ class PathTracker:
         else:
             self.controller = MpcController(cfg.mpc)
         self.uses_estimate = cfg.control.controller == "mffrls-mpc"
+        self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
+        self.understeer = UndersteerEstimator(cfg.estimator, self.params.understeer_gradient(cfg.control.nominal_mass_kg),
+                                              self.params.wheelbase_m, v.steering_ratio, self.period_s)
         st = cfg.steering
         self.compensator = SteerCompensator(st.compensator_kp, st.compensator_kd, st.compensation_max_rad)
         self.limiter = RolloverLimiter(v, cfg.limiter.ltr_max)
@@ -68,6 +73,8 @@ class PathTracker:
         """Follow a new path; its projection starts with a global, heading-aware search."""
         pc = self.cfg.path
         self.projector = PathProjector(path, pc.search_behind_m, pc.search_ahead_m, pc.max_heading_mismatch_rad)
+        if self.error_filter is not None:
+            self.error_filter.path_changed()
 
     def engage(self, state: ChassisState) -> None:
         """Start (or restart) control from the measured steering: no step at engagement."""
@@ -80,12 +87,33 @@ class PathTracker:
         self.controller.reset()
 
     def observe(self, state: ChassisState) -> bool:
-        """Feed the estimator only (while not in control). True if it updated."""
+        """Feed the estimators only (while not in control). True if the mass estimate updated."""
+        self._learn_understeer(state)
         return self.estimator.update(state)
+
+    def _learn_understeer(self, state: ChassisState) -> None:
+        if self.cfg.estimator.learn_understeer:
+            self.understeer.update(state)
+
+    @property
+    def mass_from_estimate(self) -> bool:
+        """True when the model is built with the estimated mass (MFFRLS+MPC, estimate confident)."""
+        return self.uses_estimate and self.estimator.confident
 
     @property
     def mass_used_kg(self) -> float:
-        return self.estimator.mass_kg if self.uses_estimate else self.cfg.control.nominal_mass_kg
+        return self.estimator.mass_kg if self.mass_from_estimate else self.cfg.control.nominal_mass_kg
+
+    @property
+    def understeer_learned(self) -> bool:
+        """True when the model is built with the learned understeer gradient."""
+        return self.cfg.estimator.learn_understeer and self.understeer.confident
+
+    def model_params(self, mass_kg: float) -> LateralParams:
+        """The lateral parameters of this cycle's model: the config's, or with the learned K_us."""
+        if self.understeer_learned:
+            return self.params.with_understeer(self.understeer.k_us, mass_kg)
+        return self.params
 
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
         """The tighter of the actuator's and (if enabled) the rollover bound, rad."""
@@ -98,9 +126,13 @@ class PathTracker:
         """Tracking errors of this state against the path (advances the path progress)."""
         if self.projector is None:
             raise RuntimeError("PathTracker.measure called before set_path")
-        v_y = steady_state_lateral_velocity(self.params, self.mass_used_kg, state.speed_mps, state.yaw_rate_radps)
-        return self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
-                                     state.speed_mps, state.yaw_rate_radps, v_y)
+        if self.error_filter is None:
+            v_y = steady_state_lateral_velocity(self.params, self.mass_used_kg, state.speed_mps, state.yaw_rate_radps)
+            return self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
+                                         state.speed_mps, state.yaw_rate_radps, v_y)
+        raw = self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
+                                    state.speed_mps, state.yaw_rate_radps, 0.0)
+        return self.error_filter.update(raw, state.speed_mps, state.yaw_rate_radps, state.lat_accel_mps2)
 
     def step(self, state: ChassisState) -> tuple[SteerCommand, Diagnostics]:
         """One control cycle: :meth:`measure` then :meth:`control`. Requires ``set_path`` and ``engage``."""
@@ -110,11 +142,13 @@ class PathTracker:
         """One control cycle from this cycle's state and its tracking errors."""
         mark = self.stage_hook
         updated = self.estimator.update(state)
+        self._learn_understeer(state)
         if mark:
             mark("estimator")
         mass = self.mass_used_kg
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
-        model = self.model.build(mass, speed)
+        params = self.model_params(mass)
+        model = self.model.build(mass, speed, params)
         horizon = self.cfg.mpc.prediction_horizon
         d = self.delay_steps
         curvature = self.projector.curvature_preview(err.station_m, speed, self.period_s, horizon + 1 + d)
@@ -162,6 +196,10 @@ class PathTracker:
             mass_estimate=self.estimator.mass_kg,
             mass_variance=self.estimator.variance_kg2,
             mass_used=mass,
+            mass_source="estimate" if self.mass_from_estimate else "nominal",
+            understeer_gradient=params.understeer_gradient(mass),
+            understeer_variance=self.understeer.variance,
+            understeer_source="learned" if params is not self.params else "config",
             front_wheel_angle_limit=bound,
             speed=state.speed_mps,
             qp_status=res.status,

@@ -1,0 +1,274 @@
+"""The robustness matrix (``pathtrackd sim robustness``): every controller on plants that are not its config.
+
+Plants: front and rear cornering-stiffness factors in {0.6, 1.0, 1.4}^2 plus (1.2, 0.7),
+each at 0, 500 and 1000 kg payload, with the field sensor profile. The controller keeps
+its config throughout. Every nominal-plant figure is the worst of ``NOMINAL_SEEDS`` seeds
+(the sensor noise makes one seed luck); the other plants take one seed each.
+
+Cases: straight road at 20, 29 and 32 m/s with +1000 kg (sustained oscillation, max
+lateral error, steering-wheel rate rms), the ISO 3888-1 lane change at 50 km/h on mu 0.5
+and the 20 km/h roundabout at every load; for the estimators: the mass run (final error,
+time to 2 %), the roundabout at constant speed (mass drift while unexcited) and 60 s of
+mixed driving (the learned understeer gradient against the plant's linear value).
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from .runner import CONTROLLERS, RunOptions, run
+
+STIFFNESS_FACTORS = (0.6, 1.0, 1.4)
+PLANTS = tuple((f, r) for f in STIFFNESS_FACTORS for r in STIFFNESS_FACTORS) + ((1.2, 0.7),)
+LOADS_KG = (0.0, 500.0, 1000.0)
+STRAIGHT_SPEEDS_MPS = (20.0, 29.0, 32.0)
+NOMINAL = (1.0, 1.0)
+NOMINAL_SEEDS = 5
+SENSORS = "field"
+
+# targets of the matrix (issue 14); "box" = every plant and load, "nominal" = the config's plant
+TARGETS = {
+    "straight_oscillations": 0,
+    "straight_max_lateral_error_m": 0.05,
+    "straight_steering_rate_rms_nominal": 0.6,
+    "straight_steering_rate_rms_box": 1.5,
+    "dlc_max_lateral_error_m_nominal": 0.035,
+    "dlc_max_lateral_error_m_box": 0.07,
+    "roundabout_max_lateral_error_m_box": 0.10,
+    "mass_drift_pct_unexcited": 1.0,
+    "mass_final_error_pct": 0.5,
+    "mass_converged_s": 1.0,
+    "understeer_error_mradpmps2": 1.0,
+}
+
+
+@dataclass(frozen=True)
+class Case:
+    """One simulation of the matrix."""
+
+    kind: str                    # straight, dlc, roundabout, mass, drift, understeer
+    controller: str
+    front: float
+    rear: float
+    load_kg: float
+    seed: int = 0
+    speed_mps: float | None = None
+
+    @property
+    def nominal(self) -> bool:
+        return (self.front, self.rear) == NOMINAL
+
+    def options(self) -> RunOptions:
+        scenario = {"drift": "roundabout", "understeer": "winding"}.get(self.kind, self.kind)
+        return RunOptions(scenario, controller=self.controller, load_kg=self.load_kg, seed=self.seed,
+                          speed_kmh=None if self.speed_mps is None else self.speed_mps * 3.6,
+                          plant_scale={"front_stiffness": self.front, "rear_stiffness": self.rear},
+                          sensors=SENSORS, constant_speed=self.kind == "drift",
+                          outlier_probability=0.05 if self.kind == "drift" else 0.01)
+
+
+def cases(controllers=CONTROLLERS, plants=PLANTS, loads=LOADS_KG, speeds=STRAIGHT_SPEEDS_MPS,
+          nominal_seeds: int = NOMINAL_SEEDS, estimators: bool = True) -> list[Case]:
+    """Every simulation of the matrix (a subset with smaller arguments)."""
+    out: list[Case] = []
+    for c in controllers:
+        for f, r in plants:
+            seeds = range(nominal_seeds) if (f, r) == NOMINAL else (0,)
+            for seed in seeds:
+                out += [Case("straight", c, f, r, 1000.0, seed, v) for v in speeds]
+                for load in loads:
+                    out += [Case("dlc", c, f, r, load, seed), Case("roundabout", c, f, r, load, seed)]
+    if estimators:
+        for f, r in plants:
+            out.append(Case("understeer", "mffrls-mpc", f, r, 0.0))
+            for load in loads:
+                out += [Case("mass", "mffrls-mpc", f, r, load), Case("drift", "mffrls-mpc", f, r, load)]
+    return out
+
+
+def run_case(case: Case) -> dict:
+    """One case's figures (a flat dict: the case and its metrics)."""
+    res = run(case.options())
+    m, tr = res.metrics, res.traces
+    row = {"kind": case.kind, "controller": case.controller, "front": case.front, "rear": case.rear,
+           "load_kg": case.load_kg, "seed": case.seed, "speed_mps": case.speed_mps,
+           "max_lateral_error_m": m["max_lateral_error_m"], "rms_lateral_error_m": m["rms_lateral_error_m"],
+           "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
+           "oscillation": bool(m["oscillation"]), "mass_error_pct": m["mass_error_pct"],
+           "mass_converged_s": m["mass_converged_s"], "solver_fallbacks": m["solver_fallbacks"]}
+    if case.kind == "drift":
+        mass = tr["mass"]
+        row["mass_drift_pct"] = float(100.0 * np.abs(mass / mass[0] - 1.0).max())
+    if case.kind == "understeer":
+        row["understeer_learned"] = m["understeer_gradient"]
+        row["understeer_plant"] = m["plant_understeer_gradient"]
+        row["understeer_error_mradpmps2"] = 1e3 * abs(m["understeer_gradient"] - m["plant_understeer_gradient"])
+        row["understeer_confident"] = bool(tr["k_us_learned"][-1])
+    return row
+
+
+def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) -> list[dict]:
+    """Run every case, ``workers`` at a time (one per core)."""
+    bar = None
+    if progress:
+        try:
+            from tqdm import tqdm
+            bar = tqdm(total=len(case_list), unit="run", desc="robustness")
+        except ImportError:            # the [sim] extra brings tqdm; without it, no bar
+            bar = None
+    rows = []
+    if workers <= 1:
+        for c in case_list:
+            rows.append(run_case(c))
+            if bar:
+                bar.update()
+    else:
+        with ProcessPoolExecutor(workers) as ex:
+            for row in ex.map(run_case, case_list, chunksize=1):
+                rows.append(row)
+                if bar:
+                    bar.update()
+    if bar:
+        bar.close()
+    return rows
+
+
+def _worst(rows, key, **match):
+    vals = [r[key] for r in rows if all(r[k] == v for k, v in match.items()) and r.get(key) is not None]
+    return max(vals) if vals else None
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per controller: the worst figure over the box and over the nominal plant's seeds;
+    for the estimators their worst figures; and which targets are met."""
+    out: dict = {"controllers": {}, "estimators": {}, "targets": TARGETS}
+    for c in sorted({r["controller"] for r in rows if r["kind"] in ("straight", "dlc", "roundabout")}):
+        mine = [r for r in rows if r["controller"] == c]
+        nom = [r for r in mine if (r["front"], r["rear"]) == NOMINAL]
+        s = {
+            "straight_oscillations": sum(r["oscillation"] for r in mine if r["kind"] == "straight"),
+            "straight_max_lateral_error_m": _worst(mine, "max_lateral_error_m", kind="straight"),
+            "straight_steering_rate_rms_nominal": _worst(nom, "steering_rate_rms", kind="straight"),
+            "straight_steering_rate_rms_box": _worst(mine, "steering_rate_rms", kind="straight"),
+            "straight_steering_cmd_rate_rms_nominal": _worst(nom, "steering_cmd_rate_rms", kind="straight"),
+            "dlc_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="dlc", load_kg=1000.0),
+            "dlc_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="dlc"),
+            "roundabout_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="roundabout"),
+            "roundabout_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="roundabout"),
+            "solver_fallbacks": sum(r["solver_fallbacks"] for r in mine),
+        }
+        out["controllers"][c] = s
+    est = out["estimators"]
+    est["mass_drift_pct_unexcited"] = _worst(rows, "mass_drift_pct", kind="drift")
+    mass_rows = [r for r in rows if r["kind"] == "mass"]
+    if mass_rows:
+        est["mass_final_error_pct"] = max(abs(r["mass_error_pct"]) for r in mass_rows)
+        conv = [r["mass_converged_s"] for r in mass_rows]
+        est["mass_converged_s"] = None if any(v is None for v in conv) else max(conv)
+    est["understeer_error_mradpmps2"] = _worst(rows, "understeer_error_mradpmps2", kind="understeer")
+    est["understeer_unconfident"] = sum(1 for r in rows if r["kind"] == "understeer" and not r["understeer_confident"])
+    out["met"] = _targets_met(out)
+    return out
+
+
+def _targets_met(summary: dict) -> dict:
+    met = {}
+    for c, s in summary["controllers"].items():
+        for key in ("straight_oscillations", "straight_max_lateral_error_m", "straight_steering_rate_rms_nominal",
+                    "straight_steering_rate_rms_box", "dlc_max_lateral_error_m_nominal", "dlc_max_lateral_error_m_box",
+                    "roundabout_max_lateral_error_m_box"):
+            if s.get(key) is not None:
+                met[f"{c}:{key}"] = s[key] <= TARGETS[key]
+    est = summary["estimators"]
+    for key in ("mass_drift_pct_unexcited", "mass_final_error_pct", "mass_converged_s", "understeer_error_mradpmps2"):
+        if key in est:
+            met[key] = est[key] is not None and est[key] <= TARGETS[key]
+    nom = {c: s.get("dlc_max_lateral_error_m_nominal") for c, s in summary["controllers"].items()}
+    if all(nom.get(c) is not None for c in CONTROLLERS):
+        met["dlc_order_mffrls-mpc<=mpc<=lqr"] = nom["mffrls-mpc"] <= nom["mpc"] <= nom["lqr"]
+    return met
+
+
+def _fmt(v, digits=3):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    return f"{v:.{digits}f}"
+
+
+def markdown_table(summary: dict) -> str:
+    """The README's robustness table."""
+    cs = list(summary["controllers"])
+    lines = ["| figure (field sensors) | target | " + " | ".join(cs) + " |",
+             "|---|---|" + "---|" * len(cs)]
+    labels = [
+        ("straight_oscillations", "straight 20/29/32 m/s, +1000 kg: sustained oscillations (box)"),
+        ("straight_max_lateral_error_m", "straight: max lateral error, m (box)"),
+        ("straight_steering_rate_rms_nominal", "straight: steering-wheel rate rms, rad/s (nominal)"),
+        ("straight_steering_rate_rms_box", "straight: steering-wheel rate rms, rad/s (box)"),
+        ("straight_steering_cmd_rate_rms_nominal", "straight: command rate rms, rad/s (nominal)"),
+        ("dlc_max_lateral_error_m_nominal", "lane change 50 km/h, mu 0.5, +1000 kg: max error, m (nominal)"),
+        ("dlc_max_lateral_error_m_box", "lane change: max error, m (box, 0/500/1000 kg)"),
+        ("roundabout_max_lateral_error_m_nominal", "roundabout 20 km/h: max error, m (nominal)"),
+        ("roundabout_max_lateral_error_m_box", "roundabout: max error, m (box)"),
+        ("solver_fallbacks", "solver fallbacks"),
+    ]
+    for key, label in labels:
+        target = TARGETS.get(key)
+        row = [label, "-" if target is None else f"<= {target}"]
+        row += [_fmt(summary["controllers"][c].get(key)) for c in cs]
+        lines.append("| " + " | ".join(row) + " |")
+    est = summary["estimators"]
+    if est:
+        lines += ["", "| estimator figure (MFFRLS, every plant and load) | target | worst |", "|---|---|---|"]
+        for key, label in (("mass_drift_pct_unexcited", "mass drift while unexcited (roundabout at constant speed, 5 % outliers), %"),
+                           ("mass_final_error_pct", "mass run: final error, %"),
+                           ("mass_converged_s", "mass run: within 2 % after, s of excitation"),
+                           ("understeer_error_mradpmps2", "learned K_us after 60 s mixed driving: error, mrad/(m/s^2)"),
+                           ("understeer_unconfident", "learner not confident after 60 s (plants)")):
+            if key in est:
+                lines.append(f"| {label} | {'<= ' + str(TARGETS[key]) if key in TARGETS else '0'} | {_fmt(est[key])} |")
+    missed = [k for k, ok in summary["met"].items() if not ok]
+    lines += ["", "targets met: " + ("all" if not missed else f"all but {', '.join(missed)}"), ""]
+    return "\n".join(lines)
+
+
+def plot_matrix(rows: list[dict], path) -> None:
+    """Heat maps of the worst lateral error per plant (front x rear factor), per controller and case."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kinds = ("straight", "dlc", "roundabout")
+    cs = sorted({r["controller"] for r in rows if r["kind"] in kinds})
+    fig, axes = plt.subplots(len(kinds), len(cs), figsize=(4 * len(cs), 3.4 * len(kinds)), squeeze=False)
+    fronts = sorted({r["front"] for r in rows})
+    rears = sorted({r["rear"] for r in rows})
+    for i, kind in enumerate(kinds):
+        for j, c in enumerate(cs):
+            grid = np.full((len(rears), len(fronts)), math.nan)
+            for r in rows:
+                if r["kind"] == kind and r["controller"] == c:
+                    a, b = rears.index(r["rear"]), fronts.index(r["front"])
+                    grid[a, b] = np.nanmax([grid[a, b], r["max_lateral_error_m"]])
+            ax = axes[i][j]
+            im = ax.imshow(grid, origin="lower", cmap="viridis", vmin=0.0)
+            ax.set_xticks(range(len(fronts)), [f"{f:g}" for f in fronts])
+            ax.set_yticks(range(len(rears)), [f"{f:g}" for f in rears])
+            for (a, b), v in np.ndenumerate(grid):
+                if math.isfinite(v):
+                    ax.text(b, a, f"{v:.3f}", ha="center", va="center", color="w", fontsize=7)
+            ax.set_title(f"{c}: {kind}, worst max |e_d| (m)", fontsize=9)
+            ax.set_xlabel("front stiffness factor")
+            ax.set_ylabel("rear stiffness factor")
+            fig.colorbar(im, ax=ax, fraction=0.046)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

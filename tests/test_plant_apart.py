@@ -1,0 +1,94 @@
+"""The simulator's truth is not the controller: its own parameters, scaled apart from the config."""
+
+import ast
+import math
+from pathlib import Path
+
+import pytest
+
+from daemon.config import Config, ConfigError
+from daemon.cli import main
+from sim.plant import PLANT_SCALES, ActuatorParams, linear_understeer_gradient, parse_plant_scale, plant_params
+from sim.runner import RunOptions, plant_for, run
+from sim.sensors import SENSOR_PROFILES, sensor_params
+
+ROOT = Path(__file__).resolve().parents[1]
+VEH = Config().vehicle
+
+
+def test_plant_imports_nothing_of_the_controller():
+    tree = ast.parse((ROOT / "sim" / "plant.py").read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not [m for m in imported if m.startswith("daemon")], imported
+
+
+def test_each_scale_moves_its_parameter_only():
+    base = plant_params(VEH, 500.0, 1.0, ActuatorParams())
+    expect = {"front_stiffness": ("ca_front_npr", 1.3), "rear_stiffness": ("ca_rear_npr", 1.3),
+              "steering_ratio": ("steering_ratio", 1.3), "mass": ("mass_unladen_kg", 1.3)}
+    for name, (field, factor) in expect.items():
+        p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={name: factor})
+        assert getattr(p, field) == pytest.approx(getattr(base, field) * factor), name
+    p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={"cg_position": 1.2})
+    assert p.lf_m == pytest.approx(1.2 * base.lf_m) and p.lf_m + p.lr_m == pytest.approx(base.lf_m + base.lr_m)
+    p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={"dead_time": 2.0, "lag": 0.5, "rate": 0.5})
+    assert (p.actuator.dead_time_s, p.actuator.lag_s, p.actuator.max_rate_radps) == pytest.approx(
+        (2 * base.actuator.dead_time_s, 0.5 * base.actuator.lag_s, 0.5 * base.actuator.max_rate_radps))
+    p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={"yaw_inertia": 1.5})
+    assert p.yaw_inertia_kgm2 == pytest.approx(base.yaw_inertia_kgm2 + 0.5 * VEH.yaw_inertia_kgm2)
+    assert set(expect) | {"cg_position", "dead_time", "lag", "rate", "yaw_inertia"} == set(PLANT_SCALES)
+
+
+def test_understeer_of_a_scaled_plant_by_hand():
+    # near neutral steer (issue 14's vehicle): front x1.2, rear x0.7, no payload
+    p = plant_params(VEH, 0.0, 1.0, scale={"front_stiffness": 1.2, "rear_stiffness": 0.7})
+    L = VEH.wheelbase_m
+    by_hand = 3030.0 / L * (2.108 / (2 * 1.2 * 170000.0) - 1.2 / (2 * 0.7 * 170000.0))
+    assert linear_understeer_gradient(p) == pytest.approx(by_hand, rel=1e-12)
+
+
+@pytest.mark.parametrize("text", ["front=1.2", "front_stiffness", "front_stiffness=x", "rear_stiffness=0",
+                                  "rear_stiffness=nan"])
+def test_bad_scales_are_refused(text):
+    with pytest.raises(ValueError):
+        parse_plant_scale(text)
+    assert main(["sim", "straight", "--plant-scale", text]) == 2
+
+
+def test_plant_file_and_scale_reach_the_truth_not_the_controller(tmp_path):
+    van = ROOT / "config" / "euro_van.toml"
+    opts = RunOptions("straight", plant_file=str(van), plant_scale={"rear_stiffness": 0.5})
+    p = plant_for(opts, Config(), 0.0, 1.0, 0.01)
+    from daemon.config import load_config
+    v = load_config(van, environ={}).vehicle
+    assert p.mass_kg == v.mass_unladen_kg and p.ca_rear_npr == 0.5 * v.cornering_stiffness_rear_npr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicle]\nmass_unladen_kg = -1\n")
+    assert main(["sim", "straight", "--plant", str(bad)]) == 2
+
+
+def test_field_profile_is_noisier_and_jumps():
+    rtk, field = sensor_params("rtk"), sensor_params("field")
+    assert field.pos_white_std >= 5 * rtk.pos_white_std and field.heading_white_std >= 5 * rtk.heading_white_std
+    assert field.pos_outlier_probability > 0 == rtk.pos_outlier_probability
+    with pytest.raises(ValueError):
+        sensor_params("gps")
+    assert set(SENSOR_PROFILES) == {"rtk", "field"}
+
+
+def test_virtual_vehicle_takes_the_plant_scale_and_sensor_profile():
+    import can
+
+    from drivers.virtual_vehicle import VirtualVehicle
+    bus = can.Bus(interface="virtual", channel="plant-apart")
+    try:
+        vv = VirtualVehicle(Config(), bus, "straight", plant_scale={"front_stiffness": 1.2, "rear_stiffness": 0.7},
+                            sensors="field")
+        assert vv.params.ca_front_npr == pytest.approx(1.2 * VEH.cornering_stiffness_front_npr)
+        assert vv.params.ca_rear_npr == pytest.approx(0.7 * VEH.cornering_stiffness_rear_npr)
+        assert vv.sensors.p == sensor_params("field", outlier_probability=0.0)
+        vv.reset("dlc", seed=1)                 # a new episode keeps the plant's own parameters
+        assert vv.params.ca_rear_npr == pytest.approx(0.7 * VEH.cornering_stiffness_rear_npr)
+    finally:
+        bus.shutdown()
