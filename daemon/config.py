@@ -98,11 +98,16 @@ class MpcConfig(_Section):
 
     prediction_horizon: int = Field(40, ge=1, le=400, description="N_p, steps of control_period_s")
     control_horizon: int = Field(40, ge=1, le=400, description="N_c <= N_p; du = 0 beyond it")
-    q_lateral_error: float = Field(3.0, ge=0, le=1e6, description="weight on e_d (1/m^2)")
+    q_lateral_error: float = Field(20.0, ge=0, le=1e6, description="weight on e_d (1/m^2); the paper's 3 was "
+                                                                    "chosen on the nominal plant only")
     q_lateral_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_d ((s/m)^2)")
     q_heading_error: float = Field(40.0, ge=0, le=1e6, description="weight on e_phi (1/rad^2)")
     q_heading_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_phi ((s/rad)^2)")
-    q_wheel_angle: float = Field(10.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2)")
+    q_wheel_angle: float = Field(30.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2), "
+                                                                 "at q_wheel_angle_speed_mps")
+    q_wheel_angle_speed_mps: float = Field(
+        14.0, ge=0, le=60, description="q_wheel_angle holds at this speed and scales with (V / it)^2 (0 = constant): "
+                                       "free to leave the feedforward in a roundabout, damped on a motorway")
     r_wheel_angle_increment: float = Field(8.0, gt=0, le=1e6, description="R on du per step (1/rad^2)")
     r_schedule_speed_mps: float = Field(
         0.0, ge=0, le=60, description="above this speed R grows with (V / it)^2 (0 = R constant): the weights "
@@ -187,7 +192,7 @@ class ErrorFilterConfig(_Section):
     lat_accel_std_mps2: float = Field(0.15, gt=0, le=10, description="std of the lateral accelerometer")
     yaw_rate_std_radps: float = Field(0.005, gt=0, le=1, description="std of the yaw rate")
     lateral_velocity_walk_mps: float = Field(
-        0.05, ge=0, le=10, description="random walk of v_y beyond the kinematics (m/s per sqrt(s)): roll, grade")
+        0.01, ge=0, le=10, description="random walk of v_y beyond the kinematics (m/s per sqrt(s)): roll, grade")
     bias_walk_mps2: float = Field(0.01, ge=0, le=10, description="random walk of the accelerometer bias (m/s^2 per sqrt(s))")
     initial_lateral_velocity_std_mps: float = Field(0.3, gt=0, le=10, description="prior std of v_y")
     initial_bias_std_mps2: float = Field(0.3, gt=0, le=10, description="prior std of the accelerometer bias")

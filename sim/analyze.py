@@ -120,12 +120,12 @@ class ClosedLoop:
         p_steady = f.p.copy()
 
         def fn(v):
-            f.x[:] = v[:4]
+            f.x = v[:4]
             f.p = p_steady.copy()
             f._inputs = (float(v[4]), float(v[5]), speed, 0.0)
             f._misses = {k: 0 for k in f._misses}
             f.update(TrackingErrors(float(v[6]), 0.0, float(v[7]), 0.0, 0.0, 0.0, 0), speed, 0.0, 0.0)
-            return f.x.copy()
+            return f.x
         return _probe(fn, 8)
 
     def _gain(self, model: ErrorModel) -> np.ndarray:

@@ -69,5 +69,7 @@ def test_critical_speed_falls_towards_oversteer():
     for name, scale in (("nominal", {}), ("oversteer", {"front_stiffness": 1.4, "rear_stiffness": 0.6})):
         pp = plant_params(CFG.vehicle, 1000.0, 1.0, ActuatorParams(), scale=scale)
         crit[name] = ClosedLoop(CFG, pp).critical_speed(hi=70.0)
-    assert crit["oversteer"] is not None and crit["nominal"] is not None
-    assert 36.0 <= crit["oversteer"] < crit["nominal"]
+    # the oversteering plant has a critical speed (at or above the 36 m/s); the
+    # nominal one is stable higher up, or throughout the search
+    assert crit["oversteer"] is not None and crit["oversteer"] >= 36.0
+    assert crit["nominal"] is None or crit["nominal"] > crit["oversteer"]

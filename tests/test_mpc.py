@@ -37,14 +37,17 @@ def test_prediction_equals_rollout():
 def cost(ctrl, model, xi0, kappa, du):
     """The MPC objective evaluated directly by rollout (independent of the QP matrices)."""
     cfg = ctrl.cfg
+    v = model.speed_mps                       # the speed schedules, written out (tested on their own below)
+    q_u = cfg.q_wheel_angle * ((v / cfg.q_wheel_angle_speed_mps) ** 2 if cfg.q_wheel_angle_speed_mps else 1.0)
+    r = cfg.r_wheel_angle_increment * (max(1.0, (v / cfg.r_schedule_speed_mps) ** 2) if cfg.r_schedule_speed_mps else 1.0)
     q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
-                  cfg.q_heading_error_rate, cfg.q_wheel_angle])
+                  cfg.q_heading_error_rate, q_u])
     ref = ctrl.reference(model, kappa[1:]).reshape(-1, NXI)
     x, j = xi0.copy(), 0.0
     for k in range(cfg.prediction_horizon):
         d = du[k] if k < cfg.control_horizon else 0.0
         x = model.ak @ x + model.bk * d + model.ck * model.speed_mps * kappa[k]
-        j += np.sum(q * (x - ref[k]) ** 2) + cfg.r_wheel_angle_increment * d * d
+        j += np.sum(q * (x - ref[k]) ** 2) + r * d * d
     return j
 
 
@@ -214,3 +217,24 @@ def test_prediction_row_scale_scales_each_states_rows():
     assert list(scaled.states) == [0, 2, 3, 4]                      # state 1's rows (scale 0) are left out
     np.testing.assert_allclose(scaled.theta, (s[:, None] * plain.theta)[s != 0], rtol=1e-14, atol=0)
     np.testing.assert_array_equal(scaled.free, plain.free)         # the free response is never scaled
+
+
+@pytest.mark.parametrize("speed", [5.0, 14.0, 29.0])
+def test_speed_schedules_equal_the_scaled_constant_weights(speed):
+    """q_wheel_angle scheduled with (V / V_q)^2 and R with max(1, (V / V_s)^2) give the QP of an
+    MPC configured with those weights as constants at that speed (built independently)."""
+    sched, model, cfg = make(speed=speed, q_wheel_angle=30.0, q_wheel_angle_speed_mps=14.0,
+                             r_schedule_speed_mps=20.0)
+    const, _, _ = make(speed=speed, q_wheel_angle=30.0 * (speed / 14.0) ** 2, q_wheel_angle_speed_mps=0.0,
+                       r_wheel_angle_increment=8.0 * max(1.0, (speed / 20.0) ** 2))
+    xi0 = np.array([0.3, -0.05, 0.04, 0.01, 0.02])
+    kappa = np.linspace(0.0, 0.01, cfg.prediction_horizon + 1)
+    for ctrl in (sched, const):
+        ctrl.build_qp(xi0, model, kappa, WIDE)
+    np.testing.assert_allclose(sched.hessian, const.hessian, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(sched.gradient, const.gradient, rtol=1e-10, atol=1e-12)
+    # and the schedule acts: at 29 m/s the wheel-angle weight is 4.3x, R 2.1x
+    if speed == 29.0:
+        plain, _, _ = make(speed=speed, q_wheel_angle=30.0, q_wheel_angle_speed_mps=0.0)
+        plain.build_qp(xi0, model, kappa, WIDE)
+        assert not np.allclose(plain.hessian, sched.hessian)

@@ -40,10 +40,11 @@ def test_mpc_tracks_a_curve_and_zero_steering_does_not():
 
 
 def test_reference_choice_on_a_steady_curve():
-    # DESIGN §3 note, measured: the absolute-angle weight with a zero reference leaves a
-    # steady offset on the arc; the steady-cornering reference removes it.
-    e_zero, _, _ = closed_loop({"mpc": {"reference": "zero"}})
-    e_ss, _, _ = closed_loop({"mpc": {"reference": "steady_state"}})
+    # DESIGN §3 note, measured with the paper's weights: the absolute-angle weight with a
+    # zero reference leaves a steady offset on the arc; the steady-cornering reference removes it.
+    paper = {"q_lateral_error": 3.0, "q_wheel_angle": 10.0, "q_wheel_angle_speed_mps": 0.0}
+    e_zero, _, _ = closed_loop({"mpc": {"reference": "zero", **paper}})
+    e_ss, _, _ = closed_loop({"mpc": {"reference": "steady_state", **paper}})
     assert abs(e_zero[-500:].mean()) > 0.1
     assert abs(e_ss[-500:].mean()) < 0.01
 
@@ -59,11 +60,12 @@ def test_lqr_baseline_stabilises_and_keeps_offset_in_the_curve():
 
 
 def test_delay_propagation_against_actuator_dead_time():
-    # plant actuator: 60 ms dead time + 80 ms lag; measured max |e_d| after 3 s:
-    # 0.46 m with the PD compensator alone, 0.10 m with propagation through 60 ms
+    # plant actuator: 60 ms dead time + 80 ms lag; measured max |e_d| after 3 s with the
+    # default weights: PD compensator alone 11.8 m (diverges), propagation through the dead
+    # time only (0.06 s) 1.65 m, through dead time + lag (the default 0.14 s) 0.009 m
     kw = dict(speed=13.89, radius=60.0, dead_time_steps=6, lag_s=0.08)
     e_pd, _, _ = closed_loop({"steering": {"delay_propagation_s": 0.0}}, **kw)
-    e_prop, _, _ = closed_loop({"steering": {"delay_propagation_s": 0.06}}, **kw)
+    e_prop, _, _ = closed_loop({"steering": {"delay_propagation_s": 0.14}}, **kw)
     assert np.abs(e_prop[300:]).max() < 0.5 * np.abs(e_pd[300:]).max()
     assert np.abs(e_prop[-500:]).max() < 0.02
 

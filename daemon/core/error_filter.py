@@ -36,15 +36,18 @@ E_D, V_Y, E_PHI, BIAS = range(4)
 
 
 class ErrorStateFilter:
-    """Kalman filter of the tracking error state; ``update`` once per control cycle."""
+    """Kalman filter of the tracking error state; ``update`` once per control cycle.
+
+    The state and its covariance are Python floats (a 4x4 filter costs more in numpy
+    calls than in arithmetic); ``x`` and ``p`` give them as arrays."""
 
     def __init__(self, cfg, period_s: float):
         self.cfg = cfg
         self.period_s = period_s
         self._r = {E_D: cfg.lateral_error_std_m ** 2, E_PHI: cfg.heading_error_std_rad ** 2}
         self._gate2 = cfg.gate_sigma ** 2
-        self.x = np.zeros(4)
-        self.p = np.zeros((4, 4))
+        self._x = [0.0, 0.0, 0.0, 0.0]
+        self._p = [[0.0] * 4 for _ in range(4)]
         self.initialised = False
         self._inputs: tuple[float, float, float, float] | None = None   # last cycle's (a_y, r, V, kappa)
         self._path_changed = False
@@ -52,6 +55,22 @@ class ErrorStateFilter:
         self.rejected = 0                  # measurements skipped by the gate, since start
         self.reinitialised = 0             # states re-taken from the measurement, since start
         self.non_finite = 0                # non-finite measurements or inputs skipped, since start
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array(self._x)
+
+    @x.setter
+    def x(self, value) -> None:
+        self._x = [float(v) for v in value]
+
+    @property
+    def p(self) -> np.ndarray:
+        return np.array(self._p)
+
+    @p.setter
+    def p(self, value) -> None:
+        self._p = [[float(v) for v in row] for row in np.asarray(value)]
 
     def reset(self) -> None:
         """Forget everything; the next measurement initialises the filter."""
@@ -65,50 +84,51 @@ class ErrorStateFilter:
 
     @property
     def lateral_velocity_mps(self) -> float:
-        return float(self.x[V_Y])
+        return self._x[V_Y]
 
     @property
     def lat_accel_bias_mps2(self) -> float:
-        return float(self.x[BIAS])
+        return self._x[BIAS]
 
     def _initialise(self, e_d: float, e_phi: float) -> None:
         c = self.cfg
-        self.x[:] = (e_d, 0.0, e_phi, 0.0)
-        self.p[:] = 0.0
-        np.fill_diagonal(self.p, (self._r[E_D], c.initial_lateral_velocity_std_mps ** 2, self._r[E_PHI],
-                                  c.initial_bias_std_mps2 ** 2))
+        self._x = [e_d, 0.0, e_phi, 0.0]
+        diag = (self._r[E_D], c.initial_lateral_velocity_std_mps ** 2, self._r[E_PHI], c.initial_bias_std_mps2 ** 2)
+        self._p = [[diag[i] if i == j else 0.0 for j in range(4)] for i in range(4)]
         self.initialised = True
 
     def _predict(self, lat_accel: float, yaw_rate: float, speed: float, curvature: float) -> None:
-        c, t, x = self.cfg, self.period_s, self.x
-        vy, ephi = float(x[V_Y]), float(x[E_PHI])
+        c, t, x = self.cfg, self.period_s, self._x
+        vy, ephi = x[V_Y], x[E_PHI]
         ce, se = math.cos(ephi), math.sin(ephi)
         x[E_D] += t * (vy * ce + speed * se)
-        x[V_Y] += t * (lat_accel - float(x[BIAS]) - speed * yaw_rate)
+        x[V_Y] += t * (lat_accel - x[BIAS] - speed * yaw_rate)
         x[E_PHI] = wrap_angle(ephi + t * (yaw_rate - speed * curvature))
-        f = np.eye(4)
-        f[E_D, V_Y] = t * ce
-        f[E_D, E_PHI] = t * (speed * ce - vy * se)
-        f[V_Y, BIAS] = -t
-        p = f @ self.p @ f.T
+        # P <- F P F' with F = I + [[0, a, b, 0], [0, 0, 0, -t], 0, 0]
+        a, b = t * ce, t * (speed * ce - vy * se)
+        p0, p1, p2, p3 = self._p
+        m0 = [p0[j] + a * p1[j] + b * p2[j] for j in range(4)]          # rows of F P
+        m1 = [p1[j] - t * p3[j] for j in range(4)]
+        rows = (m0, m1, list(p2), list(p3))
+        p = [[r[0] + a * r[1] + b * r[2], r[1] - t * r[3], r[2], r[3]] for r in rows]   # (F P) F'
         # input noise (a_y, r) over the period plus the random walks of v_y and the bias
         sa, sr = c.lat_accel_std_mps2 * t, c.yaw_rate_std_radps * t
-        p[V_Y, V_Y] += sa * sa + (speed * sr) ** 2 + c.lateral_velocity_walk_mps ** 2 * t
-        p[E_PHI, E_PHI] += sr * sr
-        p[V_Y, E_PHI] -= speed * sr * sr
-        p[E_PHI, V_Y] -= speed * sr * sr
-        p[BIAS, BIAS] += c.bias_walk_mps2 ** 2 * t
-        self.p = p
+        p[V_Y][V_Y] += sa * sa + (speed * sr) ** 2 + c.lateral_velocity_walk_mps ** 2 * t
+        p[E_PHI][E_PHI] += sr * sr
+        p[V_Y][E_PHI] -= speed * sr * sr
+        p[E_PHI][V_Y] -= speed * sr * sr
+        p[BIAS][BIAS] += c.bias_walk_mps2 ** 2 * t
+        self._p = p
 
     def _measure(self, i: int, z: float) -> None:
         if not math.isfinite(z):
             self.non_finite += 1
             return
-        innovation = z - float(self.x[i])
+        x, p = self._x, self._p
+        innovation = z - x[i]
         if i == E_PHI:
             innovation = wrap_angle(innovation)
-        p = self.p
-        s = float(p[i, i]) + self._r[i]
+        s = p[i][i] + self._r[i]
         if innovation * innovation > self._gate2 * s:
             self._misses[i] += 1
             if not (self._path_changed or self._misses[i] > self.cfg.max_rejected):
@@ -117,15 +137,19 @@ class ErrorStateFilter:
             # take the measurement: the state is re-initialised, its correlations dropped
             self.reinitialised += 1
             self._misses[i] = 0
-            self.x[i] = z
-            p[i, :] = 0.0
-            p[:, i] = 0.0
-            p[i, i] = self._r[i]
+            x[i] = z
+            for j in range(4):
+                p[i][j] = p[j][i] = 0.0
+            p[i][i] = self._r[i]
             return
         self._misses[i] = 0
-        k = p[:, i] / s
-        self.x += k * innovation
-        self.p = p - np.outer(k, p[i, :])
+        row = list(p[i])
+        k = [p[j][i] / s for j in range(4)]
+        for j in range(4):
+            x[j] += k[j] * innovation
+            pj, kj = p[j], k[j]
+            for m in range(4):
+                pj[m] -= kj * row[m]
 
     def update(self, raw: TrackingErrors, speed_mps: float, yaw_rate_radps: float,
                lat_accel_mps2: float) -> TrackingErrors:
@@ -140,7 +164,7 @@ class ErrorStateFilter:
                 self._predict(*self._inputs)
             self._measure(E_D, raw.lateral_error_m)
             self._measure(E_PHI, raw.heading_error_rad)
-            if not (np.isfinite(self.x).all() and np.isfinite(self.p).all()):
+            if not all(math.isfinite(v) for v in self._x) or not all(math.isfinite(v) for r in self._p for v in r):
                 self.reset()
                 return raw
         self._path_changed = False
@@ -150,7 +174,7 @@ class ErrorStateFilter:
         else:
             self.non_finite += 1
             self._inputs = None
-        e_d, vy, e_phi = float(self.x[E_D]), float(self.x[V_Y]), float(self.x[E_PHI])
+        e_d, vy, e_phi = self._x[E_D], self._x[V_Y], self._x[E_PHI]
         return TrackingErrors(
             lateral_error_m=e_d,
             lateral_error_rate_mps=vy * math.cos(e_phi) + speed_mps * math.sin(e_phi),

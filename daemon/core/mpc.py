@@ -129,6 +129,10 @@ class MpcController:
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon, np.sqrt(2.0 * q))
         nc = cfg.control_horizon
         self._two_r = 2.0 * cfg.r_wheel_angle_increment
+        kept = list(self.prediction.states)
+        self._kept = len(kept)
+        # the wheel angle's row among the weighted states, when its weight is scheduled
+        self._u_row = kept.index(NX) if (cfg.q_wheel_angle_speed_mps > 0 and NX in kept) else None
         self._tril = np.asfortranarray(np.tril(np.ones((nc, nc))))
         self._steps = np.arange(1, nc + 1, dtype=float)
         self._reach = np.zeros(nc)         # du_max * (1..N_c)
@@ -150,6 +154,13 @@ class MpcController:
         self.h_u = np.zeros(nc)
         self.x_l = np.zeros(nc)
         self.x_u = np.zeros(nc)
+
+    def wheel_angle_weight_scale(self, speed_mps: float) -> float:
+        """Speed schedule of q_wheel_angle: (V / V_q)^2 with V_q = ``q_wheel_angle_speed_mps``
+        (0 = constant), as Autoware weighs the steering input with V^2: at low speed the
+        controller may leave the feedforward angle freely, at high speed it damps the wheel."""
+        v_q = self.cfg.q_wheel_angle_speed_mps
+        return (speed_mps / v_q) ** 2 if v_q > 0 else 1.0
 
     def r_scale(self, speed_mps: float) -> float:
         """Speed schedule of R: max(1, (V / V_s)^2) with V_s = ``r_schedule_speed_mps`` (0 = off).
@@ -178,6 +189,10 @@ class MpcController:
         deviation = np.subtract(m.free, self.reference(model, curvature[1:]), out=self._deviation)
         dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], m.scale, out=self._dev)   # sqrt(2 q) dev
         w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
+        if self._u_row is not None:                       # q_wheel_angle scheduled with V^2
+            f = self.wheel_angle_weight_scale(model.speed_mps) ** 0.5
+            w[self._u_row::self._kept, :] *= f
+            dev[:, self._u_row] *= f
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
         self._hessian_diagonal += self._two_r * self.r_scale(model.speed_mps)

@@ -1,0 +1,59 @@
+"""A fast subset of the robustness matrix (`pathtrackd sim robustness --quick` runs more of it).
+
+The plants are not the controller's config: tyre stiffness front and rear apart from the
+file (the issue's near-neutral van at front x1.2 / rear x0.7, and the box corner
+x1.4 / x0.6), field-grade INS noise with position jumps. The bounds are the issue's
+targets; the full matrix and its table are in the README.
+"""
+
+import pytest
+
+from sim import robustness as rb
+
+SUBSET_PLANTS = (rb.NOMINAL, (1.2, 0.7), (1.4, 0.6))
+
+
+@pytest.fixture(scope="module")
+def rows():
+    cases = rb.cases(controllers=("mffrls-mpc", "mpc"), plants=SUBSET_PLANTS, loads=(1000.0,), speeds=(29.0,),
+                     nominal_seeds=1, estimators=False)
+    cases = [c for c in cases if c.kind == "straight"]
+    cases += [rb.Case("understeer", "mffrls-mpc", f, r, 0.0) for f, r in ((1.2, 0.7), (0.6, 1.4))]
+    cases += [rb.Case("drift", "mffrls-mpc", 1.0, 1.0, 1000.0), rb.Case("mass", "mffrls-mpc", 1.0, 1.0, 1000.0)]
+    return rb.run_matrix(cases, workers=2)
+
+
+def test_straight_at_29_mps_no_oscillation_on_plants_apart_from_the_config(rows):
+    straight = [r for r in rows if r["kind"] == "straight"]
+    assert len(straight) == 2 * len(SUBSET_PLANTS)
+    for r in straight:
+        assert not r["oscillation"], r
+        assert r["max_lateral_error_m"] <= rb.TARGETS["straight_max_lateral_error_m"], r
+        assert r["steering_rate_rms"] <= rb.TARGETS["straight_steering_rate_rms_box"], r
+        assert r["solver_fallbacks"] == 0
+    nominal = [r for r in straight if (r["front"], r["rear"]) == rb.NOMINAL]
+    assert max(r["steering_rate_rms"] for r in nominal) <= rb.TARGETS["straight_steering_rate_rms_nominal"]
+
+
+def test_learned_understeer_gradient_is_the_plants(rows):
+    for r in (r for r in rows if r["kind"] == "understeer"):
+        assert r["understeer_confident"], r
+        assert r["understeer_error_mradpmps2"] <= rb.TARGETS["understeer_error_mradpmps2"], r
+
+
+def test_mass_holds_while_unexcited_and_converges_when_excited(rows):
+    drift = next(r for r in rows if r["kind"] == "drift")
+    assert drift["mass_drift_pct"] <= rb.TARGETS["mass_drift_pct_unexcited"]
+    mass = next(r for r in rows if r["kind"] == "mass")
+    assert abs(mass["mass_error_pct"]) <= rb.TARGETS["mass_final_error_pct"]
+    assert mass["mass_converged_s"] is not None and mass["mass_converged_s"] <= rb.TARGETS["mass_converged_s"]
+
+
+def test_summary_and_table_name_every_controller_and_target(rows):
+    s = rb.summarize(rows)
+    assert set(s["controllers"]) == {"mffrls-mpc", "mpc"}
+    table = rb.markdown_table(s)
+    for c in s["controllers"]:
+        assert c in table
+    assert "targets met" in table and "learned K_us" in table
+    assert s["controllers"]["mpc"]["straight_oscillations"] == 0
