@@ -72,15 +72,33 @@ def mass_converged_time(t: np.ndarray, estimate: np.ndarray, true_mass: float) -
     return float(t[bad[-1] + 1])
 
 
-def oscillation(t: np.ndarray, e_d: np.ndarray, window_s: float = 5.0, floor_m: float = 0.03) -> bool:
-    """A sustained (or growing) oscillation at the end of a run: over the last ``window_s``
-    the lateral error still exceeds ``floor_m`` and has not decayed below half its peak
-    over the window before."""
-    last = t >= t[-1] - window_s
-    before = (t >= t[-1] - 2 * window_s) & ~last
-    peak_last = float(np.abs(e_d[last]).max())
-    peak_before = float(np.abs(e_d[before]).max()) if before.any() else 0.0
-    return peak_last > floor_m and peak_last >= 0.5 * peak_before
+def oscillation(t: np.ndarray, e_d: np.ndarray, window_s: float = 10.0, floor_m: float = 0.02,
+                min_period_s: float = 0.2, max_period_s: float = 5.0, periodicity: float = 0.5) -> bool:
+    """A sustained (or growing) oscillation at the end of a run.
+
+    Over the last ``window_s``: the lateral error's peak in the second half exceeds
+    ``floor_m`` and is at least half the first half's (not decaying), and the error is
+    periodic: its autocorrelation, past its first zero, comes back to ``periodicity`` or
+    more at a lag of ``min_period_s`` .. ``max_period_s``. Sensor noise and the INS's
+    slow wander are not periodic (their autocorrelation only decays), a limit cycle is."""
+    win = t >= t[-1] - window_s
+    tw, e = t[win], e_d[win]
+    late = tw >= tw[-1] - window_s / 2
+    peak_late = float(np.abs(e[late]).max())
+    if peak_late <= floor_m or peak_late < 0.5 * float(np.abs(e[~late]).max() if (~late).any() else 0.0):
+        return False
+    e = e - e.mean()
+    ac = np.correlate(e, e, "full")[e.size - 1:]
+    if ac[0] <= 0.0:
+        return False
+    ac = ac / ac[0]
+    dt = float(tw[1] - tw[0])
+    negative = np.flatnonzero(ac < 0.0)
+    if negative.size == 0:
+        return False
+    lo = max(int(negative[0]), int(min_period_s / dt))
+    hi = min(int(max_period_s / dt), ac.size)
+    return bool(lo < hi and ac[lo:hi].max() >= periodicity)
 
 
 def plant_for(opts: RunOptions, base: Config, load_kg: float, mu: float, period_s: float):

@@ -17,9 +17,14 @@ PARAMS = LateralParams.from_vehicle(CFG.vehicle)
 def test_gain_equals_scipy(speed):
     ctrl = LqrController(PARAMS, CFG.mpc, 0.01)
     m = ErrorModel(PARAMS, 0.01).build(3030.0, speed)
-    x = solve_discrete_are(m.ak, m.bk[:, None], ctrl.q, ctrl.r)
-    k_ref = np.linalg.solve(ctrl.r + m.bk[None, :] @ x @ m.bk[:, None], m.bk[None, :] @ x @ m.ak)
-    np.testing.assert_allclose(solve_dare(m.ak, m.bk[:, None], ctrl.q, ctrl.r), x, rtol=1e-8)
+    # the weights at this speed, written out: q_wheel_angle x (V / V_q)^2 (R is not scheduled by default)
+    assert CFG.mpc.r_schedule_speed_mps == 0.0
+    q = np.diag([CFG.mpc.q_lateral_error, 0.0, CFG.mpc.q_heading_error, 0.0,
+                 CFG.mpc.q_wheel_angle * (speed / CFG.mpc.q_wheel_angle_speed_mps) ** 2])
+    r = np.array([[CFG.mpc.r_wheel_angle_increment]])
+    x = solve_discrete_are(m.ak, m.bk[:, None], q, r)
+    k_ref = np.linalg.solve(r + m.bk[None, :] @ x @ m.bk[:, None], m.bk[None, :] @ x @ m.ak)
+    np.testing.assert_allclose(solve_dare(m.ak, m.bk[:, None], q, r), x, rtol=1e-8)
     np.testing.assert_allclose(ctrl.gain(3030.0, speed), k_ref, rtol=1e-8, atol=1e-12)
     # closed loop is stable
     assert np.abs(np.linalg.eigvals(m.ak - np.outer(m.bk, k_ref))).max() < 1.0

@@ -57,3 +57,19 @@ def test_summary_and_table_name_every_controller_and_target(rows):
         assert c in table
     assert "targets met" in table and "learned K_us" in table
     assert s["controllers"]["mpc"]["straight_oscillations"] == 0
+
+
+def test_oscillation_detector_on_hand_made_signals():
+    import numpy as np
+
+    from sim.runner import oscillation
+    t = np.arange(0.0, 30.0, 0.01)
+    rng = np.random.default_rng(0)
+    assert oscillation(t, 0.05 * np.sin(2 * np.pi * 1.0 * t))                        # sustained, 1 Hz
+    assert oscillation(t, 0.01 * np.exp(t / 10.0) * np.sin(2 * np.pi * 0.5 * t))     # growing
+    assert not oscillation(t, 0.5 * np.exp(-t / 3.0) * np.sin(2 * np.pi * 1.0 * t))  # decaying
+    assert not oscillation(t, 0.01 * np.sin(2 * np.pi * 1.0 * t))                    # below the floor
+    wander = np.zeros_like(t)                                                        # Gauss-Markov, 2 s
+    for k in range(1, t.size):
+        wander[k] = 0.995 * wander[k - 1] + 0.1 * 0.03 * rng.standard_normal()
+    assert np.abs(wander[-500:]).max() > 0.02 and not oscillation(t, wander + 0.01 * rng.standard_normal(t.size))

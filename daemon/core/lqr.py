@@ -1,7 +1,7 @@
 """LQR baseline (the paper's comparison controller) on the same incremental error model.
 
 Infinite-horizon discrete LQR on xi = [e_d, de_d, e_phi, de_phi, u(k-1)] with input du,
-with the MPC's weights Q, R: du = -K xi, no curvature preview, no constraints inside
+with the MPC's weights Q, R and their speed schedules (daemon/core/weights.py): du = -K xi, no curvature preview, no constraints inside
 (the increment and angle are clipped afterwards). The gain depends on speed; it is
 computed by the structured doubling algorithm and cached on a 0.1 m/s speed grid.
 """
@@ -12,6 +12,7 @@ import numpy as np
 
 from .model import ErrorModel, LateralParams
 from .mpc import Bounds, LateralResult
+from .weights import r_scale, wheel_angle_weight_scale
 
 SPEED_GRID_MPS = 0.1
 
@@ -51,6 +52,7 @@ class LqrController:
     stage_hook = None          # no solver stages to report
 
     def __init__(self, params: LateralParams, mpc_cfg, period_s: float):
+        self.cfg = mpc_cfg
         self._model = ErrorModel(params, period_s)
         self.q = np.diag([mpc_cfg.q_lateral_error, mpc_cfg.q_lateral_error_rate, mpc_cfg.q_heading_error,
                           mpc_cfg.q_heading_error_rate, mpc_cfg.q_wheel_angle])
@@ -58,9 +60,11 @@ class LqrController:
         self._cache: dict[tuple[int, float], np.ndarray] = {}
 
     def gain(self, mass_kg: float, speed_mps: float) -> np.ndarray:
-        """LQR gain (1 x 5) at exactly this mass and speed."""
+        """LQR gain (1 x 5) at exactly this mass and speed (the MPC's speed schedules of the weights apply)."""
         m = self._model.build(mass_kg, speed_mps)
-        return lqr_gain(m.ak, m.bk, self.q, self.r)
+        q = self.q.copy()
+        q[-1, -1] *= wheel_angle_weight_scale(self.cfg, speed_mps)
+        return lqr_gain(m.ak, m.bk, q, self.r * r_scale(self.cfg, speed_mps))
 
     def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> LateralResult:
         """du = -K xi0 at the model's mass and speed (gridded); ``curvature`` is not used."""

@@ -25,6 +25,7 @@ import numpy as np
 import piqp
 
 from .model import NX, NXI, ErrorModel, power_sequence
+from .weights import r_scale, wheel_angle_weight_scale
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,21 +156,6 @@ class MpcController:
         self.x_l = np.zeros(nc)
         self.x_u = np.zeros(nc)
 
-    def wheel_angle_weight_scale(self, speed_mps: float) -> float:
-        """Speed schedule of q_wheel_angle: (V / V_q)^2 with V_q = ``q_wheel_angle_speed_mps``
-        (0 = constant), as Autoware weighs the steering input with V^2: at low speed the
-        controller may leave the feedforward angle freely, at high speed it damps the wheel."""
-        v_q = self.cfg.q_wheel_angle_speed_mps
-        return (speed_mps / v_q) ** 2 if v_q > 0 else 1.0
-
-    def r_scale(self, speed_mps: float) -> float:
-        """Speed schedule of R: max(1, (V / V_s)^2) with V_s = ``r_schedule_speed_mps`` (0 = off).
-
-        Raising R by s is lowering all of Q by 1/s: above V_s the loop's gains fall with
-        V^2, as the error dynamics' own gains (V e_phi, V^2 kappa) rise with it."""
-        v_s = self.cfg.r_schedule_speed_mps
-        return max(1.0, (speed_mps / v_s) ** 2) if v_s > 0 else 1.0
-
     def reference(self, model: ErrorModel, curvature: np.ndarray) -> np.ndarray:
         """Stacked xi_ref(k+1..k+N_p) for curvatures at those steps (zeros in 'zero' mode).
 
@@ -190,12 +176,12 @@ class MpcController:
         dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], m.scale, out=self._dev)   # sqrt(2 q) dev
         w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
         if self._u_row is not None:                       # q_wheel_angle scheduled with V^2
-            f = self.wheel_angle_weight_scale(model.speed_mps) ** 0.5
+            f = wheel_angle_weight_scale(self.cfg, model.speed_mps) ** 0.5
             w[self._u_row::self._kept, :] *= f
             dev[:, self._u_row] *= f
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
-        self._hessian_diagonal += self._two_r * self.r_scale(model.speed_mps)
+        self._hessian_diagonal += self._two_r * r_scale(self.cfg, model.speed_mps)
         np.matmul(w.T, dev.reshape(-1), out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
