@@ -73,3 +73,16 @@ def test_critical_speed_falls_towards_oversteer():
     # nominal one is stable higher up, or throughout the search
     assert crit["oversteer"] is not None and crit["oversteer"] >= 36.0
     assert crit["nominal"] is None or crit["nominal"] > crit["oversteer"]
+
+
+def test_analyze_command_prints_one_json_object(capsys):
+    import json
+
+    from daemon.cli import main
+    assert main(["analyze", "--json", "--speed", "29", "--plant-scale", "front_stiffness=1.2,rear_stiffness=0.7",
+                 "--max-speed", "50"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["spectral_radius"] < 1.0 and out["least_damped_mode_damping"] > 0
+    assert out["critical_speed_mps"] is None or out["critical_speed_mps"] > 36.0
+    assert out["plant_scale"] == {"front_stiffness": 1.2, "rear_stiffness": 0.7}
+    assert main(["analyze", "--plant-scale", "rear=2"]) == 2

@@ -184,6 +184,11 @@ def test_telemetry_on_zenoh(h):
         assert key in rec
     assert rec["schema"] == "pathtrack.telemetry/1" and rec["mode"] == ACTIVE
     assert rec["qp_status"] == "solved" and rec["qp_stage"] in ("unconstrained", "rate_bounds", "full")
+    # beyond the contract's minimum: which mass and understeer gradient the model uses
+    assert rec["mass_source"] in ("estimate", "nominal") and rec["understeer_source"] in ("learned", "config")
+    expected_mass = rec["mass_estimate"] if rec["mass_source"] == "estimate" else h.cfg.control.nominal_mass_kg
+    assert rec["mass_used"] == pytest.approx(expected_mass)
+    assert rec["understeer_variance"] > 0 and isinstance(rec["error_filter_rejected"], int)
     assert 20 <= len(got) <= 31                                  # 10 Hz over 3 s
 
 

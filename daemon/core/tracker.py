@@ -87,13 +87,11 @@ class PathTracker:
         self.controller.reset()
 
     def observe(self, state: ChassisState) -> bool:
-        """Feed the estimators only (while not in control). True if the mass estimate updated."""
-        self._learn_understeer(state)
-        return self.estimator.update(state)
-
-    def _learn_understeer(self, state: ChassisState) -> None:
+        """Feed the mass estimator and the understeer learner (every cycle, in control or not).
+        True if the mass estimate updated."""
         if self.cfg.estimator.learn_understeer:
             self.understeer.update(state)
+        return self.estimator.update(state)
 
     @property
     def mass_from_estimate(self) -> bool:
@@ -141,8 +139,7 @@ class PathTracker:
     def control(self, state: ChassisState, err: TrackingErrors) -> tuple[SteerCommand, Diagnostics]:
         """One control cycle from this cycle's state and its tracking errors."""
         mark = self.stage_hook
-        updated = self.estimator.update(state)
-        self._learn_understeer(state)
+        updated = self.observe(state)
         if mark:
             mark("estimator")
         mass = self.mass_used_kg
@@ -199,7 +196,7 @@ class PathTracker:
             mass_source="estimate" if self.mass_from_estimate else "nominal",
             understeer_gradient=params.understeer_gradient(mass),
             understeer_variance=self.understeer.variance,
-            understeer_source="learned" if params is not self.params else "config",
+            understeer_source="learned" if self.understeer_learned else "config",
             front_wheel_angle_limit=bound,
             speed=state.speed_mps,
             qp_status=res.status,

@@ -85,7 +85,10 @@ def test_sigkill_then_restart_restores_the_estimate_and_resumes(interface):
     assert abs(saved / v["mass_true_kg"] - 1) < 0.02     # learned before the kill (prior: 3030 kg)
     assert d["restored_mass_kg"] == pytest.approx(saved, abs=1.0)
     assert d["modes"][:2] == ["STANDBY", "ACTIVE"]       # resumed after fresh inputs, through STANDBY
-    assert any("restored mass" in line for line in res["daemon_log"]) or d["restored_mass_kg"]
+    assert any("restored mass" in line for line in res["daemon_log"])
+    # the understeer gradient persists beside the mass and comes back the same way
+    k_us = res["state_before_kill"]["understeer_gradient_radpmps2"]
+    assert any(f"restored understeer gradient {k_us:.5f}" in line for line in res["daemon_log"])
 
 
 BAD_FRAMES = ["crc:0.02", "length:0.01", "counter_stuck:CHASSIS_MOTION@6-6.02", "counter_jump:INS_POSITION@7",
