@@ -16,6 +16,7 @@ TOML is taken as a string.
 from __future__ import annotations
 
 import os
+import stat
 import tomllib
 from pathlib import Path
 from typing import Any, Literal, Mapping
@@ -96,8 +97,10 @@ class SteeringConfig(_Section):
 class MpcConfig(_Section):
     """Lateral MPC on the incremental error model (paper 3.2). Weights act on SI errors."""
 
-    prediction_horizon: int = Field(40, ge=1, le=400, description="N_p, steps of control_period_s")
-    control_horizon: int = Field(40, ge=1, le=400, description="N_c <= N_p; du = 0 beyond it")
+    prediction_horizon: int = Field(
+        40, ge=1, le=100, description="N_p, steps of control_period_s; at most 100: the dense QP's cost grows "
+                                      "with N^3 (N = 160: 2.4 ms to solve, 400: cycles of 30-400 ms)")
+    control_horizon: int = Field(40, ge=1, le=100, description="N_c <= N_p; du = 0 beyond it")
     q_lateral_error: float = Field(20.0, ge=0, le=1e6, description="weight on e_d (1/m^2); the paper's 3 was "
                                                                     "chosen on the nominal plant only")
     q_lateral_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_d ((s/m)^2)")
@@ -154,6 +157,10 @@ class EstimatorConfig(_Section):
     min_excited_samples: int = Field(
         10, ge=1, le=1000, description="an update needs this many consecutive excited samples (a lone spike never enters)")
     max_step_kg: float = Field(25.0, gt=0, le=5000, description="bound on one sample's change of the estimate")
+    restore_variance_kg2: float = Field(
+        40000.0, gt=0, le=1e8, description="a mass restored from the state file gets at least this variance "
+                                           "(std 200 kg): the load may have changed while the vehicle was off, so it "
+                                           "is a starting point, used by the MPC only once re-excited")
     confident_variance_kg2: float = Field(
         2500.0, gt=0, le=1e8, description="the MPC uses the estimate once its variance is below this (std 50 kg), "
                                           "the nominal mass until then")
@@ -314,11 +321,47 @@ class Config(_Section):
         return self
 
 
-def _parse_env_value(text: str) -> Any:
+MAX_CONFIG_BYTES = 1024 * 1024
+
+
+class NotRegularFile(OSError):
+    """A path that names a FIFO, a device or a directory, or a file over the size limit."""
+
+
+def read_regular_file(path: str | Path, max_bytes: int) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``. Opened non-blocking and checked
+    by fstat of what was opened, so a FIFO never blocks and /dev/zero is never read."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise NotRegularFile("not a regular file")
+        if st.st_size > max_bytes:
+            raise NotRegularFile(f"larger than {max_bytes} bytes")
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            data = fh.read(max_bytes + 1)
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:
+        raise NotRegularFile(f"larger than {max_bytes} bytes")
+    return data
+
+
+def _parse_env_value(text: str, annotation: Any = None) -> Any:
+    """A TOML value, a bare word as a string; for a field typed ``str`` the text as it is
+    (``PATHTRACKD_VEHICLE__ID=42`` is the id "42", not the integer 42)."""
+    if annotation is str:
+        return text
     try:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+
+
+def _field_annotation(section: str, key: str) -> Any:
+    model = Config.model_fields[section].annotation
+    field = getattr(model, "model_fields", {}).get(key)
+    return field.annotation if field is not None else None
 
 
 def apply_env_overrides(data: dict[str, Any], environ: Mapping[str, str]) -> dict[str, Any]:
@@ -329,14 +372,18 @@ def apply_env_overrides(data: dict[str, Any], environ: Mapping[str, str]) -> dic
             continue
         rest = name[len(ENV_PREFIX):].lower()
         if "__" not in rest:
-            continue  # e.g. PATHTRACKD_CONFIG: not a key override
+            near = next((sec for sec in Config.model_fields if rest.startswith(sec + "_")), None)
+            if near is not None:     # PATHTRACKD_CAN_INTERFACE: a key override with one underscore
+                raise ConfigError(f"{name}: not applied; a key override is {ENV_PREFIX}{near.upper()}__"
+                                  f"{rest[len(near) + 1:].upper()} (two underscores)")
+            continue  # e.g. PATHTRACKD_VCAN: not a key override
         section, key = rest.split("__", 1)
         if section not in Config.model_fields:
             raise ConfigError(f"{name}: unknown config section '{section}'")
         target = merged.setdefault(section, {})
         if not isinstance(target, dict):
             raise ConfigError(f"{name}: '{section}' is not a table")
-        target[key] = _parse_env_value(raw)
+        target[key] = _parse_env_value(raw, _field_annotation(section, key))
     return merged
 
 
@@ -365,8 +412,9 @@ def load_config(path: str | Path | None, environ: Mapping[str, str] | None = Non
     if path is not None:
         p = Path(path)
         try:
-            with p.open("rb") as fh:
-                data = tomllib.load(fh)
+            data = tomllib.loads(read_regular_file(p, MAX_CONFIG_BYTES).decode("utf-8"))
+        except NotRegularFile as err:
+            raise ConfigError(f"{p}: {err}") from None
         except FileNotFoundError:
             raise ConfigError(f"{p}: file not found") from None
         except OSError as err:

@@ -18,7 +18,10 @@ import threading
 import time
 from pathlib import Path
 
+from daemon.config import NotRegularFile, read_regular_file
+
 SCHEMA = "pathtrack.state/1"
+MAX_STATE_BYTES = 64 * 1024         # a record is a few hundred bytes
 log = logging.getLogger("pathtrackd")
 
 
@@ -60,9 +63,11 @@ def load_state(path: str | Path, vehicle) -> tuple[dict | None, str]:
     """``(record, "ok")`` or ``(None, reason)`` for a file that must not be used."""
     p = Path(path)
     try:
-        raw = p.read_bytes()
+        raw = read_regular_file(p, MAX_STATE_BYTES)
     except FileNotFoundError:
         return None, "missing"
+    except NotRegularFile as err:
+        return None, f"unusable ({err})"
     except OSError as err:
         return None, f"unreadable ({err.strerror})"
     try:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from daemon.cli import main
 from daemon.config import Config, ConfigError, config_from_dict, dump_toml, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -107,3 +108,42 @@ def test_check_config_bad_file_exits_2_with_one_line(tmp_path, content, needle):
 def test_check_config_missing_file_exits_2():
     out = cli("check-config", "/nonexistent/x.toml", env={})
     assert out.returncode == 2 and "file not found" in out.stderr
+
+
+def test_one_underscore_override_is_an_error_not_ignored():
+    with pytest.raises(ConfigError, match="PATHTRACKD_CAN__INTERFACE"):
+        config_from_dict({}, environ={"PATHTRACKD_CAN_INTERFACE": "x"})
+    # names that are not key overrides stay free (the tests' PATHTRACKD_VCAN, a config path)
+    config_from_dict({}, environ={"PATHTRACKD_VCAN": "vcan0", "PATHTRACKD_CONFIG": "/etc/x.toml"})
+
+
+def test_string_keys_take_the_override_text_as_it_is():
+    cfg = config_from_dict({}, environ={"PATHTRACKD_VEHICLE__ID": "42"})
+    assert cfg.vehicle.id == "42"
+    cfg = config_from_dict({}, environ={"PATHTRACKD_CAN__CHANNEL": "0", "PATHTRACKD_MPC__PREDICTION_HORIZON": "30",
+                                        "PATHTRACKD_MPC__CONTROL_HORIZON": "30"})
+    assert cfg.can.channel == "0" and cfg.mpc.prediction_horizon == 30     # numbers stay numbers
+
+
+def test_horizon_beyond_what_a_cycle_can_solve_is_refused():
+    with pytest.raises(ConfigError, match="prediction_horizon"):
+        config_from_dict({"mpc": {"prediction_horizon": 400, "control_horizon": 400}}, environ={})
+    assert config_from_dict({"mpc": {"prediction_horizon": 100, "control_horizon": 100}}, environ={})
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "directory", "huge"])
+def test_config_file_that_is_not_a_regular_file_is_refused_at_once(tmp_path, kind):
+    import os
+    if kind == "fifo":
+        path = tmp_path / "cfg.toml"
+        os.mkfifo(path)                              # nobody writes: a blocking read would hang
+    elif kind == "device":
+        path = "/dev/zero"
+    elif kind == "directory":
+        path = tmp_path
+    else:
+        path = tmp_path / "big.toml"
+        path.write_text("# x\n" * 300_000)
+    with pytest.raises(ConfigError, match="not a regular file|larger than|cannot read"):
+        load_config(path, environ={})
+    assert main(["check-config", str(path)]) == 2

@@ -87,7 +87,7 @@ def test_clamped_to_physical_range_and_restore():
         est.update(huge)
     assert est.mass_kg == VEH.mass_max_kg
     est.restore(1.0e6, -5.0)
-    assert est.mass_kg == VEH.mass_max_kg and est.variance_kg2 == 0.0
+    assert est.mass_kg == VEH.mass_max_kg and est.variance_kg2 == EstimatorConfig().restore_variance_kg2
     est.restore(3500.0, 1e12)
     assert est.mass_kg == 3500.0 and est.variance_kg2 == EstimatorConfig().initial_variance_kg2
 

@@ -70,3 +70,31 @@ def test_understeer_gradient_round_trips_and_is_checked(tmp_path):
     f.write_text(json.dumps(state_record("ev18", 4000.0, 10.0, 5)))
     rec, why = load_state(f, VEH)
     assert why == "ok" and "understeer_gradient_radpmps2" not in rec
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device"])
+def test_state_file_that_is_not_a_regular_file_falls_back_at_once(tmp_path, kind):
+    if kind == "fifo":
+        path = tmp_path / "state.json"
+        os.mkfifo(path)
+    else:
+        path = "/dev/zero"
+    rec, why = load_state(path, VEH)
+    assert rec is None and why.startswith("unusable")
+
+
+def test_restored_variance_is_floored_so_the_estimator_is_not_frozen():
+    from daemon.config import EstimatorConfig
+    from daemon.core.estimator import MassEstimator
+    import sys
+    sys.path.insert(0, os.path.dirname(__file__))
+    from helpers import longitudinal_drive
+    cfg = EstimatorConfig()
+    est = MassEstimator(VEH, cfg, 3030.0)
+    est.restore(2700.0, 0.0)                        # a file that claims certainty
+    assert est.variance_kg2 == pytest.approx(cfg.restore_variance_kg2) and not est.confident
+    for s in longitudinal_drive(VEH, 4030.0, seconds=5.0):
+        est.update(s)
+    assert est.mass_kg == pytest.approx(4030.0, rel=0.01)     # re-converged (issue 12: 2700 stayed 2700)
+    est.restore(3500.0, 1e12)
+    assert est.variance_kg2 == pytest.approx(cfg.initial_variance_kg2)

@@ -63,10 +63,13 @@ class MassEstimator:
         return self.variance_kg2 <= self.cfg.confident_variance_kg2
 
     def restore(self, mass_kg: float, variance_kg2: float) -> None:
-        """Start from a persisted estimate (clamped to the physical range and prior variance)."""
+        """Start from a persisted estimate: clamped to the physical range, its variance within
+        [restore_variance_kg2, prior] (INTERFACES.md §5: a starting point, not a certainty; a
+        variance of 0 would freeze the estimator)."""
         v = self.vehicle
         self.mass_kg = min(max(float(mass_kg), v.mass_min_kg), v.mass_max_kg)
-        self.p = min(max(float(variance_kg2), 0.0) / self._noise_var, self._p_max)
+        floor = min(self.cfg.restore_variance_kg2, self._p_max * self._noise_var)
+        self.p = min(max(float(variance_kg2), floor) / self._noise_var, self._p_max)
 
     def reset(self) -> None:
         self.mass_kg = self.prior_mass_kg
