@@ -39,11 +39,33 @@ def shipped_dbc() -> Path:
 
 
 def load_dbc(path: str | Path | None = None):
-    """Load the DBC (``None`` or empty = the shipped one). Raises OSError / ValueError."""
+    """Load the DBC (``None`` or empty = the shipped one) and check that it has every frame of
+    INTERFACES.md §1, each 8 bytes with its CRC and AliveCounter signals and an E2EDataID.
+    Raises OSError (missing, unreadable) or ValueError (any other reason, in one line)."""
     p = Path(path) if path else shipped_dbc()
     if not p.is_file():
         raise FileNotFoundError(f"DBC not found: {p}")
-    return cantools.database.load_file(str(p), strict=True)
+    try:
+        db = cantools.database.load_file(str(p), strict=True)
+    except OSError:
+        raise
+    except Exception as err:                    # cantools raises its own parse and layout errors
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{p}: not a usable DBC ({first})") from None
+    for name in INPUT_FRAMES + OUTPUT_FRAMES:
+        try:
+            message = db.get_message_by_name(name)
+        except KeyError:
+            raise ValueError(f"{p}: frame {name} missing") from None
+        signals = {sig.name for sig in message.signals}
+        if message.length != FRAME_LENGTH or not set(E2E_SIGNALS) <= signals:
+            raise ValueError(f"{p}: frame {name} is not 8 bytes with {' and '.join(E2E_SIGNALS)}")
+        attrs = message.dbc.attributes if message.dbc is not None else {}
+        try:
+            int(attrs["E2EDataID"].value)
+        except (KeyError, TypeError, ValueError):
+            raise ValueError(f"{p}: frame {name} has no E2EDataID attribute") from None
+    return db
 
 
 def _crc8h2f_table() -> bytes:

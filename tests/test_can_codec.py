@@ -112,3 +112,23 @@ def test_counter_wraps_modulo_16():
 @given(st.binary(min_size=2, max_size=8), st.integers(0, 255))
 def test_table_crc_equals_cantools_profile2(payload, data_id):
     assert profile2_crc(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+@pytest.mark.parametrize("edit,reason", [
+    (lambda t: t.replace('BA_ "E2EDataID" BO_ 272 49;\n', ""), "no E2EDataID"),
+    (lambda t: t.replace("BO_ 528 CONTROLLER_STATUS", "BO_ 528 OTHER_STATUS"), "frame CONTROLLER_STATUS missing"),
+    (lambda t: "this is not a DBC {{{\n" + t[:200], "not a usable DBC"),
+    (lambda t: t.replace("BO_ 272 CHASSIS_MOTION: 8", "BO_ 272 CHASSIS_MOTION: 4"), "CHASSIS_MOTION"),
+])
+def test_a_bad_dbc_is_one_line_and_exit_2(tmp_path, edit, reason):
+    from daemon.cli import main
+    from drivers.can_codec import load_dbc, shipped_dbc
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(edit(shipped_dbc().read_text()))
+    with pytest.raises(ValueError, match=reason) as info:
+        load_dbc(bad)
+    assert "\n" not in str(info.value)
+    cfg = tmp_path / "cfg.toml"
+    cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "bad-dbc"\ndbc_file = "{bad}"\n'
+                   '[daemon]\nrt_priority = 0\nlock_memory = false\n')
+    assert main(["run", "--config", str(cfg)]) == 2
