@@ -19,7 +19,7 @@ import os
 import stat
 import tomllib
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Annotated, Any, Literal, Mapping
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -286,7 +286,9 @@ class DaemonConfig(_Section):
     """The loop's real-time hygiene and status output."""
 
     rt_priority: int = Field(50, ge=0, le=99, description="SCHED_FIFO priority (0 = leave the scheduler alone)")
-    cpu_affinity: list[int] = Field(default_factory=list, description="CPUs to pin the loop to ([] = any)")
+    cpu_affinity: list[Annotated[int, Field(ge=0, le=1023)]] = Field(
+        default_factory=list, max_length=1024, description="CPUs to pin the loop to, each 0..1023 ([] = any); a CPU "
+                                                            "this machine lacks is logged and left unpinned")
     lock_memory: bool = Field(True, description="mlockall the process")
     status_period_s: float = Field(0.1, gt=0, le=5, description="CONTROLLER_STATUS period")
     state_file: str = Field("", description="where the mass estimate persists across restarts ('' = not persisted)")

@@ -36,8 +36,8 @@ def apply_realtime(priority: int, cpus: list[int], lock_memory: bool) -> dict[st
         try:
             os.sched_setaffinity(0, set(cpus))
             done["affinity"] = f"cpus {sorted(cpus)}"
-        except OSError as err:
-            done["affinity"] = f"not set ({err.strerror or err})"
+        except (OSError, ValueError, OverflowError) as err:   # a CPU this machine lacks, or out of range
+            done["affinity"] = f"not set ({getattr(err, 'strerror', None) or err})"
     if lock_memory:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
         if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:

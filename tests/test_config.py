@@ -147,3 +147,26 @@ def test_config_file_that_is_not_a_regular_file_is_refused_at_once(tmp_path, kin
     with pytest.raises(ConfigError, match="not a regular file|larger than|cannot read"):
         load_config(path, environ={})
     assert main(["check-config", str(path)]) == 2
+
+
+@pytest.mark.parametrize("cpus", [[-1], [2 ** 70], [0, 5000]])
+def test_cpu_affinity_out_of_range_is_refused(cpus):
+    with pytest.raises(ConfigError, match="daemon.cpu_affinity"):
+        config_from_dict({"daemon": {"cpu_affinity": cpus}}, environ={})
+
+
+def test_a_cpu_this_machine_lacks_is_logged_not_raised():
+    import os
+
+    from daemon.realtime import apply_realtime
+    import sys
+    before, interval = os.sched_getaffinity(0), sys.getswitchinterval()
+    try:
+        done = apply_realtime(0, [1023], False)
+        assert done["affinity"].startswith("not set")
+        assert os.sched_getaffinity(0) == before
+    finally:                                   # apply_realtime also tunes the interpreter: undo it
+        import gc
+        gc.enable()
+        gc.unfreeze()
+        sys.setswitchinterval(interval)
