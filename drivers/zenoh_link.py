@@ -89,6 +89,10 @@ class ZenohLink:
 
     def _on_path(self, sample) -> None:
         arrival = self._clock()
+        if len(sample.payload) > self._max_bytes:    # refused by its length, before it is copied (INTERFACES §2)
+            with self._lock:
+                self.rejected["too_large"] += 1
+            return
         payload = sample.payload.to_bytes()
         if self._worker is not None and len(payload) <= self._max_bytes:
             self._worker.submit(payload, arrival)

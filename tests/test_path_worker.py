@@ -109,3 +109,32 @@ def test_a_worker_started_by_a_real_time_parent_drops_fifo_and_the_pinned_cpu():
         assert len(os.sched_getaffinity(w.pid)) == os.cpu_count()
     finally:
         w.close()
+
+
+def test_an_oversized_payload_is_refused_by_its_length_before_it_is_copied():
+    """The Zenoh callback's sample is stood in for (a mock, said so): its payload has a length
+    but copying it raises, so the test fails if the link copies before it checks."""
+    import zenoh
+
+    from daemon.config import ZenohConfig
+    from drivers.zenoh_link import ZenohLink, open_session
+    from helpers import free_port
+
+    class Payload:
+        def __len__(self):
+            return 100 * 1024 * 1024
+
+        def to_bytes(self):
+            raise AssertionError("copied before the size check")
+
+    class Sample:
+        payload = Payload()
+
+    session = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], multicast_scouting=False))
+    try:
+        link = ZenohLink(session, "pathtrack/test-size", 2 * 1024 * 1024, 1.0, path_parser="thread")
+        link._on_path(Sample())
+        assert link.rejected_counts().get("too_large") == 1 and link.accepted == 0
+        link.close()
+    finally:
+        session.close()
