@@ -20,7 +20,9 @@ from pathlib import Path
 import cantools
 
 FRAME_LENGTH = 8
-REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode")
+# why a received frame was dropped; "format" = not an 11-bit classic data frame (29-bit,
+# CAN FD, remote), "bus_error" = an error frame (INTERFACES.md §1)
+REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode", "format", "bus_error")
 
 INPUT_FRAMES = ("CHASSIS_MOTION", "CHASSIS_STEER", "CHASSIS_POWERTRAIN", "INS_POSITION", "INS_ATTITUDE")
 OUTPUT_FRAMES = ("STEER_COMMAND", "CONTROLLER_STATUS")

@@ -108,8 +108,14 @@ class ChassisCan:
                 break
             if msg is None:
                 break
-            if msg.is_error_frame or msg.is_remote_frame:
+            if msg.is_error_frame:
                 self.bus_errors += 1
+                self.codec.rejected["bus_error"] += 1
+                continue
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+                # only 11-bit classic data frames are inputs: a 29-bit frame whose low bits
+                # match an input id, an FD frame, a remote frame are never decoded
+                self.codec.rejected["format"] += 1
                 continue
             if msg.arbitration_id not in self._input_ids:
                 if msg.arbitration_id not in self._own_ids:

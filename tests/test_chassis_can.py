@@ -1,0 +1,46 @@
+"""The controller's CAN side on a real python-can bus (the in-process `virtual` interface).
+
+Only 11-bit classic data frames are inputs (INTERFACES.md §1): a 29-bit frame whose id
+bits match an input id, an FD frame, a remote frame are counted as `format` and never
+decoded; an error frame is counted as `bus_error`.
+"""
+
+import can
+import pytest
+
+from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
+from drivers.chassis_can import ChassisCan
+from drivers.virtual_vehicle import chassis_frames
+from helpers import chassis
+
+DB = load_dbc()
+
+
+@pytest.fixture()
+def pair(request):
+    chan = f"chassis-can-{request.node.name}"
+    rx, tx = can.Bus(interface="virtual", channel=chan), can.Bus(interface="virtual", channel=chan)
+    yield ChassisCan(rx, DB, 0.05), tx
+    rx.shutdown()
+    tx.shutdown()
+
+
+def _powertrain(override: bool) -> tuple[int, bytes]:
+    codec = E2ECodec(DB, rx=(), tx=INPUT_FRAMES)
+    return codec.encode("CHASSIS_POWERTRAIN", chassis_frames(chassis(), driver_override=override)["CHASSIS_POWERTRAIN"])
+
+
+def test_only_classic_11_bit_data_frames_are_decoded(pair):
+    link, tx = pair
+    frame_id, data = _powertrain(override=True)
+    tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=True))            # 29-bit 0x112
+    tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False, is_fd=True))  # FD
+    tx.send(can.Message(arbitration_id=frame_id, is_extended_id=False, is_remote_frame=True, dlc=8))
+    tx.send(can.Message(is_error_frame=True))
+    assert link.poll(0.0) == 0
+    assert link.codec.rejected["format"] == 3 and link.codec.rejected["bus_error"] == 1
+    assert "CHASSIS_POWERTRAIN" not in link.inputs.values
+    frame_id, data = _powertrain(override=False)
+    tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))            # the real one
+    assert link.poll(0.0) == 1
+    assert link.inputs.values["CHASSIS_POWERTRAIN"]["DriverOverride"] == 0
