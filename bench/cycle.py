@@ -29,7 +29,7 @@ from daemon.core.model import ErrorModel, LateralParams
 from daemon.core.mpc import Bounds, MpcController, piqp_settings
 from daemon.loop import ControlLoop
 from daemon.realtime import Notifier
-from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
+from drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
 from drivers.chassis_can import ChassisCan
 from drivers.virtual_vehicle import chassis_frames
 from sim.driver import SpeedDriver
@@ -100,6 +100,12 @@ class CycleBench:
                 gc_pauses.append(time.perf_counter() - gc_start[0])
         gc.callbacks.append(on_gc)
         engaged = False
+        first = self.sensors.measure(self.plant, self.torque, self.braking, self.pp.drive_ratio)
+        for name, values in chassis_frames(first).items():   # each input's sync candidate, as on a bus
+            try:
+                codec.decode(*self.vehicle_codec.encode(name, values))
+            except FrameSyncing:
+                pass
         try:
             for k in range(cycles):
                 meas = self.sensors.measure(self.plant, self.torque, self.braking, self.pp.drive_ratio)

@@ -259,7 +259,7 @@ class ControlLoop:
         costs (lazy imports, caches, solver set-up) are not paid in the first real cycles.
         Uses throwaway objects: counters, estimate and mode are untouched."""
         import json
-        from drivers.can_codec import INPUT_FRAMES as names, E2ECodec
+        from drivers.can_codec import INPUT_FRAMES as names, E2ECodec, FrameSyncing
         from drivers.chassis_can import ChassisInputs
         from drivers.path_message import parse_path, path_to_message
         db = self.can.codec.db
@@ -269,7 +269,12 @@ class ControlLoop:
                    for m in (db.get_message_by_name(n) for n in names)}
         signals["CHASSIS_MOTION"]["VehicleSpeed"] = 10.0
         for name in names:
-            inputs.update(*rx.decode(*tx.encode(name, signals[name])), 0.0)
+            frame = tx.encode(name, signals[name])            # the sync candidate ...
+            try:
+                rx.decode(*frame)
+            except FrameSyncing:
+                pass
+            inputs.update(*rx.decode(*tx.encode(name, signals[name])), 0.0)   # ... and the frame in sequence
         x = np.arange(0.0, 50.0, 0.5)
         _, path = parse_path(path_to_message(x, np.zeros_like(x), 0, 0.0), self.cfg.zenoh.path_max_bytes)
         tracker = PathTracker(self.cfg)

@@ -5,10 +5,14 @@ No I/O here: bytes in, values out, and the reverse. Both sides of the bus use it
 
 E2E: byte 0 = CRC-8/AUTOSAR over bytes 1..7 plus the frame's data ID (the DBC's
 ``E2EDataID`` attribute), byte 1 bits 0..3 = alive counter. Receiver rules per id:
-length != 8 -> ``length``; CRC mismatch -> ``crc``; first frame (or after a resync)
-accepted; delta 0 -> ``counter`` (repeat); delta 1..3 accepted, delta - 1 counted lost;
-delta >= 4 -> ``counter`` and the next frame resyncs; decoded value outside the DBC
-range -> ``range``; an id not in the DBC -> ``unknown_id``.
+length != 8 -> ``length``; CRC mismatch -> ``crc``. Sync (after start and after a
+resync): a frame is accepted only as the second of two consecutive frames in sequence;
+the first is a candidate, dropped without counting (``syncing`` counts them). Synced:
+delta 0 -> ``counter`` (repeat); delta 1..3 accepted, delta - 1 counted lost; delta >= 4
+-> ``counter`` and a resync, that frame the first candidate. So one replayed old frame
+between live ones never becomes the value in use: at worst the inputs go stale (and the
+loop hands back). Decoded value outside the DBC range -> ``range``; an id not in the DBC
+-> ``unknown_id``.
 """
 
 from __future__ import annotations
@@ -33,6 +37,13 @@ class FrameRejected(ValueError):
     def __init__(self, reason: str, detail: str = ""):
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
+
+
+class FrameSyncing(FrameRejected):
+    """A sync candidate: dropped, not counted as a rejection (INTERFACES.md §1)."""
+
+    def __init__(self, detail: str = ""):
+        super().__init__("syncing", detail)
 
 
 def shipped_dbc() -> Path:
@@ -115,8 +126,10 @@ class E2ECodec:
         self._rx = {f.frame_id: f for f in (_Frame(db.get_message_by_name(n)) for n in rx)}
         self._tx = {n: _Frame(db.get_message_by_name(n)) for n in tx}
         self._last_counter: dict[int, int | None] = {fid: None for fid in self._rx}
+        self._candidate: dict[int, int | None] = {fid: None for fid in self._rx}   # sync candidate's counter
         self.rejected: Counter[str] = Counter()
         self.lost = 0
+        self.syncing = 0                 # sync candidates dropped, since start
 
     def shift_counter(self, name: str, by: int) -> None:
         """Move a transmitted frame's alive counter (fault injection: stuck = -1, jump = +8)."""
@@ -124,15 +137,19 @@ class E2ECodec:
         f.counter = (f.counter + by) % 16
 
     def resync(self, frame_id: int | None = None) -> None:
-        """Accept the next frame of ``frame_id`` (all ids when None) whatever its counter."""
+        """Sync ``frame_id`` (all ids when None) afresh: two consecutive frames in sequence."""
         for fid in ([frame_id] if frame_id is not None else list(self._last_counter)):
             self._last_counter[fid] = None
+            self._candidate[fid] = None
 
     def decode(self, frame_id: int, data: bytes) -> tuple[str, dict]:
         """Checked decode of a received frame: ``(name, physical signals)``; raises FrameRejected
         (and counts it). Any id this side does not receive counts as ``unknown_id``."""
         try:
             return self._decode(frame_id, bytes(data))
+        except FrameSyncing:
+            self.syncing += 1
+            raise
         except FrameRejected as err:
             self.rejected[err.reason] += 1
             raise
@@ -147,12 +164,19 @@ class E2ECodec:
             raise FrameRejected("crc", f.name)
         counter = data[1] & 0x0F
         last = self._last_counter[frame_id]
-        if last is not None:
+        if last is None:                              # syncing: two consecutive frames in sequence
+            candidate = self._candidate[frame_id]
+            if candidate is None or (counter - candidate) % 16 != 1:
+                self._candidate[frame_id] = counter
+                raise FrameSyncing(f"{f.name} counter {counter}")
+            self._candidate[frame_id] = None
+        else:
             delta = (counter - last) % 16
             if delta == 0:
                 raise FrameRejected("counter", f"{f.name} repeated {counter}")
-            if delta >= 4:
-                self._last_counter[frame_id] = None   # the next frame resyncs
+            if delta >= 4:                            # resync, this frame the first candidate
+                self._last_counter[frame_id] = None
+                self._candidate[frame_id] = counter
                 raise FrameRejected("counter", f"{f.name} jumped {last} -> {counter}")
             self.lost += delta - 1
         try:

@@ -5,14 +5,19 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc, profile2_crc
+from drivers.can_codec import FrameSyncing, INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc, profile2_crc
 
 DB = load_dbc()
 
 
-def pair():
+def pair(synced: bool = False):
+    """A transmitting and a receiving codec; ``synced``: each input's sync candidate already
+    seen (its frame with counter 15), so the sender's first frame (counter 0) is accepted."""
     tx = E2ECodec(DB, rx=(), tx=INPUT_FRAMES)
     rx = E2ECodec(DB, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
+    if synced:
+        for fid in rx._candidate:
+            rx._candidate[fid] = 15
     return tx, rx
 
 
@@ -46,7 +51,7 @@ def test_layout_matches_the_contract():
 
 
 def test_round_trip_crc_is_cantools_profile2():
-    tx, rx = pair()
+    tx, rx = pair(synced=True)
     fid, data = tx.encode("CHASSIS_MOTION", MOTION)
     assert data[0] == compute_profile2_crc(data, 0x31) and data[1] & 0x0F == 0
     name, values = rx.decode(fid, data)
@@ -58,15 +63,52 @@ def test_counter_rules():
     tx, rx = pair()
     frames = [tx.encode("CHASSIS_MOTION", MOTION) for _ in range(20)]
     fid = frames[0][0]
-    rx.decode(fid, frames[0][1])                        # first: accepted
+    with pytest.raises(FrameSyncing):
+        rx.decode(fid, frames[0][1])                    # first: a sync candidate, not counted
+    rx.decode(fid, frames[1][1])                        # second, in sequence: accepted
     with pytest.raises(FrameRejected, match="counter"):
-        rx.decode(fid, frames[0][1])                    # repeat
-    rx.decode(fid, frames[3][1])                        # delta 3: accepted, 2 lost
+        rx.decode(fid, frames[1][1])                    # repeat
+    rx.decode(fid, frames[4][1])                        # delta 3: accepted, 2 lost
     assert rx.lost == 2
     with pytest.raises(FrameRejected, match="counter"):
-        rx.decode(fid, frames[7][1])                    # delta 4: dropped ...
-    rx.decode(fid, frames[12][1])                       # ... and the next resyncs
-    assert rx.rejected == {"counter": 2}
+        rx.decode(fid, frames[8][1])                    # delta 4: dropped, resync with it as candidate
+    with pytest.raises(FrameSyncing):
+        rx.decode(fid, frames[10][1])                   # not in sequence with it: the new candidate
+    rx.decode(fid, frames[11][1])                       # in sequence: synced again
+    assert rx.rejected == {"counter": 2} and rx.syncing == 2
+
+
+def test_a_replayed_frame_never_becomes_the_value_in_use():
+    """Issue 12: one captured frame re-sent n times per cycle between the live frames. Under
+    the old rule (after a jump the next frame, whatever it was, resynced) the stale value
+    was in use in 19 % (n = 1) to 81 % (n = 8) of cycles. With two frames in sequence for a
+    resync it is in use only when the 4-bit counter comes round to the copy's (the live
+    frame before it is the candidate the copy completes): 1 cycle in 16, whatever n. Most
+    of the time the replay keeps the stream resyncing: the inputs go stale, the loop hands
+    back. A 4-bit alive counter cannot tell a replay from the live frame beyond that."""
+    for n in (1, 3, 8):
+        tx, rx = pair()
+        frames = [tx.encode("CHASSIS_MOTION", dict(MOTION, VehicleSpeed=10.0 + 0.01 * k)) for k in range(200)]
+        fid = frames[0][0]
+        for k in range(5):                          # synced on the live stream first
+            try:
+                rx.decode(fid, frames[k][1])
+            except FrameRejected:
+                pass
+        captured = frames[2][1]
+        stale_used = 0
+        for k in range(5, 200):
+            for _ in range(n):
+                try:
+                    _, values = rx.decode(fid, captured)
+                    stale_used += values["VehicleSpeed"] == pytest.approx(10.02)
+                except FrameRejected:
+                    pass
+            try:
+                rx.decode(fid, frames[k][1])
+            except FrameRejected:
+                pass
+        assert stale_used <= 195 // 16 + 1, (n, stale_used)
 
 
 @pytest.mark.parametrize("mutate,reason", [
@@ -84,7 +126,7 @@ def test_bad_frames_rejected_and_counted(mutate, reason):
 
 
 def test_out_of_range_value_rejected_with_a_valid_crc():
-    _, rx = pair()
+    _, rx = pair(synced=True)
     msg = DB.get_message_by_name("CHASSIS_MOTION")
     raw = bytearray(msg.encode({"CRC": 0, "AliveCounter": 0, "VehicleSpeed": 50.0, "LongAccel": 0, "YawRate": 0},
                                strict=False))
@@ -101,11 +143,11 @@ def test_unknown_id_counted():
 
 
 def test_counter_wraps_modulo_16():
-    tx, rx = pair()
+    tx, rx = pair(synced=True)
     for _ in range(40):
         fid, data = tx.encode("INS_POSITION", {"PosX": 1.0, "PosY": -2.0})
         rx.decode(fid, data)
-    assert rx.lost == 0 and not rx.rejected
+    assert rx.lost == 0 and not rx.rejected and rx.syncing == 0
 
 
 @settings(max_examples=500, deadline=None)

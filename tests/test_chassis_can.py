@@ -40,7 +40,10 @@ def test_only_classic_11_bit_data_frames_are_decoded(pair):
     assert link.poll(0.0) == 0
     assert link.codec.rejected["format"] == 3 and link.codec.rejected["bus_error"] == 1
     assert "CHASSIS_POWERTRAIN" not in link.inputs.values
-    frame_id, data = _powertrain(override=False)
-    tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))            # the real one
-    assert link.poll(0.0) == 1
+    codec = E2ECodec(DB, rx=(), tx=INPUT_FRAMES)                 # the real sender: two frames in sequence sync
+    for _ in range(2):
+        frame_id, data = codec.encode("CHASSIS_POWERTRAIN",
+                                      chassis_frames(chassis(), driver_override=False)["CHASSIS_POWERTRAIN"])
+        tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+    assert link.poll(0.0) == 1 and link.codec.syncing == 1
     assert link.inputs.values["CHASSIS_POWERTRAIN"]["DriverOverride"] == 0

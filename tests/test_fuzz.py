@@ -45,8 +45,8 @@ def test_valid_frames_with_any_counter_sequence(counters):
             rx.decode(fid, data)
             ok += 1
         except FrameRejected as err:
-            assert err.reason == "counter"
-    assert ok + rx.rejected["counter"] == len(counters) and ok >= 1
+            assert err.reason in ("counter", "syncing")
+    assert ok + rx.rejected["counter"] + rx.syncing == len(counters)
 
 
 json_values = st.recursive(st.none() | st.booleans() | st.floats(allow_nan=False) | st.integers() | st.text(max_size=8),

@@ -15,7 +15,7 @@ from daemon.config import config_from_dict
 from daemon.loop import ControlLoop
 from daemon.modes import ACTIVE, DEGRADED, FAULT, STANDBY
 from daemon.realtime import Notifier
-from drivers.can_codec import E2ECodec, load_dbc
+from drivers.can_codec import FrameSyncing, E2ECodec, load_dbc
 from drivers.chassis_can import ChassisCan
 from drivers.path_message import path_to_message
 from drivers.path_publisher import PathPublisher
@@ -72,11 +72,21 @@ class Harness:
             self.loop.cycle(self.now)
             self.now += 0.005
             while (m := self.spy.recv(0.0)) is not None:
-                if m.arbitration_id == 0x200:
-                    _, v = self.spy_codec.decode(m.arbitration_id, m.data)
-                    self.commands.append((self.now, v["SteeringWheelAngleCmd"], v["SteerRequest"], self.loop.modes.mode))
-                elif m.arbitration_id == 0x210:
-                    self.status.append(self.spy_codec.decode(m.arbitration_id, m.data)[1])
+                if m.arbitration_id in (0x200, 0x210):
+                    v = self.spy_decode(m)
+                    if m.arbitration_id == 0x200:
+                        self.commands.append((self.now, v["SteeringWheelAngleCmd"], v["SteerRequest"],
+                                              self.loop.modes.mode))
+                    else:
+                        self.status.append(v)
+
+    def spy_decode(self, m) -> dict:
+        """What the daemon sent, checked end to end (CRC, alive counter); the first frame of
+        each id is the spy's sync candidate, read without the counter check."""
+        try:
+            return self.spy_codec.decode(m.arbitration_id, m.data)[1]
+        except FrameSyncing:
+            return DB.decode_message(m.arbitration_id, m.data)
 
     def close(self):
         self.link.close()
@@ -280,8 +290,9 @@ def test_receive_errors_are_counted_and_the_next_poll_reads_again():
     link = ChassisCan(_FailingOnce(rx), DB, 0.05)
     codec = E2ECodec(DB, rx=(), tx=("CHASSIS_MOTION",))
     try:
-        fid, data = codec.encode("CHASSIS_MOTION", {"VehicleSpeed": 5.0, "LongAccel": 0.0, "YawRate": 0.0})
-        tx.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        for _ in range(2):                      # a sync candidate and the frame in sequence with it
+            fid, data = codec.encode("CHASSIS_MOTION", {"VehicleSpeed": 5.0, "LongAccel": 0.0, "YawRate": 0.0})
+            tx.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         assert link.poll(now=1.0) == 0 and link.bus_errors == 1
         assert link.poll(now=1.01) == 1 and link.inputs.values["CHASSIS_MOTION"]["VehicleSpeed"] == 5.0
     finally:

@@ -72,7 +72,9 @@ def test_delay_propagation_against_actuator_dead_time():
 
 def test_mass_source_per_controller():
     for controller, uses_estimate in (("mffrls-mpc", True), ("mpc", False), ("lqr", False)):
-        cfg = config_from_dict({"control": {"controller": controller, "nominal_mass_kg": 3030.0}}, environ={})
+        # a confident estimate (variance 100 kg^2, below the 2500 bound; the restore floor lowered to allow it)
+        cfg = config_from_dict({"control": {"controller": controller, "nominal_mass_kg": 3030.0},
+                                "estimator": {"restore_variance_kg2": 100.0}}, environ={})
         t = PathTracker(cfg)
         t.estimator.restore(4000.0, 100.0)
         t.set_path(ReferencePath(*straight_then_arc()))
@@ -110,7 +112,7 @@ def test_solver_failure_holds_previous_command_flagged_and_counted():
 
 
 def test_rollover_bound_follows_estimated_mass():
-    cfg = config_from_dict({}, environ={})
+    cfg = config_from_dict({"estimator": {"restore_variance_kg2": 100.0}}, environ={})   # confident estimates
     t = PathTracker(cfg)
     t.set_path(ReferencePath(*straight_then_arc()))
     s = chassis(speed_mps=20.0)
@@ -125,7 +127,7 @@ def test_rollover_bound_follows_estimated_mass():
 @pytest.mark.parametrize("speed", [0.0, 0.3, 40.0, 44.9])
 @pytest.mark.parametrize("mass", [2700.0, 4400.0])
 def test_pathological_speeds_and_mass_bounds_give_bounded_finite_commands(speed, mass):
-    cfg = config_from_dict({}, environ={})
+    cfg = config_from_dict({"estimator": {"restore_variance_kg2": 100.0}}, environ={})   # the model at that mass
     t = PathTracker(cfg)
     t.set_path(ReferencePath(*straight_then_arc()))
     t.estimator.restore(mass, 100.0)
