@@ -114,7 +114,8 @@ class ControlLoop:
             autonomy_enabled=bool(state and state.autonomy_enabled), driver_override=bool(state and state.driver_override),
             lateral_error_m=err.lateral_error_m if err else None,
             heading_error_rad=err.heading_error_rad if err else None,
-            solver_fallback=bool(self.diag and self.diag.solver_fallback and prev in IN_CONTROL)))
+            solver_fallback=bool(self.diag and self.diag.solver_fallback and prev in IN_CONTROL),
+            foreign_sender=self.can.foreign_sender(now)))
         if mode != prev:
             self.mode_log.append((now, mode, self.modes.reason))
             log.info("mode %s -> %s (%s)", prev, mode, self.modes.reason)
@@ -140,15 +141,15 @@ class ControlLoop:
             log.error("output guard: non-finite command, FAULT")
         self.sw_out, self.request = angle, request
         sent_at = self.clock()
-        self.can.send_command(angle, request)
+        self.can.send_command(angle, request, now)
         if self._last_send_at is not None:
             self.max_send_gap_s = max(self.max_send_gap_s, sent_at - self._last_send_at)
         self._last_send_at = sent_at
 
-        self.faults = self._faults(stale, path_age, state)
+        self.faults = self._faults(stale, path_age, state, now)
         if self.cycle_index % self._status_every == 0:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
-            self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load)
+            self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
         compute = self.clock() - t_start
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
@@ -165,15 +166,15 @@ class ControlLoop:
         self.stats.add(self.clock() - t_start, lateness_s)
         self.cycle_index += 1
 
-    def _faults(self, stale, path_age, state) -> set[str]:
+    def _faults(self, stale, path_age, state, now: float) -> set[str]:
         f = set()
         if stale:
             f.add("input_timeout")
         e2e = sum(self.can.codec.rejected.values())
         self._recent_rejects.append(e2e - self._last_e2e)
         self._last_e2e = e2e
-        if any(self._recent_rejects):
-            f.add("e2e_errors")
+        if any(self._recent_rejects) or self.can.foreign_sender(now):
+            f.add("e2e_errors")                   # FaultFlags bit 1: E2E errors or a foreign sender
         if path_age is None or path_age > self.cfg.modes.path_stale_s:
             f.add("path_invalid")
         if self.diag is not None and self.diag.solver_fallback:

@@ -9,7 +9,8 @@ ACTIVE -> DEGRADED an input stale, the path stale, or a solver fallback. DEGRADE
 DEGRADED -> STANDBY the cause lasted degraded_inputs_s (inputs, solver) or degraded_path_s
                   (path).
 ACTIVE|DEGRADED -> STANDBY at once on driver override, autonomy disabled, |e_d| above
-                  handback_lateral_error_m.
+                  handback_lateral_error_m, or a foreign sender of our frame ids (no
+                  engagement either while one was seen within the last second).
 any -> FAULT      on an internal error (e.g. the output guard caught a non-finite value);
                   stays until restart.
 Leaving ACTIVE/DEGRADED hands the wheel back: SteerRequest = 0, the commanded angle
@@ -35,6 +36,7 @@ class ModeInputs:
     lateral_error_m: float | None    # None: no path or no state
     heading_error_rad: float | None
     solver_fallback: bool = False
+    foreign_sender: bool = False     # someone else sent one of our frame ids within the last second
 
 
 class ModeMachine:
@@ -70,6 +72,8 @@ class ModeMachine:
                 self._go(STANDBY, "autonomy_disabled")
             elif i.lateral_error_m is not None and abs(i.lateral_error_m) > c.handback_lateral_error_m:
                 self._go(STANDBY, "lateral_error")
+            elif i.foreign_sender:
+                self._go(STANDBY, "foreign_sender")
         if self.mode == ACTIVE:
             cause = self._degraded_cause(i, path_fresh)
             if cause:
@@ -85,7 +89,7 @@ class ModeMachine:
                 if i.now - self._degraded_since >= limit - 1e-9:
                     self._go(STANDBY, cause)
         elif self.mode == STANDBY:
-            if (i.autonomy_enabled and not i.driver_override and i.inputs_fresh and path_fresh
+            if (i.autonomy_enabled and not i.driver_override and not i.foreign_sender and i.inputs_fresh and path_fresh
                     and i.lateral_error_m is not None and abs(i.lateral_error_m) <= c.engage_max_lateral_error_m
                     and i.heading_error_rad is not None
                     and abs(i.heading_error_rad) <= c.engage_max_heading_error_rad):

@@ -25,8 +25,10 @@ import cantools
 
 FRAME_LENGTH = 8
 # why a received frame was dropped; "format" = not an 11-bit classic data frame (29-bit,
-# CAN FD, remote), "bus_error" = an error frame (INTERFACES.md §1)
-REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode", "format", "bus_error")
+# CAN FD, remote), "bus_error" = an error frame, "foreign_sender" = one of our ids sent by
+# someone else (INTERFACES.md §1)
+REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode", "format", "bus_error",
+                  "foreign_sender")
 
 INPUT_FRAMES = ("CHASSIS_MOTION", "CHASSIS_STEER", "CHASSIS_POWERTRAIN", "INS_POSITION", "INS_ATTITUDE")
 OUTPUT_FRAMES = ("STEER_COMMAND", "CONTROLLER_STATUS")

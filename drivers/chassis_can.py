@@ -16,6 +16,8 @@ from daemon.core.types import ChassisState
 
 from .can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
 
+ECHO_WINDOW_S = 1.0          # a frame of our ids with bytes we sent this recently is our echo
+
 MODE_CODES = {"INIT": 0, "STANDBY": 1, "ACTIVE": 2, "DEGRADED": 3, "FAULT": 4}
 FAULT_BITS = {"input_timeout": 0, "e2e_errors": 1, "path_invalid": 2, "solver_fallback": 3,
               "deadline_misses": 4, "estimator_invalid": 5, "driver_override": 6, "internal_error": 7}
@@ -91,6 +93,11 @@ class ChassisCan:
         self._input_ids = {db.get_message_by_name(n).frame_id for n in INPUT_FRAMES}
         self.bus_errors = 0
         self.send_errors = 0
+        # our own frames as sent (id, 8 bytes) -> when: a frame with our id and these bytes
+        # within ECHO_WINDOW_S is our echo (udp_multicast and others loop a sender's frames back)
+        self._sent: dict[tuple[int, bytes], float] = {}
+        self._sent_pruned_at = -math.inf
+        self.foreign_seen_at: float | None = None     # last frame of our ids that we did not send
 
     @classmethod
     def from_config(cls, can_cfg) -> "ChassisCan":
@@ -118,7 +125,9 @@ class ChassisCan:
                 self.codec.rejected["format"] += 1
                 continue
             if msg.arbitration_id not in self._input_ids:
-                if msg.arbitration_id not in self._own_ids:
+                if msg.arbitration_id in self._own_ids:
+                    self._check_own_id(msg, now)
+                else:
                     self.codec.rejected["unknown_id"] += 1     # counted without the cost of raising
                 continue
             try:
@@ -129,8 +138,26 @@ class ChassisCan:
             accepted += 1
         return accepted
 
-    def _send(self, name: str, signals: dict) -> bool:
+    def _check_own_id(self, msg, now: float) -> None:
+        """A frame with an id we write: our echo (same bytes sent within ECHO_WINDOW_S), or
+        someone else's: counted ``foreign_sender`` (INTERFACES.md §1)."""
+        sent = self._sent.get((msg.arbitration_id, bytes(msg.data)))
+        if sent is not None and now - sent <= ECHO_WINDOW_S:
+            return
+        self.codec.rejected["foreign_sender"] += 1
+        self.foreign_seen_at = now
+
+    def foreign_sender(self, now: float) -> bool:
+        """True while a foreign frame of our ids was seen within the last ECHO_WINDOW_S."""
+        return self.foreign_seen_at is not None and now - self.foreign_seen_at <= ECHO_WINDOW_S
+
+    def _send(self, name: str, signals: dict, now: float | None = None) -> bool:
         frame_id, data = self.codec.encode(name, signals)
+        if now is not None:
+            self._sent[(frame_id, data)] = now
+            if now - self._sent_pruned_at > ECHO_WINDOW_S:       # forget what can no longer echo
+                self._sent = {k: t for k, t in self._sent.items() if now - t <= ECHO_WINDOW_S}
+                self._sent_pruned_at = now
         try:
             self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), timeout=0.002)
             return True
@@ -138,16 +165,18 @@ class ChassisCan:
             self.send_errors += 1
             return False
 
-    def send_command(self, steering_wheel_angle_rad: float, request: bool) -> bool:
+    def send_command(self, steering_wheel_angle_rad: float, request: bool, now: float | None = None) -> bool:
+        """STEER_COMMAND; ``now`` (the loop's clock) lets its echo be told from a foreign frame."""
         return self._send("STEER_COMMAND", {"SteeringWheelAngleCmd": steering_wheel_angle_rad,
-                                            "SteerRequest": int(request)})
+                                            "SteerRequest": int(request)}, now)
 
-    def send_status(self, mass_kg: float, mode: str, faults: set[str], cycle_load_pct: float) -> bool:
+    def send_status(self, mass_kg: float, mode: str, faults: set[str], cycle_load_pct: float,
+                    now: float | None = None) -> bool:
         flags = sum(1 << FAULT_BITS[f] for f in faults if f in FAULT_BITS)
         mass = min(max(round(mass_kg), 0), 65535) if math.isfinite(mass_kg) else 0
         load = min(max(round(cycle_load_pct), 0), 255) if math.isfinite(cycle_load_pct) else 255
         return self._send("CONTROLLER_STATUS", {"MassEstimate": mass, "Mode": MODE_CODES[mode],
-                                                "FaultFlags": flags, "CycleLoad": load})
+                                                "FaultFlags": flags, "CycleLoad": load}, now)
 
     def close(self) -> None:
         try:

@@ -47,3 +47,29 @@ def test_only_classic_11_bit_data_frames_are_decoded(pair):
         tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
     assert link.poll(0.0) == 1 and link.codec.syncing == 1
     assert link.inputs.values["CHASSIS_POWERTRAIN"]["DriverOverride"] == 0
+
+
+def test_our_echo_is_ignored_and_anothers_frame_of_our_id_is_counted():
+    chan = "chassis-can-echo"
+    # udp_multicast and others deliver a sender's own frames back: the virtual bus does on request
+    rx = can.Bus(interface="virtual", channel=chan, receive_own_messages=True)
+    other = can.Bus(interface="virtual", channel=chan)
+    try:
+        link = ChassisCan(rx, DB, 0.05)
+        for k in range(5):
+            link.send_command(0.1 * k, True, now=10.0 + 0.01 * k)
+            link.poll(10.0 + 0.01 * k + 0.005)
+        assert link.codec.rejected["foreign_sender"] == 0 and not link.foreign_sender(10.1)
+        forged = E2ECodec(DB, rx=(), tx=("STEER_COMMAND",)).encode(
+            "STEER_COMMAND", {"SteeringWheelAngleCmd": 2.0, "SteerRequest": 1})
+        other.send(can.Message(arbitration_id=forged[0], data=forged[1], is_extended_id=False))
+        link.poll(10.2)
+        assert link.codec.rejected["foreign_sender"] == 1
+        assert link.foreign_sender(11.19) and not link.foreign_sender(11.21)
+        # our own bytes, echoed after the window, are no longer ours
+        link.send_command(0.5, True, now=20.0)
+        link.poll(21.5)
+        assert link.codec.rejected["foreign_sender"] == 2
+    finally:
+        rx.shutdown()
+        other.shutdown()

@@ -15,7 +15,7 @@ from daemon.config import config_from_dict
 from daemon.loop import ControlLoop
 from daemon.modes import ACTIVE, DEGRADED, FAULT, STANDBY
 from daemon.realtime import Notifier
-from drivers.can_codec import FrameSyncing, E2ECodec, load_dbc
+from drivers.can_codec import FrameRejected, FrameSyncing, E2ECodec, load_dbc
 from drivers.chassis_can import ChassisCan
 from drivers.path_message import path_to_message
 from drivers.path_publisher import PathPublisher
@@ -52,6 +52,7 @@ class Harness:
         self.commands = []
         self.status = []
         self.spy_codec = E2ECodec(DB, rx=("STEER_COMMAND", "CONTROLLER_STATUS"), tx=())
+        self.foreign_expected = False              # a test that forges our frames sets it
         time.sleep(0.3)
 
     def publish(self):
@@ -74,6 +75,8 @@ class Harness:
             while (m := self.spy.recv(0.0)) is not None:
                 if m.arbitration_id in (0x200, 0x210):
                     v = self.spy_decode(m)
+                    if v is None:
+                        continue
                     if m.arbitration_id == 0x200:
                         self.commands.append((self.now, v["SteeringWheelAngleCmd"], v["SteerRequest"],
                                               self.loop.modes.mode))
@@ -87,6 +90,11 @@ class Harness:
             return self.spy_codec.decode(m.arbitration_id, m.data)[1]
         except FrameSyncing:
             return DB.decode_message(m.arbitration_id, m.data)
+        except FrameRejected:
+            if not self.foreign_expected:          # our own stream must always check out
+                raise
+            self.spy_codec.resync(m.arbitration_id)
+            return None
 
     def close(self):
         self.link.close()
@@ -164,6 +172,26 @@ def test_override_or_autonomy_off_hands_back_at_once(h, attr):
     assert h.loop.modes.mode == STANDBY
     assert h.loop.mode_log[-1][2] == ("driver_override" if attr == "driver_override" else "autonomy_disabled")
     assert h.commands[-1][2] == 0 and no_step(h.commands)
+
+
+def test_a_second_steer_command_sender_hands_back_and_blocks_engagement(h):
+    """Issue 12: a forged STEER_COMMAND (2 rad, SteerRequest 1, valid E2E) from another node.
+    Counted foreign_sender, FaultFlags bit 1, hand back at once, no engagement within 1 s."""
+    h.run(6.0)
+    assert h.loop.modes.mode == ACTIVE
+    h.foreign_expected = True
+    forger = E2ECodec(DB, rx=(), tx=("STEER_COMMAND",))
+    fid, data = forger.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": 2.0, "SteerRequest": 1})
+    h.vbus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+    h.run(0.02)
+    assert h.loop.modes.mode == STANDBY and h.loop.mode_log[-1][2] == "foreign_sender"
+    assert h.loop.can.codec.rejected["foreign_sender"] == 1 and "e2e_errors" in h.loop.faults
+    assert h.commands[-1][2] == 0 and no_step(h.commands)
+    h.run(0.9)
+    assert h.loop.modes.mode == STANDBY                        # blocked for 1 s after the last one
+    h.run(0.5)
+    assert h.loop.modes.mode == ACTIVE                          # then engages again
+    assert h.loop.can.codec.rejected["foreign_sender"] == 1     # our own frames never counted
 
 
 def test_output_guard_catches_non_finite_and_faults(h, monkeypatch):
