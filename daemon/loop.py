@@ -20,6 +20,7 @@ from .config import Config
 from .core.tracker import PathTracker
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, ModeInputs, ModeMachine
 from .realtime import process_figures
+from drivers.can_codec import INPUT_FRAMES
 from drivers.state_file import state_record
 
 log = logging.getLogger("pathtrackd")
@@ -90,6 +91,8 @@ class ControlLoop:
         self.state_writer = state_writer
         self._save_every = max(1, int(round(cfg.daemon.state_save_period_s / self.period)))
         self._saved_updates: tuple[int, int] | None = None
+        self.stalls = 0                       # cycles that started later than the input timeout
+        self._stalled_at: float | None = None
 
     # ------------------------------------------------------------------ one cycle
     def cycle(self, now: float, lateness_s: float = 0.0) -> None:
@@ -102,7 +105,12 @@ class ControlLoop:
             self.path_seq, path, self.path_arrival = item
             self.tracker.set_path(path)
         inputs = self.can.inputs
-        stale = inputs.stale(now)
+        stalled = lateness_s > cfg.can.input_timeout_s      # the loop itself was frozen or starved
+        if stalled:
+            self.stalls += 1
+            self._stalled_at = now
+            log.warning("cycle started %.0f ms late: inputs treated as stale", lateness_s * 1e3)
+        stale = inputs.stale(now) or (list(INPUT_FRAMES) if stalled else [])
         state = inputs.state()
         path_age = None if self.path_arrival is None else now - self.path_arrival
         err = None
@@ -181,6 +189,8 @@ class ControlLoop:
             f.add("solver_fallback")
         if self.deadline_misses and self.stats.n and any(c > self.period for c in self.stats.recent_max):
             f.add("deadline_misses")
+        if self._stalled_at is not None and now - self._stalled_at <= 1.0:
+            f.add("deadline_misses")              # FaultFlags bit 4 for a second after a stall
         est = self.tracker.estimator
         v = self.cfg.vehicle
         if not (v.mass_min_kg < est.mass_kg < v.mass_max_kg):
@@ -240,8 +250,12 @@ class ControlLoop:
         n = 0
         while not self.stop_requested and (max_cycles is None or n < max_cycles):
             now = self.clock()
-            self.cycle(now, max(0.0, now - next_t))
+            lateness = max(0.0, now - next_t)
+            self.cycle(now, lateness)
             n += 1
+            if lateness > period:                # woke up late (stopped, starved): the missed
+                self.deadline_misses += int(lateness / period)   # cycles are not made up as a burst
+                next_t = now
             next_t += period
             done = self.clock()
             if done > next_t:                    # this cycle overran its deadline

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import socket
+import time
 
 import can
 
@@ -16,6 +17,7 @@ from daemon.core.types import ChassisState
 
 from .can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
 
+MAX_TRUSTED_AGE_S = 10.0     # a bus timestamp older than this (or in the future) is not believed
 ECHO_WINDOW_S = 1.0          # a frame of our ids with bytes we sent this recently is our echo
 
 MODE_CODES = {"INIT": 0, "STANDBY": 1, "ACTIVE": 2, "DEGRADED": 3, "FAULT": 4}
@@ -105,8 +107,14 @@ class ChassisCan:
         return cls(open_bus(can_cfg.interface, can_cfg.channel, can_cfg.options), db, can_cfg.input_timeout_s)
 
     def poll(self, now: float, max_frames: int = 1000) -> int:
-        """Drain up to ``max_frames`` waiting frames; returns how many were accepted."""
+        """Drain up to ``max_frames`` waiting frames; returns how many were accepted.
+
+        Each input is stamped with its bus receive time on the caller's clock: ``now`` less
+        the frame's age (wall clock minus the interface's timestamp), so a frame that waited
+        in a buffer (the loop was stalled) is as old as it is (INTERFACES.md §1). A
+        timestamp in the future or over 10 s old is not trusted: the frame gets ``now``."""
         accepted = 0
+        wall = time.time()
         for _ in range(max_frames):
             try:
                 msg = self.bus.recv(timeout=0.0)
@@ -134,7 +142,8 @@ class ChassisCan:
                 name, values = self.codec.decode(msg.arbitration_id, msg.data)
             except FrameRejected:
                 continue
-            self.inputs.update(name, values, now)
+            age = wall - msg.timestamp if msg.timestamp else 0.0
+            self.inputs.update(name, values, now - age if 0.0 <= age <= MAX_TRUSTED_AGE_S else now)
             accepted += 1
         return accepted
 

@@ -73,3 +73,21 @@ def test_our_echo_is_ignored_and_anothers_frame_of_our_id_is_counted():
     finally:
         rx.shutdown()
         other.shutdown()
+
+
+def test_freshness_is_the_bus_timestamp_not_the_poll_time(pair):
+    """Frames that waited 80 ms in the receive buffer (the loop was stalled) are stale
+    against the 50 ms timeout when read, though they were only just polled."""
+    import time
+
+    link, tx = pair
+    codec = E2ECodec(DB, rx=(), tx=INPUT_FRAMES)
+    for _ in range(2):                                   # a sync candidate and the frame in sequence
+        for name, signals in chassis_frames(chassis()).items():
+            frame_id, data = codec.encode(name, signals)
+            tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+    time.sleep(0.08)
+    now = 500.0                                          # any clock: ages are carried over to it
+    assert link.poll(now) == 5
+    assert sorted(link.inputs.stale(now)) == sorted(INPUT_FRAMES)
+    assert all(now - 0.2 < link.inputs.arrival[n] <= now - 0.075 for n in INPUT_FRAMES)

@@ -326,3 +326,57 @@ def test_receive_errors_are_counted_and_the_next_poll_reads_again():
     finally:
         tx.shutdown()
         link.close()
+
+
+def test_a_stalled_loop_degrades_at_once_and_sends_no_burst(h):
+    """Issue 12 (SIGSTOP for 300 ms): a cycle that starts later than the input timeout treats
+    the inputs as stale (DEGRADED at once, FaultFlags bit 4), and the loop does not make the
+    missed cycles up as a burst of commands."""
+    h.run(6.0)
+    assert h.loop.modes.mode == ACTIVE
+    h.vehicle.step(h.now)
+    h.now += 0.3                                          # the loop was frozen for 300 ms
+    h.loop.cycle(h.now, lateness_s=0.3)
+    assert h.loop.modes.mode == DEGRADED and h.loop.modes.reason == "input_timeout"
+    assert "deadline_misses" in h.loop.faults and h.loop.stalls == 1
+    h.run(0.05)
+    assert h.loop.modes.mode == ACTIVE                    # fresh inputs again
+
+
+def test_run_rephases_after_a_late_wake_up():
+    """ControlLoop.run on a clock that jumps 300 ms once: one late cycle, counted as missed
+    deadlines, then the next cycle a full period later (no catch-up burst)."""
+    from daemon.loop import ControlLoop
+
+    class Clock:
+        t = 0.0
+
+        def __call__(self):
+            return self.t
+
+    clock = Clock()
+    starts = []
+
+    class Loop(ControlLoop):
+        def __init__(self):
+            self.period, self.clock, self.stop_requested, self.deadline_misses = 0.01, clock, False, 0
+
+        def cycle(self, now, lateness_s=0.0):
+            starts.append(now)
+
+        def _collect_in_slack(self):
+            pass
+    sleeps = []
+
+    def sleep(d):                                    # the third sleep is frozen for 309.4 ms more
+        sleeps.append(d)
+        clock.t += d + (0.3094 if len(sleeps) == 3 else 0.0)
+    import daemon.loop as loop_mod
+    real_sleep = loop_mod.time.sleep
+    loop_mod.time.sleep = sleep
+    try:
+        Loop().run(max_cycles=6)
+    finally:
+        loop_mod.time.sleep = real_sleep
+    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    assert gaps[2] > 0.3 and all(g >= 0.01 - 1e-9 for g in gaps), gaps   # was 0.6 ms after the late one
