@@ -1,6 +1,6 @@
 """``pathtrackd run``: open the bus and the Zenoh session, then run the loop until SIGTERM/SIGINT.
 
-Exit codes: 0 after a clean stop; 2 when the config, the DBC, the CAN interface or
+Exit codes: 0 after a clean stop (SIGTERM, SIGINT or SIGHUP); 2 when the config, the DBC, the CAN interface or
 Zenoh cannot be used (one line on stderr naming it, before any frame is sent).
 """
 
@@ -69,8 +69,10 @@ def run_daemon(cfg: Config) -> int:
 
     def stop(signum, _frame):
         loop.stop_requested = True
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
+    # SIGHUP too (a closed terminal, a stray `kill -HUP`; there is no reload): a clean stop that
+    # hands the wheel back and saves the state, never the default death with SteerRequest = 1
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, stop)
     loop.warm_up()
     apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
     log.info("ready: can %s/%s, zenoh %s %s, namespace %s, zenoh config file %s", cfg.can.interface,

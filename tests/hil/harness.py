@@ -24,7 +24,7 @@ def sh(*cmd):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm", "kill_restart"], required=True)
+    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm", "sighup", "kill_restart"], required=True)
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default=GROUP)
     ap.add_argument("--duration", type=float)
@@ -86,10 +86,10 @@ def main():
                 result["state_before_kill"] = json.load(fh)
             daemon = start_daemon()                          # as systemd's Restart=on-failure would
             result["restarted_after_s"] = time.monotonic() - t0
-        if args.case == "sigterm":
+        if args.case in ("sigterm", "sighup"):
             time.sleep(6.0)
             t_kill = time.monotonic()
-            daemon.send_signal(signal.SIGTERM)
+            daemon.send_signal(signal.SIGHUP if args.case == "sighup" else signal.SIGTERM)
             rc = daemon.wait(timeout=10)
             result["stop_s"] = time.monotonic() - t_kill
             result["daemon_rc"] = rc

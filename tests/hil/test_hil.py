@@ -71,8 +71,10 @@ def test_publisher_killed_degrades_then_hands_back(interface):
 
 
 @pytest.mark.parametrize("interface", BUSES)
-def test_sigterm_stops_cleanly_within_one_second(interface):
-    res = harness("sigterm", interface)
+@pytest.mark.parametrize("case", ["sigterm", "sighup"])
+def test_sigterm_and_sighup_stop_cleanly_within_one_second(interface, case):
+    # SIGHUP (issue 12) used to kill the daemon with SteerRequest = 1 in its last frame
+    res = harness(case, interface)
     assert res["daemon_rc"] == 0 and res["stop_s"] < 1.0
     assert res["vehicle"]["last_steer_request"] is False          # final STEER_COMMAND released the wheel
 
