@@ -5,8 +5,13 @@
 interrupt it. Here the Zenoh thread only hands the raw bytes to a child process over a
 pipe; the child validates (``parse_path``) and sends back the ready
 :class:`~daemon.core.path.ReferencePath`, whose unpickling costs the parent ~70 us for
-3,000 points. Results come back in submission order, each with the arrival time the
-parent stamped.
+3,000 points. Each result comes back with the arrival time the parent stamped.
+
+Newest wins (INTERFACES.md §2): the child holds one message at a time and one more waits
+in the parent; a message still waiting when a newer one arrives is answered
+``superseded`` at once. So a flood of expensive messages never queues up in front of the
+planner's latest path, and ``submit`` never blocks Zenoh's thread: a dispatcher thread
+feeds the child.
 
 The child is started with ``spawn`` (a fresh interpreter: no Zenoh threads, no locked
 memory, no real-time priority inherited). It ignores SIGINT (Ctrl-C reaches the whole
@@ -72,7 +77,8 @@ def _leave_the_loop_alone() -> None:
 
 
 class PathWorker:
-    """Validates path payloads in a child process and calls ``on_result`` on a reader thread.
+    """Validates path payloads in a child process and calls ``on_result`` on a reader thread
+    (or, for ``superseded``, on the submitting thread).
 
     ``on_result(answer, arrival)``: ``answer`` is ``("ok", seq, path)`` or
     ``("rejected", reason)``; ``arrival`` the value passed to :meth:`submit`.
@@ -83,10 +89,15 @@ class PathWorker:
         self._smoothing_m = smoothing_m
         self._on_result = on_result
         self._ctx = multiprocessing.get_context("spawn")
-        self._send_lock = threading.Lock()
+        self._cond = threading.Condition()
+        self._pending: tuple[bytes, float] | None = None    # the newest message not yet sent
+        self._busy = False                                   # the child holds a message
         self._closing = False
         self.restarts = 0
+        self.superseded = 0
         self._start()
+        self._dispatcher = threading.Thread(target=self._dispatch, name="path-worker-dispatch", daemon=True)
+        self._dispatcher.start()
 
     def _start(self) -> None:
         req_r, req_w = self._ctx.Pipe(duplex=False)
@@ -107,10 +118,26 @@ class PathWorker:
         return self._proc.pid
 
     def submit(self, payload: bytes, arrival: float) -> None:
-        """Queue one payload (called on Zenoh's thread; blocks only while the pipe is full)."""
-        with self._send_lock:
+        """Hand one payload over (called on Zenoh's thread; never blocks on the pipe). An older
+        one still waiting is answered ``superseded``."""
+        with self._cond:
             if self._closing:
                 return
+            older, self._pending = self._pending, (payload, arrival)
+            self._cond.notify_all()
+        if older is not None:
+            self.superseded += 1
+            self._on_result(("rejected", "superseded"), older[1])
+
+    def _dispatch(self) -> None:
+        """Send the waiting message whenever the child is free (restart it first if it died)."""
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._closing or (self._pending is not None and not self._busy))
+                if self._closing:
+                    return
+                (payload, arrival), self._pending = self._pending, None
+                self._busy = True
             if not self._proc.is_alive():
                 self._restart()
             self._in_flight.append(arrival)
@@ -132,6 +159,11 @@ class PathWorker:
             self._on_result(("rejected", "parser_crash"), lost.popleft())
         self._start()
 
+    def _free(self) -> None:
+        with self._cond:
+            self._busy = False
+            self._cond.notify_all()
+
     def _read(self, conn, in_flight: deque) -> None:
         while True:
             try:
@@ -140,18 +172,22 @@ class PathWorker:
                 break
             arrival = in_flight.popleft() if in_flight else None
             self._on_result(answer, arrival)
+            self._free()
         conn.close()
         if not self._closing:                   # the child died: what it held is lost
             while in_flight:
                 self._on_result(("rejected", "parser_crash"), in_flight.popleft())
+        self._free()
 
     def close(self) -> None:
-        with self._send_lock:
+        with self._cond:
             self._closing = True
-            try:
-                self._conn.close()
-            except OSError:
-                pass
+            self._cond.notify_all()
+        self._dispatcher.join(timeout=2.0)
+        try:
+            self._conn.close()
+        except OSError:
+            pass
         self._proc.join(timeout=2.0)
         if self._proc.is_alive():
             self._proc.terminate()

@@ -31,21 +31,51 @@ class Collector:
         return self.items
 
 
-def test_answers_in_order_with_their_arrival_stamps():
+def test_answers_with_their_arrival_stamps():
     got = Collector()
     w = PathWorker(2 * 1024 * 1024, 1.0, got)
     try:
         assert w.pid != os.getpid()
-        w.submit(path_to_message(X, Y, 1, 0.0), 10.0)
-        w.submit(b"{not json", 11.0)
-        w.submit(path_to_message(X, Y, 2, 0.0).replace(b'"x": 1.0', b'"x": NaN'), 12.0)
-        w.submit(b'{"schema": "pathtrack.path/9"}', 13.0)
-        items = got.wait(4)
+        payloads = [path_to_message(X, Y, 1, 0.0), b"{not json",
+                    path_to_message(X, Y, 2, 0.0).replace(b'"x": 1.0', b'"x": NaN'), b'{"schema": "pathtrack.path/9"}']
+        for k, payload in enumerate(payloads):      # one at a time: none is superseded
+            w.submit(payload, 10.0 + k)
+            got.wait(k + 1)
+        items = got.items
         assert [a for _, a in items] == [10.0, 11.0, 12.0, 13.0]
         (ok, seq, path), _ = items[0]
         assert ok == "ok" and seq == 1 and path.x.size == 50 and abs(path.length_m - 24.5) < 1e-9
         assert [ans for ans, _ in items[1:]] == [("rejected", "not_json"), ("rejected", "not_json"),
                                                   ("rejected", "schema")]
+    finally:
+        w.close()
+
+
+def test_newest_wins_a_waiting_message_is_superseded():
+    """Issue 12: a flood of expensive invalid paths queued up in front of the planner's. Now
+    the child holds one message, one more waits, and an older waiting one is answered
+    superseded at once: the planner's newest path is validated next whatever came before."""
+    got = Collector()
+    w = PathWorker(2 * 1024 * 1024, 1.0, got)
+    try:
+        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
+        got.wait(1)
+        os.kill(w.pid, signal.SIGSTOP)                     # the child is busy ...
+        try:
+            w.submit(b"{flood", 2.0)                       # ... with this one
+            time.sleep(0.2)
+            for k in range(100):                           # a flood while it is busy
+                w.submit(b"{flood" + b" " * 1000, 3.0 + k)
+            w.submit(path_to_message(X, Y, 7, 0.0), 200.0)  # the planner's newest
+            superseded = got.wait(1 + 100)[1:]
+            assert all(ans == ("rejected", "superseded") for ans, _ in superseded)
+            assert [a for _, a in superseded] == [3.0 + k for k in range(100)]
+        finally:
+            os.kill(w.pid, signal.SIGCONT)
+        items = got.wait(1 + 100 + 2)
+        assert items[-2] == (("rejected", "not_json"), 2.0)
+        assert items[-1][0][:2] == ("ok", 7) and items[-1][1] == 200.0
+        assert w.superseded == 100
     finally:
         w.close()
 
