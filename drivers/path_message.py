@@ -4,7 +4,10 @@ A message is accepted whole or rejected whole with one reason token (for the
 ``rejected_paths`` counters): ``too_large``, ``not_json``, ``schema``, ``fields``
 (the envelope's pydantic validation, or a point field that is missing, not a number,
 not finite or out of range), ``partial_fields`` (heading, curvature or speed on some
-points only), or a geometry reason of :class:`daemon.core.path.PathError`.
+points only), or a geometry reason of :class:`daemon.core.path.PathError`. Around the
+validation the link counts ``superseded`` (a newer message arrived while it waited, see
+drivers/path_worker.py), ``parser_crash`` (the worker died holding it) and
+``repeated_seq``.
 """
 
 from __future__ import annotations
