@@ -43,6 +43,24 @@ def run_daemon(cfg: Config) -> int:
     except ZenohUnavailable as err:
         bus.shutdown()
         return _fail(str(err))
+    ready = []
+    try:
+        return _run(cfg, db, bus, session, ready)
+    except Exception as err:                  # past the resources: close them, never a hang
+        log.exception("%s", "internal error" if ready else "start-up failed")
+        for close in (bus.shutdown, session.close):
+            try:
+                close()
+            except Exception:
+                pass
+        what = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
+        if ready:                             # after READY: an internal error, systemd restarts it
+            print(f"pathtrackd: internal error: {what}", file=sys.stderr)
+            return 1
+        return _fail(f"start-up failed: {what}")
+
+
+def _run(cfg: Config, db, bus, session, ready: list) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
@@ -79,6 +97,7 @@ def run_daemon(cfg: Config) -> int:
              cfg.can.channel, cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace,
              cfg.zenoh.config_file or "none (no access control)")
     notifier.ready(f"controlling {cfg.vehicle.id}")
+    ready.append(True)
     at_start = process_figures()
     try:
         loop.run()

@@ -84,3 +84,32 @@ def test_missing_zenoh_config_file_exits_2(tmp_path):
     out = subprocess.run(EXE + ["run", "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == ["pathtrackd: zenoh.config_file /nonexistent/zenoh.json5: no such file"]
+
+
+def test_a_start_up_failure_past_the_resources_exits_2_and_does_not_hang(tmp_path, monkeypatch):
+    """Issue 12: an exception after CAN and Zenoh were open (then: cpu_affinity [-1]) left
+    Zenoh's threads holding the process for 10 minutes. The failure is stood in for by
+    patching apply_realtime to raise (a mock, said so: no config can reach it any more)."""
+    import threading
+
+    import daemon.daemon as d
+    from daemon.config import load_config
+    cfg = load_config(write_config(tmp_path, can={"interface": "virtual", "channel": f"startup-{free_port()}"},
+                                   zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast_scouting": False},
+                                   daemon={"rt_priority": 0, "lock_memory": False}), environ={})
+
+    def boom(*_):
+        raise ValueError("negative CPU number")
+    monkeypatch.setattr(d, "apply_realtime", boom)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)}
+    before = {t.name for t in threading.enumerate()}
+    t0 = time.monotonic()
+    try:
+        assert d.run_daemon(cfg) == 2
+    finally:
+        for s, h in handlers.items():          # run_daemon installed the daemon's own
+            signal.signal(s, h)
+    assert time.monotonic() - t0 < 20.0
+    time.sleep(1.0)
+    left = [t for t in threading.enumerate() if t.name not in before and not t.daemon]
+    assert not left, left                     # nothing that would keep the process alive
