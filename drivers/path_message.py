@@ -17,7 +17,7 @@ import math
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator
 
 from daemon.core.path import MAX_CURVATURE_1PM, MAX_POINTS, MIN_POINTS, PathError, ReferencePath
 
@@ -42,7 +42,7 @@ class PathMessage(BaseModel):
 
     model_config = ConfigDict(extra="ignore", frozen=True)
     schema_: Literal["pathtrack.path/1"] = Field(alias="schema")
-    seq: int = Field(ge=0)
+    seq: StrictInt = Field(ge=0)             # strict: true, "8" or 7.0 are not a sequence number
     stamp: float
     frame: Literal["map"]
     points: list[dict] = Field(min_length=MIN_POINTS, max_length=MAX_POINTS)

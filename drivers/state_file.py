@@ -44,6 +44,24 @@ def write_atomic(path: Path, payload: bytes) -> None:
 MAX_UNDERSTEER_RADPMPS2 = 0.1        # |K_us| beyond this is no vehicle's (rad per m/s^2)
 
 
+def remove_stale_temporaries(path: Path) -> int:
+    """Delete the temporary files a killed writer left beside ``path`` (``.<name>.<pid>.tmp``);
+    the state file itself is always whole. Returns how many were removed."""
+    removed = 0
+    try:
+        for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+            try:
+                tmp.unlink()
+                removed += 1
+            except OSError:
+                pass
+    except OSError:
+        return removed
+    if removed:
+        log.info("state file %s: removed %d temporary files left by a killed writer", path, removed)
+    return removed
+
+
 def state_record(vehicle_id: str, mass_kg: float, variance_kg2: float, updates: int,
                  understeer: tuple[float, float] | None = None) -> dict:
     """The file's record; ``understeer`` = (K_us rad per m/s^2, its variance), optional
@@ -97,6 +115,7 @@ class StateWriter:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
+        self.removed_temporaries = remove_stale_temporaries(self.path)
         self._lock = threading.Lock()
         self._pending: dict | None = None
         self._wake = threading.Event()

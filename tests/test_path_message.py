@@ -59,3 +59,13 @@ def test_too_many_points_and_too_large():
         parse_path(msg(line(20001, 0.1)), 16 * MAX)
     with pytest.raises(PathRejected, match="too_large"):
         parse_path(msg(line(100)) + b" " * MAX, MAX)
+
+
+@pytest.mark.parametrize("seq", ["true", '"8"', "7.0", "-1"])
+def test_seq_must_be_a_json_integer(seq):
+    import re
+    good = path_to_message(np.arange(10) * 0.5, np.zeros(10), 3, 0.0)
+    bad = re.sub(rb'"seq": 3', b'"seq": ' + seq.encode(), good)
+    assert bad != good
+    with pytest.raises(PathRejected, match="fields|schema"):
+        parse_path(bad, 2 * 1024 * 1024)

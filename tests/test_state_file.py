@@ -93,8 +93,29 @@ def test_restored_variance_is_floored_so_the_estimator_is_not_frozen():
     est = MassEstimator(VEH, cfg, 3030.0)
     est.restore(2700.0, 0.0)                        # a file that claims certainty
     assert est.variance_kg2 == pytest.approx(cfg.restore_variance_kg2) and not est.confident
-    for s in longitudinal_drive(VEH, 4030.0, seconds=5.0):
+    within_2pct = None
+    for k, s in enumerate(longitudinal_drive(VEH, 4030.0, seconds=5.0)):
         est.update(s)
+        if within_2pct is None and abs(est.mass_kg / 4030.0 - 1.0) < 0.02:
+            within_2pct = k * 0.01
     assert est.mass_kg == pytest.approx(4030.0, rel=0.01)     # re-converged (issue 12: 2700 stayed 2700)
+    # loaded while parked: within 2 % after ~0.7 s of excitation (issue 12: 15.1 s; from the prior 0.56 s)
+    assert within_2pct is not None and within_2pct < 1.5
     est.restore(3500.0, 1e12)
     assert est.variance_kg2 == pytest.approx(cfg.initial_variance_kg2)
+
+
+def test_temporaries_left_by_killed_writers_are_removed_at_start(tmp_path):
+    """Issue 12: 300 SIGKILLs during writes left 134 orphaned .tmp files (the state file itself
+    always parsed). A writer starting up removes its own kind, nothing else."""
+    f = tmp_path / "state.json"
+    write_atomic(f, json.dumps(state_record("ev18", 4000.0, 10.0, 1)).encode())
+    for pid in (101, 202, 303):
+        (tmp_path / f".state.json.{pid}.tmp").write_bytes(b"half a rec")
+    other = tmp_path / ".other.json.5.tmp"
+    other.write_bytes(b"x")
+    w = StateWriter(f)
+    w.close()
+    assert w.removed_temporaries == 3 and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".other.json.5.tmp", "state.json"]
+    assert load_state(f, VEH)[1] == "ok"

@@ -25,7 +25,9 @@ def test_notify_watchdog_and_run_command():
     assert s["WatchdogSec"] and s["Restart"] == ["on-failure"]
     assert re.search(r"pathtrackd run --config \S+\.toml$", s["ExecStart"][0])
     assert s["DynamicUser"] == ["yes"] and s["NoNewPrivileges"] == ["yes"] and s["ProtectSystem"] == ["strict"]
-    assert set(s["RestrictAddressFamilies"][0].split()) == {"AF_CAN", "AF_UNIX", "AF_INET", "AF_INET6"}
+    assert set(s["RestrictAddressFamilies"][0].split()) == {"AF_CAN", "AF_UNIX", "AF_INET", "AF_INET6", "AF_NETLINK"}
+    # bounded memory, above the soak's 290 MB resident
+    assert s["MemoryMax"] == ["640M"]
 
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
