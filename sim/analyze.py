@@ -157,8 +157,8 @@ class ClosedLoop:
         k = self._gain(model)
         filt = self._filter_map(speed) if cfg.error_filter.enabled else None
         prop = _probe(lambda v: model.propagate(v[:NX], v[NX:], np.zeros(d)), NX + d) if d else None
-        # state layout
-        i_plant, i_dead = 0, 5
+        # state layout: the plant and actuator [e_d, v_y, e_phi, r, delta] first, then
+        i_dead = 5                              # the dead-time queue of targets
         i_filt = i_dead + n_dead
         i_in = i_filt + 4                       # a_y, r of the previous period (the filter's inputs)
         i_hist = i_in + 2                       # decisions u(k-n_hist) .. u(k-1)

@@ -1,6 +1,5 @@
 """`pathtrackd analyze`: the linear closed loop, checked against scipy and against the nonlinear simulator."""
 
-import math
 
 import numpy as np
 import pytest

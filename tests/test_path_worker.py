@@ -144,7 +144,6 @@ def test_a_worker_started_by_a_real_time_parent_drops_fifo_and_the_pinned_cpu():
 def test_an_oversized_payload_is_refused_by_its_length_before_it_is_copied():
     """The Zenoh callback's sample is stood in for (a mock, said so): its payload has a length
     but copying it raises, so the test fails if the link copies before it checks."""
-    import zenoh
 
     from daemon.config import ZenohConfig
     from drivers.zenoh_link import ZenohLink, open_session

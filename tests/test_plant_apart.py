@@ -1,15 +1,14 @@
 """The simulator's truth is not the controller: its own parameters, scaled apart from the config."""
 
 import ast
-import math
 from pathlib import Path
 
 import pytest
 
-from daemon.config import Config, ConfigError
+from daemon.config import Config
 from daemon.cli import main
 from sim.plant import PLANT_SCALES, ActuatorParams, linear_understeer_gradient, parse_plant_scale, plant_params
-from sim.runner import RunOptions, plant_for, run
+from sim.runner import RunOptions, plant_for
 from sim.sensors import SENSOR_PROFILES, sensor_params
 
 ROOT = Path(__file__).resolve().parents[1]
