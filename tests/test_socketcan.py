@@ -45,9 +45,11 @@ def test_frames_cross_af_can_with_e2e_and_timestamps():
             fid, data = tx.encode("CHASSIS_MOTION", {"VehicleSpeed": 12.34, "LongAccel": 0.5, "YawRate": -0.01})
             tx_bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         time.sleep(0.5)
-        assert link.poll(now=1.0) == 20
+        assert link.poll(now=1.0) == 19 and link.codec.syncing == 1      # the first is the sync candidate
         assert link.inputs.values["CHASSIS_MOTION"]["VehicleSpeed"] == pytest.approx(12.34)
         assert not link.codec.rejected and link.codec.lost == 0
+        # stamped with the kernel's receive time: they waited 0.5 s in the socket, so they are old
+        assert 1.0 - 0.8 < link.inputs.arrival["CHASSIS_MOTION"] < 1.0 - 0.4
         # a corrupted frame and an unknown id over the real socket: counted and dropped
         fid, data = tx.encode("CHASSIS_MOTION", {"VehicleSpeed": 1.0, "LongAccel": 0.0, "YawRate": 0.0})
         tx_bus.send(can.Message(arbitration_id=fid, data=bytes([data[0] ^ 0xFF]) + data[1:], is_extended_id=False))
