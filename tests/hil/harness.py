@@ -51,7 +51,10 @@ def main():
             fh.write(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{ZPORT}"]\nmulticast_scouting = false\n')
             fh.write(f'[daemon]\nstate_file = "{os.path.join(tmp, "state.json")}"\nstate_save_period_s = 1.0\n'
                      f'rt_priority = {args.rt_priority}\n')
-        hog_code = ("import time\nb = bytearray({mb} * 1024 * 1024)\nwhile True:\n"
+        # a hog ends when the harness does, however it ends (a killed test run left two
+        # burning both cores for 20 minutes): it watches its parent
+        hog_code = ("import os\nparent = os.getppid()\nb = bytearray({mb} * 1024 * 1024)\n"
+                    "while os.getppid() == parent:\n"
                     "    for i in range(0, len(b), 4096): b[i] = (b[i] + 1) % 256\n"
                     "    x = sum(range(100000))\n").format(mb=args.hog_memory_mb)
         hogs = [subprocess.Popen([py, "-c", hog_code]) for _ in range(args.hog)]
