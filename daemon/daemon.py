@@ -106,6 +106,7 @@ def _run(cfg: Config, db, bus, session, ready: list) -> int:
         loop.shutdown()
         summary = {**loop.stats.summary(), "deadline_misses": loop.deadline_misses,
                    "max_command_send_gap_ms": loop.max_send_gap_s * 1e3,
+                   "max_command_send_gap_at": loop.max_send_gap_where,
                    "telemetry_skipped": loop.telemetry_skipped, "mode": loop.modes.mode,
                    "modes": [m for _, m, _ in loop.mode_log], "rejected_frames": dict(can_link.codec.rejected),
                    "rejected_paths": link.rejected_counts(), "lost_frames": can_link.codec.lost,

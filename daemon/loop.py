@@ -29,12 +29,18 @@ STATS_WINDOW = 6000            # cycles kept for percentiles (60 s at 100 Hz)
 
 
 class CycleStats:
-    """Compute time and lateness of the recent cycles, in seconds (preallocated ring)."""
+    """Compute time, lateness and STEER_COMMAND send interval of the recent cycles, in seconds
+    (preallocated rings), and a count of every send interval over the thresholds since start."""
+
+    GAP_THRESHOLDS_MS = (20, 50, 100)
 
     def __init__(self, size: int = STATS_WINDOW):
         self.compute = np.zeros(size)
         self.lateness = np.zeros(size)
+        self.send_interval = np.zeros(size)
         self.n = 0
+        self.n_intervals = 0
+        self.gaps_over = {ms: 0 for ms in self.GAP_THRESHOLDS_MS}
         self.recent_max = deque(maxlen=100)   # last second, for CycleLoad
 
     def add(self, compute_s: float, lateness_s: float) -> None:
@@ -44,16 +50,29 @@ class CycleStats:
         self.n += 1
         self.recent_max.append(compute_s)
 
+    def add_send_interval(self, interval_s: float) -> None:
+        self.send_interval[self.n_intervals % self.send_interval.size] = interval_s
+        self.n_intervals += 1
+        for ms in self.GAP_THRESHOLDS_MS:
+            if interval_s * 1e3 > ms:
+                self.gaps_over[ms] += 1
+
     def summary(self) -> dict:
         k = min(self.n, self.compute.size)
         if k == 0:
             return {}
         c, l = self.compute[:k], self.lateness[:k]
-        return {"cycles": self.n, "compute_p50_ms": float(np.percentile(c, 50) * 1e3),
-                "compute_p99_ms": float(np.percentile(c, 99) * 1e3), "compute_max_ms": float(c.max() * 1e3),
-                "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3),
-                "compute_max_at_cycle": int(np.argmax(c)) + (self.n - k),
-                "compute_top5_ms": [round(float(v) * 1e3, 2) for v in np.sort(c)[-5:]]}
+        out = {"cycles": self.n, "compute_p50_ms": float(np.percentile(c, 50) * 1e3),
+               "compute_p99_ms": float(np.percentile(c, 99) * 1e3), "compute_max_ms": float(c.max() * 1e3),
+               "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3),
+               "compute_max_at_cycle": int(np.argmax(c)) + (self.n - k),
+               "compute_top5_ms": [round(float(v) * 1e3, 2) for v in np.sort(c)[-5:]],
+               "send_gaps_over_ms": {str(ms): n for ms, n in self.gaps_over.items()}}
+        m = min(self.n_intervals, self.send_interval.size)
+        if m:
+            p99, p999 = np.percentile(self.send_interval[:m], [99.0, 99.9]) * 1e3
+            out["send_interval_p99_ms"], out["send_interval_p999_ms"] = float(p99), float(p999)
+        return out
 
 
 class ControlLoop:
@@ -71,6 +90,7 @@ class ControlLoop:
         self.stats = CycleStats()
         self._last_send_at: float | None = None
         self.max_send_gap_s = 0.0            # longest interval between two STEER_COMMAND sends
+        self.max_send_gap_where: dict = {}   # the cycle, the mode and the lateness where it happened
         self.cycle_index = 0
         self.deadline_misses = 0
         self.telemetry_skipped = 0
@@ -151,7 +171,12 @@ class ControlLoop:
         sent_at = self.clock()
         self.can.send_command(angle, request, now)
         if self._last_send_at is not None:
-            self.max_send_gap_s = max(self.max_send_gap_s, sent_at - self._last_send_at)
+            self.stats.add_send_interval(sent_at - self._last_send_at)
+        if self._last_send_at is not None and sent_at - self._last_send_at > self.max_send_gap_s:
+            self.max_send_gap_s = sent_at - self._last_send_at
+            self.max_send_gap_where = {"cycle": self.cycle_index, "mode": mode, "previous_mode": prev,
+                                       "lateness_ms": round(lateness_s * 1e3, 2),
+                                       "before_send_ms": round((sent_at - t_start) * 1e3, 2)}
         self._last_send_at = sent_at
 
         self.faults = self._faults(stale, path_age, state, now)

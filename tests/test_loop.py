@@ -380,3 +380,17 @@ def test_run_rephases_after_a_late_wake_up():
         loop_mod.time.sleep = real_sleep
     gaps = [b - a for a, b in zip(starts, starts[1:])]
     assert gaps[2] > 0.3 and all(g >= 0.01 - 1e-9 for g in gaps), gaps   # was 0.6 ms after the late one
+
+
+def test_cycle_stats_count_send_gaps_and_take_their_percentiles():
+    """The send-interval figures the HIL tests judge the period by: every interval over 20, 50
+    and 100 ms counted since start, percentiles over the window (hand-derived case)."""
+    from daemon.loop import CycleStats
+    stats = CycleStats(size=1000)
+    for k in range(1000):
+        stats.add(0.001, 0.0)
+        stats.add_send_interval(0.060 if k == 500 else 0.025 if k % 100 == 0 else 0.010)
+    s = stats.summary()
+    assert s["send_gaps_over_ms"] == {"20": 10, "50": 1, "100": 0}   # nine at 25 ms, one at 60 ms
+    assert s["send_interval_p99_ms"] == pytest.approx(10.0)         # 10 long ones of 1000 sit above p99
+    assert 25.0 <= s["send_interval_p999_ms"] <= 60.0

@@ -59,6 +59,7 @@ def main():
                     "    x = sum(range(100000))\n").format(mb=args.hog_memory_mb)
         hogs = [subprocess.Popen([py, "-c", hog_code]) for _ in range(args.hog)]
         t0 = time.monotonic()
+        steal_at_start = cpu_steal_s()
         start_daemon = lambda: subprocess.Popen([os.path.join(bindir, "pathtrackd"), "run", "--config", cfg],
                                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         daemon = start_daemon()
@@ -120,8 +121,23 @@ def main():
             result["daemon_error"] = err_d[-2000:]
         result["daemon_log"] = [l for l in err_d.splitlines() if "mode" in l or "realtime" in l or "state" in l][-20:]
         result["udp_receive_buffer_errors"] = udp_receive_buffer_errors()
+        steal = cpu_steal_s()
+        result["cpu_steal_s"] = ([round(b - a, 2) for a, b in zip(steal_at_start, steal)]
+                                 if steal and steal_at_start else None)
         print(json.dumps(result))
     return 0
+
+
+def cpu_steal_s() -> list[float] | None:
+    """Per-CPU time (s) the hypervisor ran something else while this machine's CPU wanted to run
+    (the ``steal`` column of /proc/stat): a stall no scheduling inside the guest can prevent."""
+    try:
+        with open("/proc/stat") as fh:
+            rows = [line.split() for line in fh if line.startswith("cpu") and line[3].isdigit()]
+        hz = os.sysconf("SC_CLK_TCK")
+        return [int(r[8]) / hz for r in rows]
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def udp_receive_buffer_errors() -> int | None:
