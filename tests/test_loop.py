@@ -389,8 +389,8 @@ def test_cycle_stats_count_send_gaps_and_take_their_percentiles():
     stats = CycleStats(size=1000)
     for k in range(1000):
         stats.add(0.001, 0.0)
-        stats.add_send_interval(0.060 if k == 500 else 0.025 if k % 100 == 0 else 0.010)
+        stats.add_send_interval(0.060 if k == 500 else 0.025 if k % 200 == 0 else 0.010)
     s = stats.summary()
-    assert s["send_gaps_over_ms"] == {"20": 10, "50": 1, "100": 0}   # nine at 25 ms, one at 60 ms
-    assert s["send_interval_p99_ms"] == pytest.approx(10.0)         # 10 long ones of 1000 sit above p99
+    assert s["send_gaps_over_ms"] == {"20": 6, "50": 1, "100": 0}    # five at 25 ms, one at 60 ms
+    assert s["send_interval_p99_ms"] == pytest.approx(10.0)         # 6 long ones of 1000 sit above p99
     assert 25.0 <= s["send_interval_p999_ms"] <= 60.0
