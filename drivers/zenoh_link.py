@@ -33,11 +33,21 @@ def resolve_config_file(name: str) -> Path:
     return Path(str(importlib.resources.files("pathtrackd_config").joinpath(name)))
 
 
+# Zenoh's own receive limit sits this far above path_max_bytes: a path payload at the limit
+# plus the message's key expression, encoding and attachment headers still gets through.
+ZENOH_MESSAGE_OVERHEAD_BYTES = 64 * 1024
+
+
 def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_scouting: bool,
-                 config_file: str = "") -> zenoh.Config:
+                 config_file: str = "", max_message_bytes: int | None = None) -> zenoh.Config:
     """A session config: ``config_file`` (JSON5: auth, access control, TLS) first, then these keys on top.
 
-    Raises ZenohUnavailable when the file is missing or Zenoh rejects it.
+    ``max_message_bytes`` sets Zenoh's receive limit (``transport/link/rx/max_message_size``,
+    the size of its defragmentation buffer): a larger message is dropped inside Zenoh, in its
+    own threads, before any Python code sees it. A peer on the same host may hand a payload
+    over in shared memory (up to its 16 MB pool) without fragments; the length check in the
+    subscriber refuses that one, without copying it. Raises ZenohUnavailable when the file is
+    missing or Zenoh rejects it.
     """
     if config_file:
         path = resolve_config_file(config_file)
@@ -55,11 +65,14 @@ def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_sco
     if listen:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
+    if max_message_bytes is not None:
+        conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
     return conf
 
 
 def open_session(zcfg) -> zenoh.Session:
-    conf = zenoh_config(zcfg.mode, zcfg.connect, zcfg.listen, zcfg.multicast_scouting, zcfg.config_file)
+    conf = zenoh_config(zcfg.mode, zcfg.connect, zcfg.listen, zcfg.multicast_scouting, zcfg.config_file,
+                        max_message_bytes=zcfg.path_max_bytes + ZENOH_MESSAGE_OVERHEAD_BYTES)
     try:
         return zenoh.open(conf)
     except Exception as err:

@@ -167,3 +167,57 @@ def test_an_oversized_payload_is_refused_by_its_length_before_it_is_copied():
         link.close()
     finally:
         session.close()
+
+
+PUTTER = r"""
+import json, sys, time, zenoh
+endpoint, key, valid = sys.argv[1], sys.argv[2], sys.argv[3].encode()
+conf = zenoh.Config()
+conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("transport/shared_memory/enabled", "false")   # fragments on the wire, as a remote peer sends
+session = zenoh.open(conf)
+pub = session.declare_publisher(key)
+deadline = time.monotonic() + 10
+while not pub.matching_status.matching and time.monotonic() < deadline:
+    time.sleep(0.05)
+for size in (30 * 1024 * 1024, 2 * 1024 * 1024 + 1024):
+    pub.put(b"x" * size)
+pub.put(valid)
+time.sleep(1.0)
+session.close()
+"""
+
+
+def test_oversized_puts_from_another_process_zenoh_drops_one_the_length_check_the_other():
+    """A real peer process puts 30 MB, then 2 MiB + 1 KiB, then a valid path. Zenoh's receive
+    limit (path_max_bytes + 64 KiB, set by open_session) drops the 30 MB message inside Zenoh,
+    so the daemon's subscriber never sees it; the second passes Zenoh and is refused by its
+    length (``too_large``, once); the valid path after both is taken."""
+    import subprocess
+    import sys
+
+    from daemon.config import ZenohConfig
+    from drivers.zenoh_link import ZenohLink, open_session
+    from helpers import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    zcfg = ZenohConfig(listen=[endpoint], multicast_scouting=False)
+    assert zcfg.path_max_bytes == 2 * 1024 * 1024
+    session = open_session(zcfg)
+    link = ZenohLink(session, "pathtrack/test-limits", zcfg.path_max_bytes, 1.0)
+    x = np.arange(0.0, 60.0, 0.5)
+    valid = path_to_message(x, np.zeros_like(x), 7, 0.0).decode()
+    try:
+        putter = subprocess.run([sys.executable, "-c", PUTTER, endpoint, "pathtrack/test-limits/plan/path", valid],
+                                capture_output=True, text=True, timeout=60)
+        assert putter.returncode == 0, putter.stderr[-2000:]
+        item, deadline = None, time.monotonic() + 10
+        while item is None and time.monotonic() < deadline:
+            item = link.take_path()
+            time.sleep(0.02)
+        assert item is not None and item[0] == 7                      # the valid path after both
+        assert link.rejected_counts() == {"too_large": 1}             # the 30 MB one never reached Python
+    finally:
+        link.close()
+        session.close()
