@@ -44,10 +44,12 @@ def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_sco
 
     ``max_message_bytes`` sets Zenoh's receive limit (``transport/link/rx/max_message_size``,
     the size of its defragmentation buffer): a larger message is dropped inside Zenoh, in its
-    own threads, before any Python code sees it. A peer on the same host may hand a payload
-    over in shared memory (up to its 16 MB pool) without fragments; the length check in the
-    subscriber refuses that one, without copying it. Raises ZenohUnavailable when the file is
-    missing or Zenoh rejects it.
+    own threads, before any Python code sees it; the subscriber's length check refuses what
+    gets past it (a payload a little over ``path_max_bytes``), without copying it. With it,
+    shared memory is off: a same-host peer could otherwise hand over payloads in its own
+    segments (16 MB pool, no fragments, so past the limit), which mlockall would lock into
+    this process (measured: +55.6 MB RSS after a 100 MB put, +15.7 MB with it off). Raises
+    ZenohUnavailable when the file is missing or Zenoh rejects it.
     """
     if config_file:
         path = resolve_config_file(config_file)
@@ -67,6 +69,7 @@ def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_sco
     conf.insert_json5("scouting/multicast/enabled", json.dumps(multicast_scouting))
     if max_message_bytes is not None:
         conf.insert_json5("transport/link/rx/max_message_size", json.dumps(int(max_message_bytes)))
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     return conf
 
 

@@ -24,7 +24,7 @@ def sh(*cmd):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm", "sighup", "kill_restart"], required=True)
+    ap.add_argument("--case", choices=["dlc", "publisher_killed", "sigterm", "sighup", "kill_restart", "big_puts"], required=True)
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default=GROUP)
     ap.add_argument("--duration", type=float)
@@ -82,6 +82,13 @@ def main():
             time.sleep(10.0)
             publisher.kill()
             result["publisher_killed_after_s"] = time.monotonic() - t0
+        if args.case == "big_puts":
+            time.sleep(8.0)                                  # mid-drive, in control
+            t_put = time.monotonic()
+            putter = subprocess.run([py, "-c", BIG_PUTTER, f"tcp/127.0.0.1:{ZPORT}", "pathtrack/ev18/plan/path"],
+                                    capture_output=True, text=True, timeout=120)
+            result["big_puts"] = {"rc": putter.returncode, "stderr": putter.stderr[-1000:],
+                                  "at_s": t_put - t0, "took_s": time.monotonic() - t_put}
         if args.case == "kill_restart":
             time.sleep(12.0)                                 # mid-drive, the estimate has converged
             daemon.kill()                                    # SIGKILL: no chance to save on the way out
@@ -126,6 +133,34 @@ def main():
                                  if steal and steal_at_start else None)
         print(json.dumps(result))
     return 0
+
+
+# A peer on the daemon's Zenoh endpoint (same host, shared memory on as by default) puts a
+# 100 MB payload and a valid 1,000,000-point path (about 26 MB of JSON), then one of
+# path_max_bytes + 1 KiB: the first two are over Zenoh's receive limit (dropped inside Zenoh;
+# the daemon takes no shared memory), the third gets past Zenoh and meets the length check.
+BIG_PUTTER = r"""
+import json, sys, time
+import numpy as np, zenoh
+from drivers.path_message import path_to_message
+endpoint, key = sys.argv[1], sys.argv[2]
+conf = zenoh.Config()
+conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(conf)
+pub = session.declare_publisher(key)
+deadline = time.monotonic() + 10
+while not pub.matching_status.matching and time.monotonic() < deadline:
+    time.sleep(0.05)
+x = np.arange(1_000_000) * 0.1
+pub.put(b"x" * (100 * 1024 * 1024))
+time.sleep(1.0)
+pub.put(path_to_message(x, np.zeros_like(x), 10**9, time.time()))
+time.sleep(1.0)
+pub.put(b"x" * (2 * 1024 * 1024 + 1024))
+time.sleep(1.0)
+session.close()
+"""
 
 
 def cpu_steal_s() -> list[float] | None:

@@ -170,6 +170,25 @@ def test_unknown_id_flood_and_delayed_burst(interface):
 
 
 @pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
+def test_a_100_mb_put_and_a_million_point_path_mid_drive():
+    """Issue 12's two largest Zenoh inputs from a peer process on the same host, mid-drive:
+    a 100 MB payload and a valid 1,000,000-point path (about 26 MB of JSON) are dropped inside
+    Zenoh (its receive limit; the daemon takes no shared memory), a put of
+    path_max_bytes + 1 KiB is refused by its length; the loop keeps its period, stays in
+    control, and memory does not keep the payloads (the table's old figures: a 73.9 ms gap,
+    17 deadline misses, +196 MB never returned)."""
+    res = harness("big_puts", "udp_multicast")
+    d, v = res["daemon"], res["vehicle"]
+    assert res["big_puts"]["rc"] == 0, res["big_puts"]["stderr"]
+    assert d["rejected_paths"] == {"too_large": 1}
+    assert_kept_its_period(res)
+    assert d["modes"][:2] == ["STANDBY", "ACTIVE"] and "STANDBY" not in d["modes"][1:] and "FAULT" not in d["modes"]
+    rss = d["process_end"]["rss_kb"] - d["process_start"]["rss_kb"]
+    assert rss < 32 * 1024, f"{rss} kB more at the end"       # measured +15.7 MB (a plain drive: ~+30 MB)
+    print(f"big puts: deadline misses {d['deadline_misses']}, rss {rss / 1024:+.1f} MB")
+
+
+@pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
 def test_soak_60s_memory_and_descriptors_stay_flat():
     """60 s across processes (the 10-minute version is a benchmark, see the README)."""
     res = harness("dlc", "udp_multicast", "--scenario", "mass", "--duration", "60", timeout=300)
