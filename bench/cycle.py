@@ -24,18 +24,18 @@ import can
 import numpy as np
 import piqp
 
-from daemon.config import Config, MpcConfig, config_from_dict
-from daemon.core.model import ErrorModel, LateralParams
-from daemon.core.mpc import Bounds, MpcController, piqp_settings
-from daemon.loop import ControlLoop
-from daemon.realtime import Notifier
-from drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
-from drivers.chassis_can import ChassisCan
-from drivers.virtual_vehicle import chassis_frames
-from sim.driver import SpeedDriver
-from sim.plant import PlantState, VehiclePlant, plant_params
-from sim.scenarios import make_scenario
-from sim.sensors import SensorParams, Sensors
+from pathtrackd.daemon.config import Config, MpcConfig, config_from_dict
+from pathtrackd.daemon.core.model import ErrorModel, LateralParams
+from pathtrackd.daemon.core.mpc import Bounds, MpcController, piqp_settings
+from pathtrackd.daemon.loop import ControlLoop
+from pathtrackd.daemon.realtime import Notifier
+from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
+from pathtrackd.drivers.chassis_can import ChassisCan
+from pathtrackd.sim.virtual_vehicle import chassis_frames
+from pathtrackd.sim.driver import SpeedDriver
+from pathtrackd.sim.plant import PlantState, VehiclePlant, plant_params
+from pathtrackd.sim.scenarios import make_scenario
+from pathtrackd.sim.sensors import SensorParams, Sensors
 
 STAGES = ("decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve", "compensator_limiter",
           "encode", "telemetry")
@@ -335,10 +335,10 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
     import sys
     import threading
 
-    from daemon.realtime import share_gil_finely
+    from pathtrackd.daemon.realtime import share_gil_finely
 
-    from drivers.path_message import parse_path, path_to_message
-    from drivers.path_worker import PathWorker
+    from pathtrackd.drivers.path_message import parse_path, path_to_message
+    from pathtrackd.drivers.path_worker import PathWorker
 
     out = {}
     interval = sys.getswitchinterval()
@@ -387,7 +387,7 @@ def path_stall(points=(3000, 20000), messages: int = 5) -> dict:
 
 
 def sim_speed() -> dict:
-    from sim.runner import CONTROLLERS, RunOptions, run
+    from pathtrackd.sim.runner import CONTROLLERS, RunOptions, run
     out = {}
     for c in CONTROLLERS:
         m = run(RunOptions("dlc", controller=c)).metrics

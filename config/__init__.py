@@ -1,1 +1,1 @@
-"""Shipped data: vehicle TOML files and the reference DBC (installed as ``pathtrackd_config``)."""
+"""Shipped data: vehicle TOML files and the reference DBC (installed as ``pathtrackd.config``)."""

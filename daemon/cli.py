@@ -9,24 +9,59 @@ import argparse
 import json
 import sys
 
-from .config import Config, ConfigError, config_from_dict, dump_toml, load_config
+from pathtrackd.drivers.chassis_can import parse_can_options
+
+from .config import (Config, ConfigError, config_from_dict, config_json_schema, dump_toml, load_config,
+                     vehicle_keys_left_to_defaults)
 
 EXIT_CONFIG = 2
+LOG_LEVELS = ("debug", "info", "warning", "error")
 
 
-def parse_can_options(items: list[str]) -> dict:
-    """``KEY=VALUE`` pairs for can.Bus; VALUE parsed as a TOML value (``43113``, ``true``), else a string."""
-    import tomllib
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--can-option {item!r}: expected KEY=VALUE")
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``pathtrackd sim: error: ...``), exit 2, no usage dump."""
+
+    def error(self, message: str):
+        self.exit(EXIT_CONFIG, f"{self.prog}: error: {message}\n")
+
+
+def _number(kind, low=None, high=None, low_open=False, what=""):
+    """An argparse type: a finite number of ``kind`` within [low, high] ((low, high] if low_open)."""
+    import math
+
+    def parse(text: str):
         try:
-            out[key] = tomllib.loads(f"v = {value}")["v"]
-        except tomllib.TOMLDecodeError:
-            out[key] = value
-    return out
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not finite")
+        if low is not None and (value <= low if low_open else value < low):
+            raise argparse.ArgumentTypeError(f"{text} must be {'>' if low_open else '>='} {low:g}{what}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"{text} must be <= {high:g}{what}")
+        return value
+    return parse
+
+
+def log_level(args: argparse.Namespace) -> int | None:
+    """The log level asked for: ``--log-level``, else ``PATHTRACKD_LOG_LEVEL``, else None (the
+    command's own: info for ``run``, warnings only for ``demo``)."""
+    import logging
+    import os
+    name = args.log_level or os.environ.get("PATHTRACKD_LOG_LEVEL", "").strip().lower()
+    if not name:
+        return None
+    if name not in LOG_LEVELS:
+        raise ConfigError(f"PATHTRACKD_LOG_LEVEL={name!r}: expected one of {', '.join(LOG_LEVELS)}")
+    return getattr(logging, name.upper())
+
+
+def _can_options(items: list[str]) -> dict:
+    try:
+        return parse_can_options(items)
+    except ValueError as err:
+        raise ConfigError(f"--can-option {err}") from None
 
 
 def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
@@ -37,7 +72,7 @@ def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
     if args.can_channel:
         data["can"]["channel"] = args.can_channel
     if args.can_option:
-        data["can"]["options"] = {**data["can"]["options"], **parse_can_options(args.can_option)}
+        data["can"]["options"] = {**data["can"]["options"], **_can_options(args.can_option)}
     if args.namespace:
         data["zenoh"]["namespace"] = args.namespace
     if args.zenoh_mode:
@@ -52,22 +87,36 @@ def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
 def _cmd_run(args: argparse.Namespace) -> int:
     from .daemon import run_daemon
     cfg = _with_overrides(load_config(args.config), args)
-    return run_daemon(cfg)
+    missing = vehicle_keys_left_to_defaults(args.config)
+    warnings = [f"{args.config} leaves {len(missing)} vehicle parameters to the built-in EV18 defaults "
+                f"({', '.join(missing)}); `pathtrackd check-config --complete` lists them"] if missing else []
+    return run_daemon(cfg, warnings)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import run_demo
+    from pathtrackd.sim.demo import run_demo
     return run_demo(plot_path=args.plot, quiet=args.quiet)
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
+    if args.schema:
+        json.dump(config_json_schema(), sys.stdout, indent=1)
+        sys.stdout.write("\n")
+        return 0
+    if args.file is None:
+        raise ConfigError("check-config: a FILE is needed (or --schema)")
     cfg = load_config(args.file)
+    if args.complete:
+        missing = vehicle_keys_left_to_defaults(args.file)
+        if missing:
+            raise ConfigError(f"{args.file}: [vehicle] leaves {len(missing)} physical parameters to the built-in "
+                              f"defaults: {', '.join(missing)}")
     sys.stdout.write(dump_toml(cfg))
     return 0
 
 
 def _plant_scale(text: str | None) -> dict:
-    from sim.plant import parse_plant_scale
+    from pathtrackd.sim.plant import parse_plant_scale
     try:
         return parse_plant_scale(text)
     except ValueError as err:
@@ -76,7 +125,7 @@ def _plant_scale(text: str | None) -> dict:
 
 def _cmd_sim(args: argparse.Namespace) -> int:
     try:
-        from sim.runner import RunOptions, run
+        from pathtrackd.sim.runner import RunOptions, run
     except ImportError as err:  # pragma: no cover - the sim ships with the package
         print(f"pathtrackd: sim unavailable ({err})", file=sys.stderr)
         return 1
@@ -88,10 +137,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         args.sensors = args.sensors or "field"
         return _robustness(args, base)
     if args.scenario == "all":
-        from sim.report import markdown_table, run_all
+        from pathtrackd.sim.report import markdown_table, run_all
         results = run_all(args.plot, seed=args.seed, progress=not args.json)
         if args.json:
-            json.dump([m for _, m in results], sys.stdout)
+            json.dump({"runs": [m for _, m in results]}, sys.stdout)
             sys.stdout.write("\n")
         else:
             sys.stdout.write(markdown_table(results))
@@ -107,7 +156,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.plot:
         from pathlib import Path
 
-        from sim.report import plot_tracking
+        from pathtrackd.sim.report import plot_tracking
         Path(args.plot).mkdir(parents=True, exist_ok=True)
         plot_tracking([(args.controller, result.traces)], result.scenario.name,
                        (result.scenario.path.x, result.scenario.path.y), Path(args.plot) / f"{result.scenario.name}.png")
@@ -122,7 +171,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _robustness(args: argparse.Namespace, base: Config) -> int:
-    from sim import robustness as rb
+    from pathtrackd.sim import robustness as rb
     if args.vehicle or args.plant or args.plant_scale or args.sensors != "field":
         raise ConfigError("sim robustness: the matrix runs the built-in config against its own plant box with "
                           "the field sensors; --vehicle, --plant, --plant-scale and --sensors do not apply")
@@ -151,8 +200,8 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
-    from sim.analyze import ClosedLoop
-    from sim.plant import ActuatorParams, plant_params
+    from pathtrackd.sim.analyze import ClosedLoop
+    from pathtrackd.sim.plant import ActuatorParams, plant_params
     cfg = load_config(args.config)
     scale = _plant_scale(args.plant_scale)
     plant_cfg = load_config(args.plant, environ={}) if args.plant else cfg
@@ -180,7 +229,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     try:
-        from bench.cycle import format_report, run_bench
+        from pathtrackd.bench.cycle import format_report, run_bench
     except ImportError as err:
         print(f"pathtrackd: bench needs the [bench] extra ({err}); pip install -e '.[bench]'", file=sys.stderr)
         return 1
@@ -194,21 +243,30 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="pathtrackd", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    from pathtrackd import __version__
+    parser = _Parser(prog="pathtrackd", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"pathtrackd {__version__}")
+    parser.add_argument("--log-level", choices=LOG_LEVELS, default=None,
+                        help="log level on stderr (default: $PATHTRACKD_LOG_LEVEL, else info)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     p = sub.add_parser("check-config", help="validate a config file and print the effective config")
-    p.add_argument("file", help="vehicle TOML file")
+    p.add_argument("file", nargs="?", help="vehicle TOML file")
+    p.add_argument("--complete", action="store_true",
+                   help="also refuse a file whose [vehicle] leaves a physical parameter to the built-in defaults")
+    p.add_argument("--schema", action="store_true", help="print the JSON Schema of a vehicle file and exit")
     p.set_defaults(func=_cmd_check_config)
 
     p = sub.add_parser("run", help="the daemon: 100 Hz control loop on CAN and Zenoh (what systemd starts)")
     p.add_argument("--config", required=True, metavar="FILE", help="vehicle TOML file")
-    p.add_argument("--can-interface")
-    p.add_argument("--can-channel")
+    p.add_argument("--can-interface", metavar="NAME", help="python-can interface, e.g. socketcan (overrides can.interface)")
+    p.add_argument("--can-channel", metavar="CHANNEL", help="e.g. can0 (overrides can.channel)")
     p.add_argument("--can-option", action="append", default=[], metavar="KEY=VALUE", help="passed to can.Bus")
     p.add_argument("--namespace", help="Zenoh key prefix (default pathtrack/<vehicle.id>)")
-    p.add_argument("--zenoh-mode", choices=["peer", "client"])
-    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
-    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    p.add_argument("--zenoh-mode", choices=["peer", "client"], help="Zenoh session mode (overrides zenoh.mode)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; overrides zenoh.connect)")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; overrides zenoh.listen)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", help="daemon + virtual vehicle + path publisher on embedded defaults")
@@ -240,7 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments; 'robustness' runs the matrix "
                                    "of plants that are not the config")
-    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "straight", "winding", "all", "robustness"])
+    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "straight", "winding", "all", "robustness"],
+                   help="one experiment; all: the paper's table; robustness: the matrix")
     p.add_argument("--vehicle", metavar="FILE", help="controller's vehicle TOML (default: built-in EV18)")
     p.add_argument("--plant", metavar="FILE", help="the plant's vehicle TOML (default: the controller's)")
     p.add_argument("--plant-scale", metavar="NAME=FACTOR,...",
@@ -250,17 +309,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sensor profile: rtk (smooth, default) or field (cm/mrad white INS noise, position jumps; "
                         "the robustness matrix's)")
     p.add_argument("--quick", action="store_true", help="robustness: a fast subset (4 plants, +1000 kg, one seed)")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="robustness: parallel runs (default 2)")
-    p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc"], default="mffrls-mpc")
-    p.add_argument("--estimator", choices=["mffrls", "rls"], default="mffrls")
-    p.add_argument("--load", type=float, metavar="KG", help="payload (default per scenario)")
-    p.add_argument("--mu", type=float, help="road friction coefficient (default per scenario)")
-    p.add_argument("--speed", type=float, metavar="KMH", help="target speed (default per scenario)")
-    p.add_argument("--delay-ms", type=float, default=60.0, metavar="MS", help="plant actuator dead time (default 60); the controller keeps steering.delay_propagation_s of the vehicle file")
+    p.add_argument("--workers", type=_number(int, 1, 64), default=2, metavar="N",
+                   help="robustness: parallel runs (default 2)")
+    p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc"], default="mffrls-mpc",
+                   help="mffrls-mpc: the paper's (MPC on the estimated mass, default); mpc: nominal mass; lqr")
+    p.add_argument("--estimator", choices=["mffrls", "rls"], default="mffrls",
+                   help="mass estimator: mffrls (forgetting + Huber, default) or plain rls (the paper's baseline)")
+    p.add_argument("--load", type=_number(float, 0.0, 5000.0, what=" kg"), metavar="KG",
+                   help="payload, 0..5000 kg (default per scenario)")
+    p.add_argument("--mu", type=_number(float, 0.0, 1.2, low_open=True), help="road friction coefficient, (0, 1.2] "
+                                                                          "(default per scenario)")
+    p.add_argument("--speed", type=_number(float, 0.0, 150.0, low_open=True, what=" km/h"), metavar="KMH",
+                   help="target speed, (0, 150] km/h (default per scenario)")
+    p.add_argument("--delay-ms", type=_number(float, 0.0, 500.0, what=" ms"), default=60.0, metavar="MS",
+                   help="plant actuator dead time (default 60); the controller keeps steering.delay_propagation_s "
+                        "of the vehicle file")
     p.add_argument("--shape", choices=["iso", "falcone"], default="iso", help="dlc reference path")
-    p.add_argument("--outliers", type=float, default=0.01, metavar="P",
+    p.add_argument("--outliers", type=_number(float, 0.0, 1.0), default=0.01, metavar="P",
                    help="probability of a gross outlier per sample on accel and torque (default 0.01)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_number(int, 0), default=0, help="random seed of sensors and outliers (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
     p.add_argument("--plot", metavar="DIR", help="write figures (and for 'all' the table) to DIR")
     p.set_defaults(func=_cmd_sim)
@@ -268,8 +335,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import logging
     args = build_parser().parse_args(argv)
     try:
+        level = log_level(args)
+        if level is not None:
+            logging.getLogger("pathtrackd").setLevel(level)
         return args.func(args)
     except ConfigError as err:
         print(f"pathtrackd: config error: {err}", file=sys.stderr)

@@ -16,12 +16,13 @@ TOML is taken as a string.
 from __future__ import annotations
 
 import os
-import stat
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal, Mapping
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from pathtrackd.drivers.regular_file import NotRegularFile, read_regular_file
 
 ENV_PREFIX = "PATHTRACKD_"
 
@@ -326,27 +327,6 @@ class Config(_Section):
 MAX_CONFIG_BYTES = 1024 * 1024
 
 
-class NotRegularFile(OSError):
-    """A path that names a FIFO, a device or a directory, or a file over the size limit."""
-
-
-def read_regular_file(path: str | Path, max_bytes: int) -> bytes:
-    """The bytes of a regular file of at most ``max_bytes``. Opened non-blocking and checked
-    by fstat of what was opened, so a FIFO never blocks and /dev/zero is never read."""
-    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise NotRegularFile("not a regular file")
-        if st.st_size > max_bytes:
-            raise NotRegularFile(f"larger than {max_bytes} bytes")
-        with os.fdopen(fd, "rb", closefd=False) as fh:
-            data = fh.read(max_bytes + 1)
-    finally:
-        os.close(fd)
-    if len(data) > max_bytes:
-        raise NotRegularFile(f"larger than {max_bytes} bytes")
-    return data
 
 
 def _parse_env_value(text: str, annotation: Any = None) -> Any:
@@ -424,6 +404,19 @@ def load_config(path: str | Path | None, environ: Mapping[str, str] | None = Non
         except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
             raise ConfigError(f"{p}: not valid TOML ({err})") from None
     return config_from_dict(data, environ)
+
+
+def vehicle_keys_left_to_defaults(path: str | Path) -> list[str]:
+    """The ``[vehicle]`` keys a file does not set, so that they come from the built-in EV18
+    defaults (``id`` aside: it names the vehicle, it is not a physical parameter)."""
+    data = tomllib.loads(read_regular_file(Path(path), MAX_CONFIG_BYTES).decode("utf-8"))
+    given = set(data.get("vehicle", {})) if isinstance(data.get("vehicle", {}), dict) else set()
+    return [k for k in VehicleConfig.model_fields if k != "id" and k not in given]
+
+
+def config_json_schema() -> dict:
+    """The JSON Schema of a vehicle file (for editors and CI)."""
+    return Config.model_json_schema()
 
 
 def dump_toml(cfg: Config) -> str:

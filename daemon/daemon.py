@@ -11,10 +11,10 @@ import logging
 import signal
 import sys
 
-from drivers.can_codec import load_dbc
-from drivers.chassis_can import BusUnavailable, ChassisCan, open_bus
-from drivers.state_file import StateWriter, load_state
-from drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
+from pathtrackd.drivers.can_codec import load_dbc
+from pathtrackd.drivers.chassis_can import BusUnavailable, ChassisCan, open_bus
+from pathtrackd.drivers.state_file import StateWriter, load_state
+from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
 
 from .config import Config
 from .loop import ControlLoop
@@ -28,7 +28,8 @@ def _fail(what: str) -> int:
     return 2
 
 
-def run_daemon(cfg: Config) -> int:
+def run_daemon(cfg: Config, warnings: list[str] = ()) -> int:
+    """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line)."""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
     try:
         db = load_dbc(cfg.can.dbc_file)
@@ -45,7 +46,7 @@ def run_daemon(cfg: Config) -> int:
         return _fail(str(err))
     ready = []
     try:
-        return _run(cfg, db, bus, session, ready)
+        return _run(cfg, db, bus, session, ready, warnings)
     except Exception as err:                  # past the resources: close them, never a hang
         log.exception("%s", "internal error" if ready else "start-up failed")
         for close in (bus.shutdown, session.close):
@@ -60,7 +61,7 @@ def run_daemon(cfg: Config) -> int:
         return _fail(f"start-up failed: {what}")
 
 
-def _run(cfg: Config, db, bus, session, ready: list) -> int:
+def _run(cfg: Config, db, bus, session, ready: list, warnings=()) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
@@ -96,6 +97,8 @@ def _run(cfg: Config, db, bus, session, ready: list) -> int:
     log.info("ready: can %s/%s, zenoh %s %s, namespace %s, zenoh config file %s", cfg.can.interface,
              cfg.can.channel, cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace,
              cfg.zenoh.config_file or "none (no access control)")
+    for text in warnings:
+        log.warning("%s", text)
     notifier.ready(f"controlling {cfg.vehicle.id}")
     ready.append(True)
     at_start = process_figures()

@@ -20,8 +20,8 @@ from .config import Config
 from .core.tracker import PathTracker
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, ModeInputs, ModeMachine
 from .realtime import process_figures
-from drivers.can_codec import INPUT_FRAMES
-from drivers.state_file import state_record
+from pathtrackd.drivers.can_codec import INPUT_FRAMES
+from pathtrackd.drivers.state_file import state_record
 
 log = logging.getLogger("pathtrackd")
 
@@ -299,9 +299,9 @@ class ControlLoop:
         costs (lazy imports, caches, solver set-up) are not paid in the first real cycles.
         Uses throwaway objects: counters, estimate and mode are untouched."""
         import json
-        from drivers.can_codec import INPUT_FRAMES as names, E2ECodec, FrameSyncing
-        from drivers.chassis_can import ChassisInputs
-        from drivers.path_message import parse_path, path_to_message
+        from pathtrackd.drivers.can_codec import INPUT_FRAMES as names, E2ECodec, FrameSyncing
+        from pathtrackd.drivers.chassis_can import ChassisInputs
+        from pathtrackd.drivers.path_message import parse_path, path_to_message
         db = self.can.codec.db
         tx, rx = E2ECodec(db, rx=(), tx=names), E2ECodec(db, rx=names, tx=("STEER_COMMAND",))
         inputs = ChassisInputs(1.0)

@@ -50,7 +50,7 @@ class FrameSyncing(FrameRejected):
 
 def shipped_dbc() -> Path:
     """The DBC installed with pathtrackd (``config/pathtrackd.dbc``)."""
-    return Path(str(importlib.resources.files("pathtrackd_config").joinpath("pathtrackd.dbc")))
+    return Path(str(importlib.resources.files("pathtrackd.config").joinpath("pathtrackd.dbc")))
 
 
 def load_dbc(path: str | Path | None = None):

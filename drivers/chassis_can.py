@@ -13,7 +13,7 @@ import time
 
 import can
 
-from daemon.core.types import ChassisState
+from pathtrackd.daemon.core.types import ChassisState
 
 from .can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
 
@@ -27,6 +27,22 @@ FAULT_BITS = {"input_timeout": 0, "e2e_errors": 1, "path_invalid": 2, "solver_fa
 
 class BusUnavailable(RuntimeError):
     """The configured CAN interface cannot be opened."""
+
+
+def parse_can_options(items: list[str]) -> dict:
+    """``KEY=VALUE`` pairs for can.Bus; VALUE parsed as a TOML value (``43113``, ``true``), else a
+    string. Raises ValueError naming the item without ``=``."""
+    import tomllib
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{item!r}: expected KEY=VALUE")
+        try:
+            out[key] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            out[key] = value
+    return out
 
 
 def open_bus(interface: str, channel: str, options: dict | None = None) -> can.BusABC:

@@ -4,7 +4,7 @@ A message is accepted whole or rejected whole with one reason token (for the
 ``rejected_paths`` counters): ``too_large``, ``not_json``, ``schema``, ``fields``
 (the envelope's pydantic validation, or a point field that is missing, not a number,
 not finite or out of range), ``partial_fields`` (heading, curvature or speed on some
-points only), or a geometry reason of :class:`daemon.core.path.PathError`. Around the
+points only), or a geometry reason of :class:`pathtrackd.daemon.core.path.PathError`. Around the
 validation the link counts ``superseded`` (a newer message arrived while it waited, see
 drivers/path_worker.py), ``parser_crash`` (the worker died holding it) and
 ``repeated_seq``.
@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator
 
-from daemon.core.path import MAX_CURVATURE_1PM, MAX_POINTS, MIN_POINTS, PathError, ReferencePath
+from pathtrackd.daemon.core.path import MAX_CURVATURE_1PM, MAX_POINTS, MIN_POINTS, PathError, ReferencePath
 
 SCHEMA = "pathtrack.path/1"
 

@@ -4,7 +4,7 @@
 (about 0.9 us per point here: 18 ms for 20,000 points), and no switch interval can
 interrupt it. Here the Zenoh thread only hands the raw bytes to a child process over a
 pipe; the child validates (``parse_path``) and sends back the ready
-:class:`~daemon.core.path.ReferencePath`, whose unpickling costs the parent ~70 us for
+:class:`~pathtrackd.daemon.core.path.ReferencePath`, whose unpickling costs the parent ~70 us for
 3,000 points. Each result comes back with the arrival time the parent stamped.
 
 Newest wins (INTERFACES.md §2): the child holds one message at a time and one more waits
@@ -116,6 +116,11 @@ class PathWorker:
     @property
     def pid(self) -> int | None:
         return self._proc.pid
+
+    @property
+    def in_flight(self) -> int:
+        """Messages sent to the child and not yet answered (0 or 1)."""
+        return len(self._in_flight)
 
     def submit(self, payload: bytes, arrival: float) -> None:
         """Hand one payload over (called on Zenoh's thread; never blocks on the pipe). An older

@@ -18,7 +18,7 @@ import threading
 import time
 from pathlib import Path
 
-from daemon.config import NotRegularFile, read_regular_file
+from .regular_file import NotRegularFile, read_regular_file
 
 SCHEMA = "pathtrack.state/1"
 MAX_STATE_BYTES = 64 * 1024         # a record is a few hundred bytes

@@ -1,7 +1,7 @@
 """Zenoh side of the daemon: path in, telemetry out, liveliness token (INTERFACES.md §2).
 
 The subscriber callback runs on Zenoh's thread. With ``path_parser = "process"`` (the
-default) it passes the raw payload to a :class:`~drivers.path_worker.PathWorker`
+default) it passes the raw payload to a :class:`~pathtrackd.drivers.path_worker.PathWorker`
 process, which validates it away from the loop's interpreter; with ``"thread"`` it
 validates there and then. Either way a ready :class:`ReferencePath` is handed over
 through a one-slot mailbox (a swap under a lock held for microseconds), so the control
@@ -30,7 +30,7 @@ def resolve_config_file(name: str) -> Path:
     """A Zenoh config file: a path, or a bare name (no '/') among the files shipped in ``config/``."""
     if "/" in name:
         return Path(name)
-    return Path(str(importlib.resources.files("pathtrackd_config").joinpath(name)))
+    return Path(str(importlib.resources.files("pathtrackd.config").joinpath(name)))
 
 
 # Zenoh's own receive limit sits this far above path_max_bytes: a path payload at the limit

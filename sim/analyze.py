@@ -3,12 +3,12 @@
 The loop of one control period, linearised about straight driving (e = 0, kappa = 0):
 
 - the plant: a linear single track with the PLANT's axle stiffness (config x scale, load
-  dependent as in :func:`sim.plant.axle_stiffness`), mass, yaw inertia and geometry,
+  dependent as in :func:`pathtrackd.sim.plant.axle_stiffness`), mass, yaw inertia and geometry,
   states [e_d, v_y, e_phi, r], plus the actuator: dead time of whole periods, then a
   first-order lag, in road-wheel angle of the plant's steering ratio; discretised
   exactly (zero-order hold of the target over a period, matrix exponential);
 - the controller's own objects, probed as linear maps: the error-state filter
-  (:class:`daemon.core.error_filter.ErrorStateFilter`, its covariance run to steady
+  (:class:`pathtrackd.daemon.core.error_filter.ErrorStateFilter`, its covariance run to steady
   state at this speed), the delay propagation through the pending decisions
   (:meth:`ErrorModel.propagate`), the unconstrained MPC gain (the QP's minimiser, first
   move; or LQR's gain) and the steering-delay compensator (K_a, K_b).
@@ -27,12 +27,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.config import Config
-from daemon.core.error_filter import ErrorStateFilter
-from daemon.core.lqr import LqrController
-from daemon.core.model import NX, NXI, ErrorModel, LateralParams
-from daemon.core.mpc import Bounds, MpcController
-from daemon.core.types import TrackingErrors
+from pathtrackd.daemon.config import Config
+from pathtrackd.daemon.core.error_filter import ErrorStateFilter
+from pathtrackd.daemon.core.lqr import LqrController
+from pathtrackd.daemon.core.model import NX, NXI, ErrorModel, LateralParams
+from pathtrackd.daemon.core.mpc import Bounds, MpcController
+from pathtrackd.daemon.core.types import TrackingErrors
 
 from .plant import PlantParams, axle_stiffness
 

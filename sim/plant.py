@@ -177,7 +177,7 @@ def _sprung_cg_height(vehicle, mass_kg: float) -> float:
 def plant_params(vehicle, load_kg: float, mu: float, actuator: ActuatorParams | None = None,
                  grade_rad: float = 0.0, drive_ratio: float = 9.5, max_motor_torque_nm: float = 900.0,
                  scale: dict[str, float] | None = None) -> PlantParams:
-    """The plant for a :class:`daemon.config.VehicleConfig` carrying ``load_kg`` on a road of ``mu``.
+    """The plant for a :class:`pathtrackd.daemon.config.VehicleConfig` carrying ``load_kg`` on a road of ``mu``.
 
     ``scale`` multiplies named parameters (:data:`PLANT_SCALES`), so the truth can differ
     from the file the controller is configured with."""

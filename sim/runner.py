@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from daemon.config import Config, config_from_dict, load_config
-from daemon.core.path import PathProjector
-from daemon.core.tracker import PathTracker
+from pathtrackd.daemon.config import Config, config_from_dict, load_config
+from pathtrackd.daemon.core.path import PathProjector
+from pathtrackd.daemon.core.tracker import PathTracker
 
 from .driver import SpeedDriver
 from .plant import ActuatorParams, PlantState, VehiclePlant, linear_understeer_gradient, plant_params

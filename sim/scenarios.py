@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from daemon.core.path import ReferencePath
+from pathtrackd.daemon.core.path import ReferencePath
 
 from .driver import SpeedProfile
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.core.types import ChassisState
+from pathtrackd.daemon.core.types import ChassisState
 
 # CAN resolution per signal (INTERFACES.md §1)
 QUANT = {

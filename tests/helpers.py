@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from daemon.core.types import ChassisState
+from pathtrackd.daemon.core.types import ChassisState
 
 G = 9.80665
 

@@ -5,7 +5,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.can_codec import FrameSyncing, INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc, profile2_crc
+from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc, profile2_crc
 
 DB = load_dbc()
 
@@ -163,8 +163,8 @@ def test_table_crc_equals_cantools_profile2(payload, data_id):
     (lambda t: t.replace("BO_ 272 CHASSIS_MOTION: 8", "BO_ 272 CHASSIS_MOTION: 4"), "CHASSIS_MOTION"),
 ])
 def test_a_bad_dbc_is_one_line_and_exit_2(tmp_path, edit, reason):
-    from daemon.cli import main
-    from drivers.can_codec import load_dbc, shipped_dbc
+    from pathtrackd.daemon.cli import main
+    from pathtrackd.drivers.can_codec import load_dbc, shipped_dbc
     bad = tmp_path / "bad.dbc"
     bad.write_text(edit(shipped_dbc().read_text()))
     with pytest.raises(ValueError, match=reason) as info:

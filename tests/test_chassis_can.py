@@ -8,9 +8,9 @@ decoded; an error frame is counted as `bus_error`.
 import can
 import pytest
 
-from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
-from drivers.chassis_can import ChassisCan
-from drivers.virtual_vehicle import chassis_frames
+from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
+from pathtrackd.drivers.chassis_can import ChassisCan
+from pathtrackd.sim.virtual_vehicle import chassis_frames
 from helpers import chassis
 
 DB = load_dbc()

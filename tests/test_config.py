@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from daemon.cli import main
-from daemon.config import Config, ConfigError, config_from_dict, dump_toml, load_config
+from pathtrackd.daemon.cli import main
+from pathtrackd.daemon.config import Config, ConfigError, config_from_dict, dump_toml, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((ROOT / "config").glob("*.toml"))
@@ -79,7 +79,7 @@ def test_bad_values_name_the_key(data, message):
 
 
 def cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "daemon.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", *args], capture_output=True, text=True,
                           cwd=ROOT, env=env, timeout=60)
 
 
@@ -158,7 +158,7 @@ def test_cpu_affinity_out_of_range_is_refused(cpus):
 def test_a_cpu_this_machine_lacks_is_logged_not_raised():
     import os
 
-    from daemon.realtime import apply_realtime
+    from pathtrackd.daemon.realtime import apply_realtime
     import sys
     before, interval = os.sched_getaffinity(0), sys.getswitchinterval()
     try:

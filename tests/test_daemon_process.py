@@ -12,7 +12,7 @@ from pathlib import Path
 from helpers import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-EXE = [sys.executable, "-m", "daemon.cli"]
+EXE = [sys.executable, "-m", "pathtrackd.daemon.cli"]
 
 
 def write_config(tmp_path, **sections):
@@ -54,6 +54,9 @@ def test_ready_watchdog_stopping_and_clean_exit(tmp_path):
     assert got[0] == "READY=1" and got.count("WATCHDOG=1") >= 5 and got[-1] == "STOPPING=1"
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["mode"] == "INIT" and summary["cycles"] > 0        # no chassis on this bus: never leaves INIT
+    # this file has no [vehicle]: the daemon says so once, after start-up succeeded
+    warned = [line for line in err.splitlines() if "vehicle parameters to the built-in EV18 defaults" in line]
+    assert len(warned) == 1 and "cornering_stiffness_front_npr" in warned[0]
 
 
 def test_unusable_can_interface_exits_2_before_any_frame(tmp_path):
@@ -92,8 +95,8 @@ def test_a_start_up_failure_past_the_resources_exits_2_and_does_not_hang(tmp_pat
     patching apply_realtime to raise (a mock, said so: no config can reach it any more)."""
     import threading
 
-    import daemon.daemon as d
-    from daemon.config import load_config
+    import pathtrackd.daemon.daemon as d
+    from pathtrackd.daemon.config import load_config
     cfg = load_config(write_config(tmp_path, can={"interface": "virtual", "channel": f"startup-{free_port()}"},
                                    zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast_scouting": False},
                                    daemon={"rt_priority": 0, "lock_memory": False}), environ={})

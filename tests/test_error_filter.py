@@ -11,15 +11,15 @@ import math
 import numpy as np
 import pytest
 
-from daemon.config import Config, ErrorFilterConfig
-from daemon.core.error_filter import ErrorStateFilter
-from daemon.core.path import PathProjector
-from daemon.core.tracker import PathTracker
-from daemon.core.types import TrackingErrors
-from sim.driver import SpeedDriver
-from sim.plant import PlantState, VehiclePlant, plant_params
-from sim.scenarios import make_scenario
-from sim.sensors import Sensors, sensor_params
+from pathtrackd.daemon.config import Config, ErrorFilterConfig
+from pathtrackd.daemon.core.error_filter import ErrorStateFilter
+from pathtrackd.daemon.core.path import PathProjector
+from pathtrackd.daemon.core.tracker import PathTracker
+from pathtrackd.daemon.core.types import TrackingErrors
+from pathtrackd.sim.driver import SpeedDriver
+from pathtrackd.sim.plant import PlantState, VehiclePlant, plant_params
+from pathtrackd.sim.scenarios import make_scenario
+from pathtrackd.sim.sensors import Sensors, sensor_params
 
 
 def drive(scenario="dlc", seed=0, scale=None, seconds=None):
@@ -117,7 +117,7 @@ def test_kinematics_predict_the_lateral_velocity_and_the_bias():
 
 
 def test_tracker_without_filter_keeps_the_steady_state_lateral_velocity():
-    from daemon.config import config_from_dict
+    from pathtrackd.daemon.config import config_from_dict
     t = PathTracker(config_from_dict({"error_filter": {"enabled": False}}, environ={}))
     assert t.error_filter is None
 
@@ -134,7 +134,7 @@ def test_non_finite_measurements_and_inputs_are_skipped_not_kept():
     # through the tracker: the QP gets finite errors and solves
     t = PathTracker(Config())
     from helpers import chassis, straight_then_arc
-    from daemon.core.path import ReferencePath
+    from pathtrackd.daemon.core.path import ReferencePath
     t.set_path(ReferencePath(*straight_then_arc()))
     t.engage(chassis(pos_y_m=0.3))
     t.step(chassis(pos_y_m=0.3))

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from daemon.config import Config, EstimatorConfig
-from daemon.core.estimator import MassEstimator
+from pathtrackd.daemon.config import Config, EstimatorConfig
+from pathtrackd.daemon.core.estimator import MassEstimator
 from helpers import chassis, longitudinal_drive
 
 VEH = Config().vehicle
@@ -121,8 +121,8 @@ def test_one_sample_moves_the_estimate_by_at_most_max_step():
 
 
 def test_confidence_and_the_mass_the_tracker_uses():
-    from daemon.config import config_from_dict
-    from daemon.core.tracker import PathTracker
+    from pathtrackd.daemon.config import config_from_dict
+    from pathtrackd.daemon.core.tracker import PathTracker
     t = PathTracker(config_from_dict({}, environ={}))
     assert not t.estimator.confident and t.mass_used_kg == t.cfg.control.nominal_mass_kg
     for s in longitudinal_drive(VEH, 4030.0, seconds=0.15):

@@ -7,9 +7,9 @@ import string
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from daemon.config import ConfigError, config_from_dict, load_config
-from drivers.can_codec import INPUT_FRAMES, REJECT_REASONS, E2ECodec, FrameRejected, load_dbc
-from drivers.path_message import PathRejected, parse_path
+from pathtrackd.daemon.config import ConfigError, config_from_dict, load_config
+from pathtrackd.drivers.can_codec import INPUT_FRAMES, REJECT_REASONS, E2ECodec, FrameRejected, load_dbc
+from pathtrackd.drivers.path_message import PathRejected, parse_path
 
 DB = load_dbc()
 IDS = [DB.get_message_by_name(n).frame_id for n in INPUT_FRAMES] + [0x200, 0x210, 0x7FF, 0x000]

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from daemon.config import Config, GateConfig, SteeringConfig
-from daemon.core.compensator import SteerCompensator
-from daemon.core.gate import OutputGate
-from daemon.core.limiter import RolloverLimiter, load_transfer_ratio, sprung_cg_height
+from pathtrackd.daemon.config import Config, GateConfig, SteeringConfig
+from pathtrackd.daemon.core.compensator import SteerCompensator
+from pathtrackd.daemon.core.gate import OutputGate
+from pathtrackd.daemon.core.limiter import RolloverLimiter, load_transfer_ratio, sprung_cg_height
 
 VEH = Config().vehicle
 LIM = RolloverLimiter(VEH, 0.7)

@@ -11,16 +11,16 @@ import can
 import pytest
 import zenoh
 
-from daemon.config import config_from_dict
-from daemon.loop import ControlLoop
-from daemon.modes import ACTIVE, DEGRADED, FAULT, STANDBY
-from daemon.realtime import Notifier
-from drivers.can_codec import FrameRejected, FrameSyncing, E2ECodec, load_dbc
-from drivers.chassis_can import ChassisCan
-from drivers.path_message import path_to_message
-from drivers.path_publisher import PathPublisher
-from drivers.virtual_vehicle import FaultPlan, VirtualVehicle
-from drivers.zenoh_link import ZenohLink, zenoh_config
+from pathtrackd.daemon.config import config_from_dict
+from pathtrackd.daemon.loop import ControlLoop
+from pathtrackd.daemon.modes import ACTIVE, DEGRADED, FAULT, STANDBY
+from pathtrackd.daemon.realtime import Notifier
+from pathtrackd.drivers.can_codec import FrameRejected, FrameSyncing, E2ECodec, load_dbc
+from pathtrackd.drivers.chassis_can import ChassisCan
+from pathtrackd.drivers.path_message import path_to_message
+from pathtrackd.sim.path_publisher import PathPublisher
+from pathtrackd.sim.virtual_vehicle import FaultPlan, VirtualVehicle
+from pathtrackd.drivers.zenoh_link import ZenohLink, zenoh_config
 from helpers import free_port
 
 DB = load_dbc()
@@ -346,7 +346,7 @@ def test_a_stalled_loop_degrades_at_once_and_sends_no_burst(h):
 def test_run_rephases_after_a_late_wake_up():
     """ControlLoop.run on a clock that jumps 300 ms once: one late cycle, counted as missed
     deadlines, then the next cycle a full period later (no catch-up burst)."""
-    from daemon.loop import ControlLoop
+    from pathtrackd.daemon.loop import ControlLoop
 
     class Clock:
         t = 0.0
@@ -371,7 +371,7 @@ def test_run_rephases_after_a_late_wake_up():
     def sleep(d):                                    # the third sleep is frozen for 309.4 ms more
         sleeps.append(d)
         clock.t += d + (0.3094 if len(sleeps) == 3 else 0.0)
-    import daemon.loop as loop_mod
+    import pathtrackd.daemon.loop as loop_mod
     real_sleep = loop_mod.time.sleep
     loop_mod.time.sleep = sleep
     try:
@@ -385,7 +385,7 @@ def test_run_rephases_after_a_late_wake_up():
 def test_cycle_stats_count_send_gaps_and_take_their_percentiles():
     """The send-interval figures the HIL tests judge the period by: every interval over 20, 50
     and 100 ms counted since start, percentiles over the window (hand-derived case)."""
-    from daemon.loop import CycleStats
+    from pathtrackd.daemon.loop import CycleStats
     stats = CycleStats(size=1000)
     for k in range(1000):
         stats.add(0.001, 0.0)

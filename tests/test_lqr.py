@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from scipy.linalg import solve_discrete_are
 
-from daemon.config import Config
-from daemon.core.lqr import LqrController, lqr_gain, solve_dare
-from daemon.core.model import ErrorModel, LateralParams
-from daemon.core.mpc import Bounds
+from pathtrackd.daemon.config import Config
+from pathtrackd.daemon.core.lqr import LqrController, lqr_gain, solve_dare
+from pathtrackd.daemon.core.model import ErrorModel, LateralParams
+from pathtrackd.daemon.core.mpc import Bounds
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.signal import cont2discrete, dlsim
 
-from daemon.config import Config
-from daemon.core.model import (ErrorModel, LateralParams, continuous_error_model, power_sequence,
+from pathtrackd.daemon.config import Config
+from pathtrackd.daemon.core.model import (ErrorModel, LateralParams, continuous_error_model, power_sequence,
                                steady_state_cornering, steady_state_lateral_velocity)
 
 PARAMS = LateralParams.from_vehicle(Config().vehicle)

@@ -2,8 +2,8 @@
 
 import pytest
 
-from daemon.config import ModesConfig
-from daemon.modes import ACTIVE, DEGRADED, FAULT, INIT, STANDBY, ModeInputs, ModeMachine
+from pathtrackd.daemon.config import ModesConfig
+from pathtrackd.daemon.modes import ACTIVE, DEGRADED, FAULT, INIT, STANDBY, ModeInputs, ModeMachine
 
 
 def good(now, **kw):

@@ -5,9 +5,9 @@ import osqp
 import pytest
 from scipy import sparse
 
-from daemon.config import Config, MpcConfig
-from daemon.core.model import NXI, ErrorModel, LateralParams
-from daemon.core.mpc import Bounds, MpcController, Prediction
+from pathtrackd.daemon.config import Config, MpcConfig
+from pathtrackd.daemon.core.model import NXI, ErrorModel, LateralParams
+from pathtrackd.daemon.core.mpc import Bounds, MpcController, Prediction
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)

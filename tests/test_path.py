@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from daemon.core.path import PathError, PathProjector, ReferencePath, wrap_angle
+from pathtrackd.daemon.core.path import PathError, PathProjector, ReferencePath, wrap_angle
 from helpers import straight_then_arc
 
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from drivers.path_message import PathRejected, parse_path, path_to_message
+from pathtrackd.drivers.path_message import PathRejected, parse_path, path_to_message
 
 MAX = 2 * 1024 * 1024
 

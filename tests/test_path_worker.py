@@ -8,8 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from drivers.path_message import path_to_message
-from drivers.path_worker import PathWorker
+from pathtrackd.drivers.path_message import path_to_message
+from pathtrackd.drivers.path_worker import PathWorker
 
 X = np.arange(50) * 0.5
 Y = np.zeros(50)
@@ -113,6 +113,10 @@ def test_a_message_in_flight_when_the_child_dies_is_counted_as_parser_crash(answ
     w, got = answered_once
     os.kill(w.pid, signal.SIGSTOP)                              # it cannot answer ...
     w.submit(path_to_message(X, Y, 2, 0.0), 5.0)
+    deadline = time.monotonic() + 20                            # (the dispatcher hands it over)
+    while w.in_flight == 0 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert w.in_flight == 1
     os.kill(w.pid, signal.SIGKILL)                              # ... and dies holding the message
     items = got.wait(2)
     assert items[1] == (("rejected", "parser_crash"), 5.0)
@@ -145,8 +149,8 @@ def test_an_oversized_payload_is_refused_by_its_length_before_it_is_copied():
     """The Zenoh callback's sample is stood in for (a mock, said so): its payload has a length
     but copying it raises, so the test fails if the link copies before it checks."""
 
-    from daemon.config import ZenohConfig
-    from drivers.zenoh_link import ZenohLink, open_session
+    from pathtrackd.daemon.config import ZenohConfig
+    from pathtrackd.drivers.zenoh_link import ZenohLink, open_session
     from helpers import free_port
 
     class Payload:
@@ -197,8 +201,8 @@ def test_oversized_puts_from_another_process_zenoh_drops_one_the_length_check_th
     import subprocess
     import sys
 
-    from daemon.config import ZenohConfig
-    from drivers.zenoh_link import ZenohLink, open_session
+    from pathtrackd.daemon.config import ZenohConfig
+    from pathtrackd.drivers.zenoh_link import ZenohLink, open_session
     from helpers import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

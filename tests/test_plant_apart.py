@@ -5,11 +5,11 @@ from pathlib import Path
 
 import pytest
 
-from daemon.config import Config
-from daemon.cli import main
-from sim.plant import PLANT_SCALES, ActuatorParams, linear_understeer_gradient, parse_plant_scale, plant_params
-from sim.runner import RunOptions, plant_for
-from sim.sensors import SENSOR_PROFILES, sensor_params
+from pathtrackd.daemon.config import Config
+from pathtrackd.daemon.cli import main
+from pathtrackd.sim.plant import PLANT_SCALES, ActuatorParams, linear_understeer_gradient, parse_plant_scale, plant_params
+from pathtrackd.sim.runner import RunOptions, plant_for
+from pathtrackd.sim.sensors import SENSOR_PROFILES, sensor_params
 
 ROOT = Path(__file__).resolve().parents[1]
 VEH = Config().vehicle
@@ -19,7 +19,7 @@ def test_plant_imports_nothing_of_the_controller():
     tree = ast.parse((ROOT / "sim" / "plant.py").read_text())
     imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-    assert not [m for m in imported if m.startswith("daemon")], imported
+    assert not [m for m in imported if m.startswith(("pathtrackd.daemon", "daemon", ".."))], imported
 
 
 def test_each_scale_moves_its_parameter_only():
@@ -59,7 +59,7 @@ def test_plant_file_and_scale_reach_the_truth_not_the_controller(tmp_path):
     van = ROOT / "config" / "euro_van.toml"
     opts = RunOptions("straight", plant_file=str(van), plant_scale={"rear_stiffness": 0.5})
     p = plant_for(opts, Config(), 0.0, 1.0, 0.01)
-    from daemon.config import load_config
+    from pathtrackd.daemon.config import load_config
     v = load_config(van, environ={}).vehicle
     assert p.mass_kg == v.mass_unladen_kg and p.ca_rear_npr == 0.5 * v.cornering_stiffness_rear_npr
     bad = tmp_path / "bad.toml"
@@ -79,7 +79,7 @@ def test_field_profile_is_noisier_and_jumps():
 def test_virtual_vehicle_takes_the_plant_scale_and_sensor_profile():
     import can
 
-    from drivers.virtual_vehicle import VirtualVehicle
+    from pathtrackd.sim.virtual_vehicle import VirtualVehicle
     bus = can.Bus(interface="virtual", channel="plant-apart")
     try:
         vv = VirtualVehicle(Config(), bus, "straight", plant_scale={"front_stiffness": 1.2, "rear_stiffness": 0.7},

@@ -8,7 +8,7 @@ targets; the full matrix and its table are in the README.
 
 import pytest
 
-from sim import robustness as rb
+from pathtrackd.sim import robustness as rb
 
 SUBSET_PLANTS = (rb.NOMINAL, (1.2, 0.7), (1.4, 0.6))
 
@@ -62,7 +62,7 @@ def test_summary_and_table_name_every_controller_and_target(rows):
 def test_oscillation_detector_on_hand_made_signals():
     import numpy as np
 
-    from sim.runner import oscillation
+    from pathtrackd.sim.runner import oscillation
     t = np.arange(0.0, 30.0, 0.01)
     rng = np.random.default_rng(0)
     assert oscillation(t, 0.05 * np.sin(2 * np.pi * 1.0 * t))                        # sustained, 1 Hz

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import sim.runner as runner
-from daemon.config import Config
-from daemon.core.types import SteerCommand
-from sim.plant import ActuatorParams, PlantState, VehiclePlant, plant_params
-from sim.runner import RunOptions, mass_converged_time, run
-from sim.scenarios import ISO_SECTIONS, dlc_scenario, falcone_offset, iso3888_lanes, iso3888_offset
+import pathtrackd.sim.runner as runner
+from pathtrackd.daemon.config import Config
+from pathtrackd.daemon.core.types import SteerCommand
+from pathtrackd.sim.plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from pathtrackd.sim.runner import RunOptions, mass_converged_time, run
+from pathtrackd.sim.scenarios import ISO_SECTIONS, dlc_scenario, falcone_offset, iso3888_lanes, iso3888_offset
 
 VEH = Config().vehicle
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,7 +50,7 @@ def test_steady_circle_matches_linear_theory_at_small_lateral_accel():
     plant = VehiclePlant(pp, state=PlantState(vx=10.0))
     sw = 0.4                                           # 0.018 rad at the road wheel
     s = drive(plant, 8.0, sw=sw, torque=40.0)
-    from daemon.core.model import LateralParams
+    from pathtrackd.daemon.core.model import LateralParams
     lp = LateralParams.from_vehicle(VEH)
     delta = sw / VEH.steering_ratio
     expected = s.vx * delta / (lp.wheelbase_m + lp.understeer_gradient(pp.mass_kg) * s.vx ** 2)
@@ -150,7 +150,7 @@ def test_mass_scenario_mffrls_beats_rls_with_outliers():
 
 
 def test_cli_sim_json_prints_only_json():
-    out = subprocess.run([sys.executable, "-m", "daemon.cli", "sim", "roundabout", "--json", "--controller", "lqr",
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "sim", "roundabout", "--json", "--controller", "lqr",
                           "--load", "500", "--speed", "15"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)

@@ -10,13 +10,13 @@ import time
 import can
 import pytest
 
-from daemon.config import config_from_dict
-from daemon.loop import ControlLoop
-from daemon.modes import ACTIVE
-from daemon.realtime import Notifier
-from drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
-from drivers.chassis_can import ChassisCan, open_bus
-from drivers.virtual_vehicle import VirtualVehicle
+from pathtrackd.daemon.config import config_from_dict
+from pathtrackd.daemon.loop import ControlLoop
+from pathtrackd.daemon.modes import ACTIVE
+from pathtrackd.daemon.realtime import Notifier
+from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, load_dbc
+from pathtrackd.drivers.chassis_can import ChassisCan, open_bus
+from pathtrackd.sim.virtual_vehicle import VirtualVehicle
 
 VCAN = os.environ.get("PATHTRACKD_VCAN", "")
 pytestmark = pytest.mark.skipif(not VCAN, reason="no vcan interface (set PATHTRACKD_VCAN=vcan0)")

@@ -5,8 +5,8 @@ import os
 
 import pytest
 
-from daemon.config import Config
-from drivers.state_file import StateWriter, load_state, state_record, write_atomic
+from pathtrackd.daemon.config import Config
+from pathtrackd.drivers.state_file import StateWriter, load_state, state_record, write_atomic
 
 VEH = Config().vehicle
 
@@ -84,8 +84,8 @@ def test_state_file_that_is_not_a_regular_file_falls_back_at_once(tmp_path, kind
 
 
 def test_restored_variance_is_floored_so_the_estimator_is_not_frozen():
-    from daemon.config import EstimatorConfig
-    from daemon.core.estimator import MassEstimator
+    from pathtrackd.daemon.config import EstimatorConfig
+    from pathtrackd.daemon.core.estimator import MassEstimator
     import sys
     sys.path.insert(0, os.path.dirname(__file__))
     from helpers import longitudinal_drive

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from daemon.config import config_from_dict
-from daemon.core.model import LateralParams
-from daemon.core.path import ReferencePath
-from daemon.core.tracker import PathTracker
+from pathtrackd.daemon.config import config_from_dict
+from pathtrackd.daemon.core.model import LateralParams
+from pathtrackd.daemon.core.path import ReferencePath
+from pathtrackd.daemon.core.tracker import PathTracker
 from helpers import LinearSingleTrack, chassis, straight_then_arc
 
 

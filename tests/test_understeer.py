@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 
-from daemon.config import Config, EstimatorConfig
-from daemon.core.model import LateralParams
-from daemon.core.understeer import UndersteerEstimator
+from pathtrackd.daemon.config import Config, EstimatorConfig
+from pathtrackd.daemon.core.model import LateralParams
+from pathtrackd.daemon.core.understeer import UndersteerEstimator
 from helpers import chassis
 
 VEH = Config().vehicle

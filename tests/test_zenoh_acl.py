@@ -15,9 +15,9 @@ import time
 import pytest
 import zenoh
 
-from daemon.config import ZenohConfig
-from drivers.path_message import path_to_message
-from drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session, resolve_config_file, zenoh_config
+from pathtrackd.daemon.config import ZenohConfig
+from pathtrackd.drivers.path_message import path_to_message
+from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session, resolve_config_file, zenoh_config
 from helpers import free_port
 
 NS = "pathtrack/ev18"

@@ -27,7 +27,7 @@ class LateralParams:
 
     @classmethod
     def from_vehicle(cls, v) -> "LateralParams":
-        """From a :class:`daemon.config.VehicleConfig`."""
+        """From a :class:`pathtrackd.daemon.config.VehicleConfig`."""
         return cls(v.yaw_inertia_kgm2, v.cg_to_front_axle_m, v.cg_to_rear_axle_m,
                    2.0 * v.cornering_stiffness_front_npr, 2.0 * v.cornering_stiffness_rear_npr)
 

@@ -49,7 +49,7 @@ class Bounds:
 
 
 def piqp_settings(cfg) -> dict:
-    """PIQP settings (attribute name -> value) of an :class:`~daemon.config.MpcConfig`."""
+    """PIQP settings (attribute name -> value) of an :class:`~pathtrackd.daemon.config.MpcConfig`."""
     return {"max_iter": cfg.max_iterations, "eps_abs": cfg.eps_abs, "eps_rel": cfg.eps_rel,
             "preconditioner_iter": cfg.preconditioner_iter,
             "preconditioner_reuse_on_update": cfg.preconditioner_reuse}

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..config import Config
 from .compensator import SteerCompensator
 from .error_filter import ErrorStateFilter
 from .estimator import MassEstimator
@@ -25,6 +25,9 @@ from .mpc import Bounds, MpcController
 from .path import PathProjector, ReferencePath
 from .types import ChassisState, Diagnostics, SteerCommand, TrackingErrors
 from .understeer import UndersteerEstimator
+
+if TYPE_CHECKING:                    # the annotation only: the core never loads the config module
+    from ..config import Config
 
 
 class PathTracker:

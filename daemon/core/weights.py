@@ -1,6 +1,6 @@
 """Speed schedules of the lateral controllers' weights (shared by the MPC and LQR).
 
-Both take an :class:`~daemon.config.MpcConfig` and the speed (m/s) and return the factor
+Both take an :class:`~pathtrackd.daemon.config.MpcConfig` and the speed (m/s) and return the factor
 on the configured weight at that speed.
 """
 

@@ -67,11 +67,11 @@ def main():
         if daemon.poll() is not None:
             print(json.dumps({"error": "daemon exited", "stderr": daemon.stderr.read()[-2000:]}))
             return 1
-        publisher = subprocess.Popen([py, "-m", "drivers.path_publisher", "--scenario", args.scenario,
+        publisher = subprocess.Popen([py, "-m", "pathtrackd.sim.path_publisher", "--scenario", args.scenario,
                                       "--connect", f"tcp/127.0.0.1:{ZPORT}", "--rate", str(args.path_rate)],
                                      stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True)
-        vehicle_cmd = [py, "-m", "drivers.virtual_vehicle", "--scenario", args.scenario, "--interface", args.interface,
+        vehicle_cmd = [py, "-m", "pathtrackd.sim.virtual_vehicle", "--scenario", args.scenario, "--interface", args.interface,
                        "--channel", args.channel, *opts]
         if args.duration:
             vehicle_cmd += ["--duration", str(args.duration)]
@@ -142,7 +142,7 @@ def main():
 BIG_PUTTER = r"""
 import json, sys, time
 import numpy as np, zenoh
-from drivers.path_message import path_to_message
+from pathtrackd.drivers.path_message import path_to_message
 endpoint, key = sys.argv[1], sys.argv[2]
 conf = zenoh.Config()
 conf.insert_json5("connect/endpoints", json.dumps([endpoint]))

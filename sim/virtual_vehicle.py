@@ -5,7 +5,7 @@ and obeys STEER_COMMAND like the chassis does: it follows SteeringWheelAngleCmd 
 SteerRequest = 1 and a valid command arrived within 50 ms, and releases the actuator
 otherwise (the wheel holds where it is). The driver model follows the scenario's speed.
 
-Run as a process: ``python -m drivers.virtual_vehicle --scenario dlc --interface
+Run as a process: ``python -m pathtrackd.sim.virtual_vehicle --scenario dlc --interface
 udp_multicast --channel 239.74.163.2 --option port=43113 --duration 30``; it prints one
 JSON summary line (true tracking errors) when it ends.
 """
@@ -22,15 +22,15 @@ import time
 import can
 import numpy as np
 
-from daemon.config import Config, load_config
-from daemon.core.path import PathProjector
-from sim.driver import SpeedDriver
-from sim.plant import ActuatorParams, PlantState, VehiclePlant, parse_plant_scale, plant_params
-from sim.scenarios import make_scenario
-from sim.sensors import Sensors, sensor_params
+from pathtrackd.daemon.config import Config, load_config
+from pathtrackd.daemon.core.path import PathProjector
+from pathtrackd.sim.driver import SpeedDriver
+from pathtrackd.sim.plant import ActuatorParams, PlantState, VehiclePlant, parse_plant_scale, plant_params
+from pathtrackd.sim.scenarios import make_scenario
+from pathtrackd.sim.sensors import Sensors, sensor_params
 
-from .can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
-from .chassis_can import open_bus
+from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
+from pathtrackd.drivers.chassis_can import open_bus, parse_can_options
 
 COMMAND_TIMEOUT_S = 0.05
 UNKNOWN_ID = 0x6F0
@@ -92,8 +92,8 @@ class VirtualVehicle:
                  mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
                  outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk"):
         """``cfg`` is the vehicle file of the PLANT (its truth), which need not be the controller's;
-        ``plant_scale`` multiplies its parameters (:data:`sim.plant.PLANT_SCALES`), ``sensors``
-        names the sensor profile (:data:`sim.sensors.SENSOR_PROFILES`)."""
+        ``plant_scale`` multiplies its parameters (:data:`pathtrackd.sim.plant.PLANT_SCALES`), ``sensors``
+        names the sensor profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`)."""
         self.cfg = cfg
         self.plant_scale = dict(plant_scale or {})
         self.sensor_profile = sensors
@@ -244,7 +244,7 @@ class VirtualVehicle:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m drivers.virtual_vehicle", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m pathtrackd.sim.virtual_vehicle", description=__doc__.splitlines()[0])
     ap.add_argument("--config", "--plant", dest="config", help="the plant's vehicle TOML (default built-in)")
     ap.add_argument("--plant-scale", metavar="NAME=FACTOR,...", help="multiply plant parameters (sim.plant.PLANT_SCALES)")
     ap.add_argument("--sensors", choices=["rtk", "field"], default="rtk", help="sensor profile (default rtk)")
@@ -260,7 +260,6 @@ def main(argv=None) -> int:
                     help="hold at the start until the first STEER_COMMAND arrives (at most this long)")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
-    from daemon.cli import parse_can_options
     bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
     vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed,
                         plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors)

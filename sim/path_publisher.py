@@ -1,6 +1,6 @@
 """A planner stand-in: publishes a scenario's reference path on ``<ns>/plan/path`` at a fixed rate.
 
-``python -m drivers.path_publisher --scenario dlc --connect tcp/127.0.0.1:7447 --namespace pathtrack/ev18``
+``python -m pathtrackd.sim.path_publisher --scenario dlc --connect tcp/127.0.0.1:7447 --namespace pathtrack/ev18``
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import sys
 import threading
 import time
 
-from sim.scenarios import make_scenario
+from pathtrackd.sim.scenarios import make_scenario
 
-from .path_message import message_with_points, points_json
-from .zenoh_link import zenoh_config
+from pathtrackd.drivers.path_message import message_with_points, points_json
+from pathtrackd.drivers.zenoh_link import zenoh_config
 
 import zenoh
 
@@ -52,7 +52,7 @@ class PathPublisher:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m drivers.path_publisher", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m pathtrackd.sim.path_publisher", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass"])
     ap.add_argument("--namespace", default="pathtrack/ev18")
     ap.add_argument("--connect", action="append", default=[])

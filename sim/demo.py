@@ -20,15 +20,15 @@ import time
 import can
 import zenoh
 
-from drivers.can_codec import load_dbc
-from drivers.chassis_can import ChassisCan
-from drivers.path_publisher import PathPublisher
-from drivers.virtual_vehicle import VirtualVehicle
-from drivers.zenoh_link import ZenohLink, zenoh_config
+from pathtrackd.drivers.can_codec import load_dbc
+from pathtrackd.drivers.chassis_can import ChassisCan
+from pathtrackd.sim.path_publisher import PathPublisher
+from pathtrackd.sim.virtual_vehicle import VirtualVehicle
+from pathtrackd.drivers.zenoh_link import ZenohLink, zenoh_config
 
-from .config import config_from_dict
-from .loop import ControlLoop
-from .realtime import Notifier, share_gil_finely
+from pathtrackd.daemon.config import config_from_dict
+from pathtrackd.daemon.loop import ControlLoop
+from pathtrackd.daemon.realtime import Notifier, share_gil_finely
 
 EPISODES = ("dlc", "roundabout")
 
@@ -161,7 +161,7 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
 
 
 def _plot(path: str, vt: VehicleThread) -> None:
-    from sim.report import pyplot
+    from pathtrackd.sim.report import pyplot
     plt = pyplot()
     fig, ax = plt.subplots(2, len(vt.traces), figsize=(6 * len(vt.traces), 7))
     for j, (tr, res) in enumerate(zip(vt.traces, vt.results)):
