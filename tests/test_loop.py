@@ -207,14 +207,18 @@ def test_output_guard_catches_non_finite_and_faults(h, monkeypatch):
 
 
 def test_telemetry_on_zenoh(h):
-    got = []
-    sub = h.s2.declare_subscriber(f"{h.cfg.namespace}/telemetry", lambda s: got.append(s.payload.to_bytes()))
-    time.sleep(0.2)
-    h.run(3.0)
-    time.sleep(0.3)
-    sub.undeclare()
     import json
-    rec = json.loads(got[-1])
+    got = []
+    sub = h.s2.declare_subscriber(f"{h.cfg.namespace}/telemetry", lambda s: got.append(json.loads(s.payload.to_bytes())))
+    first = h.loop.cycle_index
+    h.run(3.0)                                 # simulated time: as fast as the machine runs it
+    last = max(c for c in range(first, h.loop.cycle_index) if c % h.cfg.zenoh.telemetry_every_n_cycles == 0)
+    deadline = time.monotonic() + 20
+    while not (got and got[-1]["cycle"] == last) and time.monotonic() < deadline:
+        time.sleep(0.01)                       # wait for the last record, however slow the machine
+    sub.undeclare()
+    cycles = [r["cycle"] for r in got]
+    rec = got[-1]
     for key in ("schema", "stamp", "cycle", "mode", "lateral_error", "heading_error", "front_wheel_angle_cmd",
                 "steering_wheel_angle_cmd", "steering_wheel_angle_meas", "compensation", "mass_estimate",
                 "mass_variance", "front_wheel_angle_limit", "speed", "compute_time", "qp_status", "qp_iterations",
@@ -227,7 +231,11 @@ def test_telemetry_on_zenoh(h):
     expected_mass = rec["mass_estimate"] if rec["mass_source"] == "estimate" else h.cfg.control.nominal_mass_kg
     assert rec["mass_used"] == pytest.approx(expected_mass)
     assert rec["understeer_variance"] > 0 and isinstance(rec["error_filter_rejected"], int)
-    assert 20 <= len(got) <= 31                                  # 10 Hz over 3 s
+    # every record from the first one the subscriber saw (before Zenoh matched the two
+    # sessions some may have gone) to the last, 10 cycles apart, none lost or repeated
+    assert cycles[-1] == last and h.loop.telemetry_skipped == 0
+    assert cycles == list(range(cycles[0], last + 1, h.cfg.zenoh.telemetry_every_n_cycles)), cycles
+    assert len(cycles) >= 20, cycles                             # of 30: matched within the first second
 
 
 def send_raw(h, payload: bytes):

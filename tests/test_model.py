@@ -36,14 +36,23 @@ def test_error_model_entries_hand_computed():
 
 
 def test_augmented_model_structure():
-    m = ErrorModel(PARAMS, 0.01).build(3500.0, 8.0)
-    ad, bd, ed, ak, bk, ck = m.ad, m.bd, m.ed, m.ak, m.bk, m.ck
+    """The incremental model xi = [x; u(k-1)] against scipy's discretisation (not against its
+    own views): A_k = [[A_d, B_d], [0, 1]], B_k = [B_d; 1], C_k = [E_d; 0]."""
+    mass, speed = 3500.0, 8.0
+    m = ErrorModel(PARAMS, 0.01).build(mass, speed)
+    a, b, e = continuous_error_model(PARAMS, mass, speed)
+    sad, sbd, _, _, _ = cont2discrete((a, np.column_stack([b, e]), np.eye(4), np.zeros((4, 2))), 0.01,
+                                      method="bilinear")
+    ak = np.block([[sad, sbd[:, :1]], [np.zeros((1, 4)), np.ones((1, 1))]])
+    np.testing.assert_allclose(m.ak, ak, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(m.bk, np.append(sbd[:, 0], 1.0), rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(m.ck, np.append(sbd[:, 1], 0.0), rtol=1e-12, atol=1e-16)
+    # one step of the augmented model = one step of the plain one with u = u(k-1) + du
     xi = np.array([0.3, -0.1, 0.05, 0.01, 0.02])
     du, w = 0.004, 0.2
-    nxt = ak @ xi + bk * du + ck * w
-    u = xi[4] + du
-    np.testing.assert_allclose(nxt[:4], ad @ xi[:4] + bd * u + ed * w, rtol=1e-13)
-    assert nxt[4] == pytest.approx(u)
+    nxt = m.ak @ xi + m.bk * du + m.ck * w
+    np.testing.assert_allclose(nxt[:4], sad @ xi[:4] + sbd[:, 0] * (xi[4] + du) + sbd[:, 1] * w, rtol=1e-12)
+    assert nxt[4] == pytest.approx(xi[4] + du)
 
 
 @pytest.mark.parametrize("mass", [3030.0, 4030.0])

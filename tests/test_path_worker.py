@@ -132,13 +132,14 @@ def test_a_worker_started_by_a_real_time_parent_drops_fifo_and_the_pinned_cpu():
         pytest.skip("SCHED_FIFO not permitted here")
     try:
         os.sched_setaffinity(0, {0})
-        w = PathWorker(2 * 1024 * 1024, 1.0, Collector())
+        got = Collector()
+        w = PathWorker(2 * 1024 * 1024, 1.0, got)
     finally:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         os.sched_setaffinity(0, before_aff)
     try:
-        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)             # answered: the child is set up
-        time.sleep(0.5)
+        w.submit(path_to_message(X, Y, 1, 0.0), 1.0)
+        assert got.wait(1)[0][0][:2] == ("ok", 1)                 # answered: the child has set itself up
         assert os.sched_getscheduler(w.pid) == os.SCHED_OTHER
         assert len(os.sched_getaffinity(w.pid)) == os.cpu_count()
     finally:

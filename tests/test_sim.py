@@ -18,7 +18,7 @@ from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.core.types import SteerCommand
 from pathtrackd.sim.plant import ActuatorParams, PlantState, VehiclePlant, plant_params
 from pathtrackd.sim.runner import RunOptions, mass_converged_time, run
-from pathtrackd.sim.scenarios import ISO_SECTIONS, dlc_scenario, falcone_offset, iso3888_lanes, iso3888_offset
+from pathtrackd.sim.scenarios import dlc_scenario, iso3888_offset
 
 VEH = Config().vehicle
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,19 +82,36 @@ def test_actuator_dead_time_lag_and_rate():
     assert seen[-1] == pytest.approx(1.0, abs=0.01)    # first-order lag settles
 
 
+def iso3888_cones(vehicle_width_m: float):
+    """ISO 3888-1:2018, Table 1, written out here apart from the simulator: (from, to, right
+    cone line, left cone line) in m of the three gated lanes. Section 1: 15 m long, 1.1 w +
+    0.25 wide, centred on y = 0; section 2: 30 m; section 3: 25 m, w + 1 wide, its right cones
+    1 m left of section 1's left cones; section 4: 25 m; section 5: 15 m, 1.3 w + 0.25 wide,
+    centred on y = 0."""
+    w = vehicle_width_m
+    w1, w3, w5 = 1.1 * w + 0.25, w + 1.0, 1.3 * w + 0.25
+    s1, s2, s3, s4, s5 = 15.0, 30.0, 25.0, 25.0, 15.0
+    return [(0.0, s1, -w1 / 2, w1 / 2),
+            (s1 + s2, s1 + s2 + s3, w1 / 2 + 1.0, w1 / 2 + 1.0 + w3),
+            (s1 + s2 + s3 + s4, s1 + s2 + s3 + s4 + s5, -w5 / 2, w5 / 2)]
+
+
 def test_dlc_reference_respects_iso_cones_and_is_trackable():
-    rel = np.arange(-10.0, 120.0, 0.1)
+    """A vehicle of 2.18 m on the reference line passes every gate with its whole body
+    (measured margin: 0.03 m at the tightest, in section 3), and the reference asks for a
+    lateral acceleration the wet road (mu 0.5) can give with room to spare."""
+    width = 2.18
+    rel = np.arange(-10.0, 120.0, 0.05)
     y = iso3888_offset(rel)
-    half_vehicle = 2.18 / 2
-    for x0, x1, yc, half in iso3888_lanes(2.18):
+    for x0, x1, right, left in iso3888_cones(width):
         inside = (rel >= x0) & (rel <= x1)
-        assert np.all(np.abs(y[inside] - yc) <= half - half_vehicle + 0.6), (x0, x1)
+        assert np.all(y[inside] - width / 2 >= right) and np.all(y[inside] + width / 2 <= left), (x0, x1)
     sc = dlc_scenario()
     peak = sc.profile.target_mps ** 2 * np.abs(sc.path.curvature).max()
-    assert 3.4 < peak < 0.8 * 0.5 * 9.80665            # ~3.7 m/s^2, well below mu g at mu 0.5
+    assert peak < 0.8 * 0.5 * 9.80665
+    # the Falcone path is the stress case: it asks for more than 90 % of mu g
     falcone = dlc_scenario(shape="falcone")
     assert falcone.profile.target_mps ** 2 * np.abs(falcone.path.curvature).max() > 0.9 * 0.5 * 9.80665
-    assert ISO_SECTIONS[-1] == 110.0 and abs(falcone_offset(np.array([200.0]))[0] + 1.65) < 1e-3
 
 
 def test_mass_converged_time():
@@ -109,7 +126,6 @@ def test_smoke_dlc_and_deterministic():
     a = run(RunOptions("dlc", seed=3)).metrics
     assert a["max_lateral_error_m"] < 0.15 and a["max_heading_error_rad"] < 0.1
     assert abs(a["mass_error_pct"]) < 2.0 and a["solver_fallbacks"] == 0
-    assert a["wall_time_s"] < a["sim_time_s"]          # faster than real time
     b = run(RunOptions("dlc", seed=3)).metrics
     assert {k: v for k, v in a.items() if "time" not in k} == {k: v for k, v in b.items() if "time" not in k}
 

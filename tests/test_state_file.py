@@ -48,11 +48,45 @@ def test_unwritable_location_is_counted_not_fatal(tmp_path):
     assert w.errors == 1 and w.writes == 0
 
 
+WRITER = r"""
+import sys
+from pathlib import Path
+from pathtrackd.drivers.state_file import write_atomic
+f, n = Path(sys.argv[1]), int(sys.argv[2])
+a, b = b"A" * 262144, b"B" * 262144
+for i in range(n):
+    write_atomic(f, a if i % 2 else b)
+"""
+
+
 def test_write_atomic_leaves_old_or_new(tmp_path):
+    """A reader beside a writer process sees the whole old file or the whole new one, never a
+    truncated or half-written one (what a plain ``write_bytes`` shows within a few reads)."""
+    import subprocess
+    import sys
+    f = tmp_path / "s.json"
+    write_atomic(f, b"B" * 262144)
+    writer = subprocess.Popen([sys.executable, "-c", WRITER, str(f), "400"])
+    seen, reads = set(), 0
+    while writer.poll() is None or reads == 0:
+        data = f.read_bytes()
+        reads += 1
+        seen.add((len(data), data[:1], data[-1:]))
+    assert writer.wait() == 0
+    assert seen <= {(262144, b"A", b"A"), (262144, b"B", b"B")}, (reads, sorted(seen)[:5])
+    assert reads > 10
+
+
+def test_write_atomic_that_fails_before_the_rename_keeps_the_old_file(tmp_path, monkeypatch):
     f = tmp_path / "s.json"
     write_atomic(f, b"old")
-    write_atomic(f, b"new")
-    assert f.read_bytes() == b"new"
+
+    def no_rename(src, dst):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(os, "replace", no_rename)
+    with pytest.raises(OSError):
+        write_atomic(f, b"new")
+    assert f.read_bytes() == b"old"
 
 
 def test_understeer_gradient_round_trips_and_is_checked(tmp_path):

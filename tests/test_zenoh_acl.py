@@ -61,7 +61,9 @@ class Daemon:
         self.endpoint = f"{scheme}/127.0.0.1:{free_port()}"
         self.session = open_session(ZenohConfig(listen=[self.endpoint], multicast_scouting=False,
                                                 config_file=str(config_file)))
-        self.link = ZenohLink(self.session, NS, 2 * 1024 * 1024, 1.0)
+        # validated on Zenoh's thread: every message that reaches the subscriber is counted at
+        # once as accepted or by its reason (the worker process's `superseded` cannot hide one)
+        self.link = ZenohLink(self.session, NS, 2 * 1024 * 1024, 1.0, path_parser="thread")
         self.peers = []
 
     def peer(self, *args, **kw):
@@ -105,16 +107,21 @@ def test_only_the_planner_may_put_a_path(secured, tmp_path):
     d = secured
     intruder = d.peer("observer", USERS["observer"], tmp_path=tmp_path)
     planner = d.peer("planner", USERS["planner"], tmp_path=tmp_path)
-    time.sleep(0.5)
-    for seq in range(100, 120):                  # the intruder, authenticated but not a planner
-        intruder.put(f"{NS}/plan/path", path_to_message(X, Y, seq, time.time()))
-        time.sleep(0.01)
-    time.sleep(0.5)
-    assert d.link.accepted == 0 and d.link.take_path() is None
-    assert d.link.rejected_counts() == {}        # denied inside Zenoh: the subscriber never saw it
-    assert put_path_until_accepted(d.link, planner, seq=1)
+    assert wait_for(lambda: list(intruder.info.peers_zid()), 10.0)    # the intruder's session is up
+    assert put_path_until_accepted(d.link, planner, seq=1)            # and so is the route to the daemon
     seq, path, _ = d.link.take_path()
     assert seq == 1 and len(path.x) == len(X)
+    for seq in range(100, 120):                  # the intruder, authenticated but not a planner
+        intruder.put(f"{NS}/plan/path", path_to_message(X, Y, seq, time.time()))
+    # the planner's next path, sent after all of them, is the next and only one accepted:
+    # no fixed wait decides whether the intruder's would still have come
+    planner.put(f"{NS}/plan/path", path_to_message(X, Y, 2, time.time()))
+    assert wait_for(lambda: d.link.accepted == 2, 10.0)
+    seq, _, _ = d.link.take_path()
+    assert seq == 2 and d.link.accepted == 2
+    # denied inside Zenoh: the subscriber never saw them (the only rejections are the
+    # planner's own retries of seq 1, while its first put waited for the route)
+    assert set(d.link.rejected_counts()) <= {"repeated_seq"}, d.link.rejected_counts()
 
 
 def test_unauthenticated_or_wrong_password_peers_cannot_connect(secured, tmp_path):
