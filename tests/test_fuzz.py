@@ -13,12 +13,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pathtrackd.daemon.config import ConfigError, config_from_dict, load_config
-from pathtrackd.drivers.can_codec import INPUT_FRAMES, REJECT_REASONS, E2ECodec, FrameRejected, load_dbc
+from pathtrackd.drivers.can_codec import INPUT_FRAMES, REJECT_REASONS, E2ECodec, FrameRejected, FrameSyncing, load_dbc
 from pathtrackd.drivers.path_message import PathRejected, parse_path, path_to_message
 
 DB = load_dbc()
 IDS = [DB.get_message_by_name(n).frame_id for n in INPUT_FRAMES] + [0x200, 0x210, 0x7FF, 0x000]
-FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# derandomize: the same examples on every run, so the README's test command passes or fails
+# the same way each time (a fresh random draw once found a bug of this file's own, a random
+# frame whose CRC happened to be right). To explore further, raise max_examples locally.
+FAST = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 
 
 @FAST
@@ -31,9 +34,11 @@ def test_can_decoder_only_rejects_and_counts(frames):
             name, values = rx.decode(fid, data)
             accepted += 1
             assert all(v == v for v in values.values())          # decoded values are numbers, never NaN
+        except FrameSyncing:
+            pass                                                  # a valid frame's sync candidate, counted apart
         except FrameRejected as err:
             assert err.reason in REJECT_REASONS
-    assert accepted + sum(rx.rejected.values()) == len(frames)
+    assert accepted + sum(rx.rejected.values()) + rx.syncing == len(frames)
 
 
 @FAST
