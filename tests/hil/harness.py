@@ -53,10 +53,12 @@ def main():
                      f'rt_priority = {args.rt_priority}\n')
         # a hog ends when the harness does, however it ends (a killed test run left two
         # burning both cores for 20 minutes): it watches its parent
-        hog_code = ("import os\nparent = os.getppid()\nb = bytearray({mb} * 1024 * 1024)\n"
+        # (it is given the harness's pid: one whose harness died at once would read its
+        # parent as init and burn on)
+        hog_code = ("import os\nparent = {pid}\nb = bytearray({mb} * 1024 * 1024)\n"
                     "while os.getppid() == parent:\n"
                     "    for i in range(0, len(b), 4096): b[i] = (b[i] + 1) % 256\n"
-                    "    x = sum(range(100000))\n").format(mb=args.hog_memory_mb)
+                    "    x = sum(range(100000))\n").format(mb=args.hog_memory_mb, pid=os.getpid())
         hogs = [subprocess.Popen([py, "-c", hog_code]) for _ in range(args.hog)]
         t0 = time.monotonic()
         steal_at_start = cpu_steal_s()
