@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the socketcan-specific tests on a real vcan0 inside an emulated Debian kernel
-# (this machine's kernel has no CAN; see ../shared/spec/VCAN-IN-CI.md). Boots qemu
+# (this machine's kernel has no CAN). Boots qemu
 # via virtme-ng (TCG, no KVM), sees the host's root file system read-only, and uses
 # the repo's .venv. Results come back through a shared writable directory. qemu re-opens
 # a regular-file stdout/stderr (truncating it), so everything it prints goes through a pipe.

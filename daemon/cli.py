@@ -1,4 +1,4 @@
-"""The ``pathtrackd`` console script (INTERFACES.md §3).
+"""The ``pathtrackd`` console script (docs/interfaces.md §3).
 
 Exit codes: 0 success, 2 bad configuration / resource (one line on stderr naming it).
 """
@@ -65,7 +65,7 @@ def _can_options(items: list[str]) -> dict:
 
 
 def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
-    """Apply the command-line overrides of ``run`` (INTERFACES.md §3) and re-validate."""
+    """Apply the command-line overrides of ``run`` (docs/interfaces.md §3) and re-validate."""
     data = {section: model.model_dump() for section, model in cfg}
     if args.can_interface:
         data["can"]["interface"] = args.can_interface

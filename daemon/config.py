@@ -241,7 +241,7 @@ class PathConfig(_Section):
 
 
 class CanConfig(_Section):
-    """CAN bus (any python-can interface). The DBC defines every frame (INTERFACES.md §1)."""
+    """CAN bus (any python-can interface). The DBC defines every frame (docs/interfaces.md §1)."""
 
     interface: str = Field("socketcan", min_length=1, description="python-can interface: socketcan, virtual, udp_multicast, ...")
     channel: str = Field("can0", min_length=1, description="interface channel (can0, vcan0, a multicast group, ...)")
@@ -252,7 +252,7 @@ class CanConfig(_Section):
 
 
 class ZenohConfig(_Section):
-    """Zenoh session: planner in, telemetry out (INTERFACES.md §2)."""
+    """Zenoh session: planner in, telemetry out (docs/interfaces.md §2)."""
 
     mode: Literal["peer", "client"] = "peer"
     connect: list[str] = Field(default_factory=list, description="endpoints to connect to, e.g. tcp/10.0.0.1:7447")
@@ -273,7 +273,7 @@ class ZenohConfig(_Section):
 
 
 class ModesConfig(_Section):
-    """Mode machine thresholds (INTERFACES.md §5)."""
+    """Mode machine thresholds (docs/interfaces.md §5)."""
 
     path_stale_s: float = Field(1.0, gt=0, le=10, description="a path older than this is stale")
     engage_max_lateral_error_m: float = Field(1.0, gt=0, le=5, description="STANDBY -> ACTIVE only this close")

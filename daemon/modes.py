@@ -1,4 +1,4 @@
-"""Mode machine of the daemon (INTERFACES.md §5). Pure: the caller passes the time.
+"""Mode machine of the daemon (docs/interfaces.md §5). Pure: the caller passes the time.
 
 INIT -> STANDBY   every input has been fresh once.
 STANDBY -> ACTIVE autonomy enabled, no driver override, all inputs fresh, a path not

@@ -1,4 +1,4 @@
-"""CAN frames through the DBC (cantools) with the E2E protection of INTERFACES.md §1.
+"""CAN frames through the DBC (cantools) with the E2E protection of docs/interfaces.md §1.
 
 No I/O here: bytes in, values out, and the reverse. Both sides of the bus use it
 (the daemon and the virtual vehicle), each with its own receive and transmit names.
@@ -26,7 +26,7 @@ import cantools
 FRAME_LENGTH = 8
 # why a received frame was dropped; "format" = not an 11-bit classic data frame (29-bit,
 # CAN FD, remote), "bus_error" = an error frame, "foreign_sender" = one of our ids sent by
-# someone else (INTERFACES.md §1)
+# someone else (docs/interfaces.md §1)
 REJECT_REASONS = ("length", "crc", "counter", "range", "unknown_id", "decode", "format", "bus_error",
                   "foreign_sender")
 
@@ -42,7 +42,7 @@ class FrameRejected(ValueError):
 
 
 class FrameSyncing(FrameRejected):
-    """A sync candidate: dropped, not counted as a rejection (INTERFACES.md §1)."""
+    """A sync candidate: dropped, not counted as a rejection (docs/interfaces.md §1)."""
 
     def __init__(self, detail: str = ""):
         super().__init__("syncing", detail)
@@ -55,7 +55,7 @@ def shipped_dbc() -> Path:
 
 def load_dbc(path: str | Path | None = None):
     """Load the DBC (``None`` or empty = the shipped one) and check that it has every frame of
-    INTERFACES.md §1, each 8 bytes with its CRC and AliveCounter signals and an E2EDataID.
+    docs/interfaces.md §1, each 8 bytes with its CRC and AliveCounter signals and an E2EDataID.
     Raises OSError (missing, unreadable) or ValueError (any other reason, in one line)."""
     p = Path(path) if path else shipped_dbc()
     if not p.is_file():

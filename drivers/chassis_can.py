@@ -127,7 +127,7 @@ class ChassisCan:
 
         Each input is stamped with its bus receive time on the caller's clock: ``now`` less
         the frame's age (wall clock minus the interface's timestamp), so a frame that waited
-        in a buffer (the loop was stalled) is as old as it is (INTERFACES.md §1). A
+        in a buffer (the loop was stalled) is as old as it is (docs/interfaces.md §1). A
         timestamp in the future or over 10 s old is not trusted: the frame gets ``now``."""
         accepted = 0
         wall = time.time()
@@ -165,7 +165,7 @@ class ChassisCan:
 
     def _check_own_id(self, msg, now: float) -> None:
         """A frame with an id we write: our echo (same bytes sent within ECHO_WINDOW_S), or
-        someone else's: counted ``foreign_sender`` (INTERFACES.md §1)."""
+        someone else's: counted ``foreign_sender`` (docs/interfaces.md §1)."""
         sent = self._sent.get((msg.arbitration_id, bytes(msg.data)))
         if sent is not None and now - sent <= ECHO_WINDOW_S:
             return

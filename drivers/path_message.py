@@ -1,4 +1,4 @@
-"""Validation of ``<ns>/plan/path`` messages (INTERFACES.md §2, schema pathtrack.path/1).
+"""Validation of ``<ns>/plan/path`` messages (docs/interfaces.md §2, schema pathtrack.path/1).
 
 A message is accepted whole or rejected whole with one reason token (for the
 ``rejected_paths`` counters): ``too_large``, ``not_json``, ``schema``, ``fields``

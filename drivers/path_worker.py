@@ -7,7 +7,7 @@ pipe; the child validates (``parse_path``) and sends back the ready
 :class:`~pathtrackd.daemon.core.path.ReferencePath`, whose unpickling costs the parent ~70 us for
 3,000 points. Each result comes back with the arrival time the parent stamped.
 
-Newest wins (INTERFACES.md §2): the child holds one message at a time and one more waits
+Newest wins (docs/interfaces.md §2): the child holds one message at a time and one more waits
 in the parent; a message still waiting when a newer one arrives is answered
 ``superseded`` at once. So a flood of expensive messages never queues up in front of the
 planner's latest path, and ``submit`` never blocks Zenoh's thread: a dispatcher thread

@@ -1,4 +1,4 @@
-"""Zenoh side of the daemon: path in, telemetry out, liveliness token (INTERFACES.md §2).
+"""Zenoh side of the daemon: path in, telemetry out, liveliness token (docs/interfaces.md §2).
 
 The subscriber callback runs on Zenoh's thread. With ``path_parser = "process"`` (the
 default) it passes the raw payload to a :class:`~pathtrackd.drivers.path_worker.PathWorker`
@@ -105,7 +105,7 @@ class ZenohLink:
 
     def _on_path(self, sample) -> None:
         arrival = self._clock()
-        if len(sample.payload) > self._max_bytes:    # refused by its length, before it is copied (INTERFACES §2)
+        if len(sample.payload) > self._max_bytes:    # refused by its length, before it is copied (docs/interfaces.md §2)
             with self._lock:
                 self.rejected["too_large"] += 1
             return

@@ -1,6 +1,6 @@
 """Sensors as the chassis and INS report them: noise, bias, CAN quantisation, gross outliers.
 
-Quantisation steps are the CAN scalings of INTERFACES.md §1 (the DBC in ``config/``
+Quantisation steps are the CAN scalings of docs/interfaces.md §1 (the DBC in ``config/``
 encodes the same). Seeded: the same seed gives the same measurement sequence.
 """
 
@@ -13,7 +13,7 @@ import numpy as np
 
 from pathtrackd.daemon.core.types import ChassisState
 
-# CAN resolution per signal (INTERFACES.md §1)
+# CAN resolution per signal (docs/interfaces.md §1)
 QUANT = {
     "speed": 0.01, "long_accel": 0.001, "yaw_rate": 0.0001, "sw_angle": 0.001, "sw_rate": 0.001,
     "lat_accel": 0.001, "torque": 0.1, "pos": 0.01, "heading": 0.0001, "roll": 0.0001, "pitch": 0.0001,

@@ -1,6 +1,6 @@
 """The virtual vehicle: the simulator's plant on the other side of the CAN bus.
 
-Every 10 ms it sends the five chassis and INS frames (INTERFACES.md §1, E2E included)
+Every 10 ms it sends the five chassis and INS frames (docs/interfaces.md §1, E2E included)
 and obeys STEER_COMMAND like the chassis does: it follows SteeringWheelAngleCmd while
 SteerRequest = 1 and a valid command arrived within 50 ms, and releases the actuator
 otherwise (the wheel holds where it is). The driver model follows the scenario's speed.

@@ -1,4 +1,4 @@
-"""CAN frames through the real DBC (cantools) with the E2E receiver rules of INTERFACES.md §1."""
+"""CAN frames through the real DBC (cantools) with the E2E receiver rules of docs/interfaces.md §1."""
 
 import pytest
 from cantools.autosar.end_to_end import compute_profile2_crc

@@ -1,6 +1,6 @@
 """The controller's CAN side on a real python-can bus (the in-process `virtual` interface).
 
-Only 11-bit classic data frames are inputs (INTERFACES.md §1): a 29-bit frame whose id
+Only 11-bit classic data frames are inputs (docs/interfaces.md §1): a 29-bit frame whose id
 bits match an input id, an FD frame, a remote frame are counted as `format` and never
 decoded; an error frame is counted as `bus_error`.
 """

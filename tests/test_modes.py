@@ -1,4 +1,4 @@
-"""Mode machine: every transition of INTERFACES.md §5."""
+"""Mode machine: every transition of docs/interfaces.md §5."""
 
 import pytest
 

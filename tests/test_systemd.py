@@ -1,4 +1,4 @@
-"""The shipped systemd unit: the contract of INTERFACES.md §4 and its measured exposure."""
+"""The shipped systemd unit: the contract of docs/interfaces.md §4 and its measured exposure."""
 
 import re
 import shutil

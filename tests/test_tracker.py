@@ -40,7 +40,7 @@ def test_mpc_tracks_a_curve_and_zero_steering_does_not():
 
 
 def test_reference_choice_on_a_steady_curve():
-    # DESIGN §3 note, measured with the paper's weights: the absolute-angle weight with a
+    # docs/design.md §2 note, measured with the paper's weights: the absolute-angle weight with a
     # zero reference leaves a steady offset on the arc; the steady-cornering reference removes it.
     paper = {"q_lateral_error": 3.0, "q_wheel_angle": 10.0, "q_wheel_angle_speed_mps": 0.0}
     e_zero, _, _ = closed_loop({"mpc": {"reference": "zero", **paper}})

@@ -1,4 +1,4 @@
-"""Steering-delay compensator (paper 3.3, DESIGN.md §5).
+"""Steering-delay compensator (paper 3.3, docs/design.md §3).
 
     e_delta(k) = delta_des(k-1) - delta_meas(k)        front-wheel angles (rad)
     u_f        = K_a e_delta(k) + K_b (e_delta(k) - e_delta(k-1)),  |u_f| <= compensation_max_rad

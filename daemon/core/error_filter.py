@@ -1,4 +1,4 @@
-"""Kinematic Kalman filter on the tracking errors (DESIGN.md §10), between projection and controller.
+"""Kinematic Kalman filter on the tracking errors (docs/design.md §7), between projection and controller.
 
 State x = [e_d (m), v_y (m/s, CG lateral velocity, body frame, left positive), e_phi (rad),
 b_ay (m/s^2, lateral accelerometer bias)]. Prediction over one period T with the

@@ -1,4 +1,4 @@
-"""Online vehicle-mass estimation (paper 3.1, DESIGN.md §4).
+"""Online vehicle-mass estimation (paper 3.1, docs/design.md §5).
 
 Longitudinal regression per sample (small grade; the accelerometer reads dV/dt + g alpha):
 
@@ -64,7 +64,7 @@ class MassEstimator:
 
     def restore(self, mass_kg: float, variance_kg2: float) -> None:
         """Start from a persisted estimate: clamped to the physical range, its variance within
-        [restore_variance_kg2, prior] (INTERFACES.md §5: a starting point, not a certainty; a
+        [restore_variance_kg2, prior] (docs/interfaces.md §5: a starting point, not a certainty; a
         variance of 0 would freeze the estimator)."""
         v = self.vehicle
         self.mass_kg = min(max(float(mass_kg), v.mass_min_kg), v.mass_max_kg)

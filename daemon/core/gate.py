@@ -1,4 +1,4 @@
-"""The last output gate before anything reaches the bus (DESIGN.md §9).
+"""The last output gate before anything reaches the bus (docs/design.md §8).
 
 Checks every steering-wheel command, in this order: finite (else the previous command
 is held), angle limit, steady-state lateral-acceleration limit at the current speed,

@@ -1,4 +1,4 @@
-"""Rollover-index (load-transfer ratio) limit on the front-wheel angle (paper 3.4, DESIGN.md §6).
+"""Rollover-index (load-transfer ratio) limit on the front-wheel angle (paper 3.4, docs/design.md §4).
 
     LTR = 2 m_s / (m g L_w) [H_s (a_y - h_s d2beta/dt2) + g h_s beta]
 

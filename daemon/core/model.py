@@ -1,4 +1,4 @@
-"""Lateral dynamic error model (DESIGN.md §1–2), rebuilt every cycle from mass and speed.
+"""Lateral dynamic error model (docs/design.md §1–2), rebuilt every cycle from mass and speed.
 
 State x = [e_d (m), de_d (m/s), e_phi (rad), de_phi (rad/s)], input u = front-wheel angle
 delta (rad, left positive), disturbance w = path yaw rate psi_dot_des = V_x * kappa (rad/s).

@@ -1,4 +1,4 @@
-"""Lateral MPC on the incremental error model, solved with PIQP (DESIGN.md §3).
+"""Lateral MPC on the incremental error model, solved with PIQP (docs/design.md §2).
 
 Decision variable dU = [du(k) .. du(k+N_c-1)] (front-wheel angle increments, rad).
 Prediction over N_p steps: Xi = f + Theta dU, f the free response (initial state plus

@@ -13,7 +13,7 @@ import numpy as np
 
 from .types import TrackingErrors
 
-# Geometric limits of a path (INTERFACES.md §2, <ns>/plan/path).
+# Geometric limits of a path (docs/interfaces.md §2, <ns>/plan/path).
 MIN_POINTS = 2
 MAX_POINTS = 20000
 MIN_SPACING_M = 0.05

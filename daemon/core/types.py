@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 @dataclass(frozen=True, slots=True)
 class ChassisState:
-    """One cycle's decoded chassis and INS inputs (the five CAN frames of INTERFACES.md)."""
+    """One cycle's decoded chassis and INS inputs (the five CAN frames of docs/interfaces.md)."""
 
     speed_mps: float                      # longitudinal speed, >= 0
     long_accel_mps2: float                # accelerometer, includes g*sin(grade)

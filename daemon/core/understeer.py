@@ -1,7 +1,7 @@
 """Online understeer gradient from steady cornering (beyond the paper; openpilot's paramsd learns
 a stiffness factor, the steer ratio and an angle offset the same way).
 
-In steady cornering the single-track model gives (DESIGN.md §10)
+In steady cornering the single-track model gives (docs/design.md §7)
 
     delta - L r / V = K_us a_y + delta_0
 
