@@ -26,7 +26,8 @@ import piqp
 
 from pathtrackd.daemon.config import Config, MpcConfig, config_from_dict
 from pathtrackd.daemon.core.model import ErrorModel, LateralParams
-from pathtrackd.daemon.core.mpc import Bounds, MpcController, piqp_settings
+from pathtrackd.daemon.core.mpc import MpcController, piqp_settings
+from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.loop import ControlLoop
 from pathtrackd.daemon.realtime import Notifier
 from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
@@ -49,6 +50,18 @@ def pct(values_s) -> dict:
             "p999_us": float(np.percentile(a, 99.9)), "max_us": float(a.max())}
 
 
+class StageProbe:
+    """The probe injected into the tracker: forwards each stage's end to ``to`` while a
+    timed run sets it, and costs one attribute test otherwise."""
+
+    def __init__(self):
+        self.to = None
+
+    def __call__(self, stage: str) -> None:
+        if self.to is not None:
+            self.to(stage)
+
+
 class CycleBench:
     """The DLC closed loop with every stage of the controller's cycle timed."""
 
@@ -56,7 +69,9 @@ class CycleBench:
         self.cfg = cfg or config_from_dict({"daemon": {"rt_priority": 0, "lock_memory": False}}, environ={})
         db = load_dbc()
         self._bus = can.Bus(interface="virtual", channel=f"bench-{os.getpid()}")
-        self.loop = ControlLoop(self.cfg, ChassisCan(self._bus, db, self.cfg.can.input_timeout_s), None, Notifier(""))
+        self.probe = StageProbe()
+        self.loop = ControlLoop(self.cfg, ChassisCan(self._bus, db, self.cfg.can.input_timeout_s), None, Notifier(""),
+                                probe=self.probe)
         self.vehicle_codec = E2ECodec(db, rx=(), tx=INPUT_FRAMES)
         self.scenario = make_scenario("dlc")
         sc = self.scenario
@@ -88,8 +103,7 @@ class CycleBench:
             t = time.perf_counter()
             row[0][idx[name]] += t - last[0]
             last[0] = t
-        tracker.stage_hook = mark
-        tracker.controller.stage_hook = mark
+        self.probe.to = mark
         gc_pauses = []
         gc_start = [0.0]
 
@@ -139,14 +153,14 @@ class CycleBench:
                     c = tracker.controller
                     self.qps.append((c.hessian.copy(), c.gradient.copy(), c.h_l.copy(), c.h_u.copy(), c.x_l.copy(),
                                      c.x_u.copy(), c.last_du.copy()))
-                    self.states.append((tracker._xi.copy(), diag.mass_used, max(state.speed_mps, 1.0),
+                    self.states.append((tracker.controller_state, diag.mass_used, max(state.speed_mps, 1.0),
                                         err.station_m, diag.front_wheel_angle_limit))
                 self.torque, self.brake, self.braking = self.driver.command(self.t, self.plant.s.vx, 0.01)
                 self.plant.step(cmd.steering_wheel_angle_rad, self.torque, self.brake)
                 self.t += 0.01
         finally:
             gc.callbacks.remove(on_gc)
-            tracker.stage_hook = tracker.controller.stage_hook = None
+            self.probe.to = None
         return {"times": times, "total": total, "to_encode": to_encode, "alloc": alloc, "gc_pauses": gc_pauses}
 
     def close(self):

@@ -77,7 +77,8 @@ class CycleStats:
 
 class ControlLoop:
     def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time,
-                 state_writer=None):
+                 state_writer=None, probe=None):
+        """``probe(stage)``, when given, is told as each stage of the tracker's cycle ends."""
         self.cfg = cfg
         self.can = can_link
         self.zenoh = zenoh_link
@@ -85,7 +86,7 @@ class ControlLoop:
         self.clock = clock
         self.wall = wall
         self.period = cfg.control.period_s
-        self.tracker = PathTracker(cfg)
+        self.tracker = PathTracker(cfg, probe) if probe is not None else PathTracker(cfg)
         self.modes = ModeMachine(cfg.modes)
         self.stats = CycleStats()
         self._last_send_at: float | None = None

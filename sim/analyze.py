@@ -31,7 +31,8 @@ from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.lqr import LqrController
 from pathtrackd.daemon.core.model import NX, NXI, ErrorModel, LateralParams
-from pathtrackd.daemon.core.mpc import Bounds, MpcController
+from pathtrackd.daemon.core.mpc import MpcController
+from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.core.types import TrackingErrors
 
 from .plant import PlantParams, axle_stiffness

@@ -7,7 +7,7 @@ from scipy.linalg import solve_discrete_are
 from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.core.lqr import LqrController, lqr_gain, solve_dare
 from pathtrackd.daemon.core.model import ErrorModel, LateralParams
-from pathtrackd.daemon.core.mpc import Bounds
+from pathtrackd.daemon.core.types import Bounds
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)

@@ -7,7 +7,8 @@ from scipy import sparse
 
 from pathtrackd.daemon.config import Config, MpcConfig
 from pathtrackd.daemon.core.model import NXI, ErrorModel, LateralParams
-from pathtrackd.daemon.core.mpc import Bounds, MpcController, Prediction
+from pathtrackd.daemon.core.mpc import MpcController, Prediction
+from pathtrackd.daemon.core.types import Bounds
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)

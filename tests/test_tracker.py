@@ -151,3 +151,50 @@ def test_negative_speed_in_the_core_is_floored_not_trusted():
     t.engage(s)
     cmd, d = t.step(s)
     assert math.isfinite(cmd.steering_wheel_angle_rad) and d.qp_status == "solved"
+
+
+def test_the_probe_hears_every_stage_of_a_cycle_in_order():
+    """The injected probe (what `pathtrackd bench` times with) is told each stage's end, in
+    the order of the cycle; the LQR has no QP stages."""
+    x = np.arange(0.0, 200.0, 0.5)
+    for controller, qp in (("mffrls-mpc", True), ("lqr", False)):
+        heard = []
+        tr = PathTracker(config_from_dict({"control": {"controller": controller}}, environ={}), heard.append)
+        tr.set_path(ReferencePath(x, np.zeros_like(x)))
+        st = chassis(pos_x_m=5.0, pos_y_m=0.2)
+        tr.engage(st)
+        heard.clear()
+        tr.step(st)
+        stages = ["estimator", "model_build", "compensator_limiter"]
+        if qp:
+            stages += ["qp_setup_update", "qp_solve"]
+        assert heard == stages + ["compensator_limiter"], (controller, heard)
+
+
+def test_mpc_and_lqr_answer_the_same_controller_interface():
+    """Both implement types.LateralController: the same solve(xi0, model, curvature, bounds)
+    giving a LateralResult, and reset(); the tracker holds either behind it."""
+    import inspect
+
+    from pathtrackd.daemon.core.lqr import LqrController
+    from pathtrackd.daemon.core.mpc import MpcController
+    from pathtrackd.daemon.core.types import LateralController, LateralResult
+    want = inspect.signature(LateralController.solve)
+    for cls in (MpcController, LqrController):
+        assert list(inspect.signature(cls.solve).parameters) == list(want.parameters), cls
+        assert callable(getattr(cls, "reset"))
+    cfg = config_from_dict({}, environ={})
+    tr = PathTracker(cfg)
+    x = np.arange(0.0, 200.0, 0.5)
+    tr.set_path(ReferencePath(x, np.zeros_like(x)))
+    st = chassis(pos_x_m=5.0, pos_y_m=0.2)
+    tr.engage(st)
+    tr.step(st)
+    xi = tr.controller_state
+    from pathtrackd.daemon.core.types import Bounds
+    model = tr.model
+    curvature = np.zeros(cfg.mpc.prediction_horizon + 1)
+    answers = [c.solve(xi, model, curvature, Bounds(-0.5, 0.5, 0.01))
+               for c in (MpcController(cfg.mpc), LqrController(tr.params, cfg.mpc, cfg.control.period_s))]
+    assert all(isinstance(a, LateralResult) and a.ok for a in answers)
+    assert all(np.sign(a.du) == -1 for a in answers)              # both steer back towards the path (left of it)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .model import ErrorModel, LateralParams
-from .mpc import Bounds, LateralResult
+from .types import Bounds, LateralResult
 from .weights import r_scale, wheel_angle_weight_scale
 
 SPEED_GRID_MPS = 0.1
@@ -48,8 +48,6 @@ def lqr_gain(a, b, q, r) -> np.ndarray:
 
 class LqrController:
     """du = -K(V) xi, K from the augmented model at the nominal mass."""
-
-    stage_hook = None          # no solver stages to report
 
     def __init__(self, params: LateralParams, mpc_cfg, period_s: float):
         self.cfg = mpc_cfg

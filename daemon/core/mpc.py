@@ -19,33 +19,12 @@ with ``update``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import piqp
 
 from .model import NX, NXI, ErrorModel, power_sequence
+from .types import Bounds, LateralResult, Probe, no_probe
 from .weights import r_scale, wheel_angle_weight_scale
-
-
-@dataclass(frozen=True, slots=True)
-class LateralResult:
-    """One cycle's answer of a lateral controller (front-wheel angle increment, rad)."""
-
-    du: float
-    status: str          # "solved", a PIQP status name, or "lqr"
-    iterations: int      # PIQP iterations, all stages of this cycle
-    ok: bool             # False: must not be applied (the caller falls back)
-    stage: str = ""      # MPC: the problem that gave the answer, one of MpcController.STAGES
-
-
-@dataclass(frozen=True, slots=True)
-class Bounds:
-    """Front-wheel angle bounds (rad) and the increment bound per step (rad)."""
-
-    u_min: float
-    u_max: float
-    du_max: float
 
 
 def piqp_settings(cfg) -> dict:
@@ -123,8 +102,9 @@ class MpcController:
 
     STAGES = ("unconstrained", "rate_bounds", "full")
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, probe: Probe = no_probe):
         self.cfg = cfg
+        self._probe = probe                 # told when the QP is built and when it is solved
         q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
                       cfg.q_heading_error_rate, cfg.q_wheel_angle])
         self.prediction = Prediction(cfg.prediction_horizon, cfg.control_horizon, np.sqrt(2.0 * q))
@@ -145,7 +125,6 @@ class MpcController:
         self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
         self._start = 0                     # index into STAGES of the next cycle's first problem
         self._tol = cfg.eps_abs
-        self.stage_hook = None              # optional stage_hook(name), see PathTracker
         self.last_du = np.zeros(nc)
         # last problem, kept for diagnostics and tests
         self.hessian = np.zeros((nc, nc), order="F")
@@ -197,11 +176,9 @@ class MpcController:
     def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> LateralResult:
         """First increment of the optimal sequence; ``ok`` False on any non-solved status."""
         self.build_qp(xi0, model, curvature, bounds)
-        if self.stage_hook:
-            self.stage_hook("qp_setup_update")
+        self._probe("qp_setup_update")
         res = self.solve_qp()
-        if self.stage_hook:
-            self.stage_hook("qp_solve")
+        self._probe("qp_solve")
         return res
 
     def solve_qp(self) -> LateralResult:

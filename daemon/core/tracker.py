@@ -21,9 +21,9 @@ from .gate import OutputGate
 from .limiter import RolloverLimiter
 from .lqr import LqrController
 from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velocity
-from .mpc import Bounds, MpcController
+from .mpc import MpcController
 from .path import PathProjector, ReferencePath
-from .types import ChassisState, Diagnostics, SteerCommand, TrackingErrors
+from .types import Bounds, ChassisState, Diagnostics, LateralController, Probe, SteerCommand, TrackingErrors, no_probe
 from .understeer import UndersteerEstimator
 
 if TYPE_CHECKING:                    # the annotation only: the core never loads the config module
@@ -38,17 +38,20 @@ class PathTracker:
     in every mode so its estimate is always reported.
     """
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, probe: Probe = no_probe):
+        """``probe(stage)`` is called as each stage of a cycle ends (a benchmark's timer)."""
         self.cfg = cfg
+        self._probe = probe
         v = cfg.vehicle
         self.period_s = cfg.control.period_s
         self.params = LateralParams.from_vehicle(v)
         self.model = ErrorModel(self.params, self.period_s)
         self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
+        self.controller: LateralController
         if cfg.control.controller == "lqr":
             self.controller = LqrController(self.params, cfg.mpc, self.period_s)
         else:
-            self.controller = MpcController(cfg.mpc)
+            self.controller = MpcController(cfg.mpc, probe)
         self.uses_estimate = cfg.control.controller == "mffrls-mpc"
         self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
         self.understeer = UndersteerEstimator(cfg.estimator, self.params.understeer_gradient(cfg.control.nominal_mass_kg),
@@ -68,8 +71,12 @@ class PathTracker:
         self.u_prev_rad = 0.0          # controller's wheel-angle decision u(k-1), no u_f
         self.sw_prev_rad = 0.0         # last gated steering-wheel command
         self.fallbacks = 0
-        # optional stage_hook(name), called at the end of each stage (benchmarks time them)
-        self.stage_hook = None
+
+    @property
+    def controller_state(self) -> np.ndarray:
+        """The augmented state xi = [e_d, de_d, e_phi, de_phi, u(k-1)] the controller got last
+        cycle, after the delay propagation (a copy)."""
+        return self._xi.copy()
 
     # ----------------------------------------------------------------- inputs
     def set_path(self, path: ReferencePath) -> None:
@@ -141,10 +148,9 @@ class PathTracker:
 
     def control(self, state: ChassisState, err: TrackingErrors) -> tuple[SteerCommand, Diagnostics]:
         """One control cycle from this cycle's state and its tracking errors."""
-        mark = self.stage_hook
+        mark = self._probe
         updated = self.observe(state)
-        if mark:
-            mark("estimator")
+        mark("estimator")
         mass = self.mass_used_kg
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
         params = self.model_params(mass)
@@ -159,12 +165,10 @@ class PathTracker:
         if d:  # the wheel will first see this cycle's decision after d periods
             xi[:NX] = model.propagate(xi[:NX], list(self._pending), speed * curvature[:d])
         xi[NX] = self.u_prev_rad
-        if mark:
-            mark("model_build")
+        mark("model_build")
 
         bound = self.front_wheel_bound(mass, speed)
-        if mark:
-            mark("compensator_limiter")
+        mark("compensator_limiter")
         res = self.controller.solve(xi, model, curvature[d:], Bounds(-bound, bound, self.du_max_rad))
         fallback = not res.ok
         if fallback:                       # hold the previous decision (Autoware)
@@ -209,6 +213,5 @@ class PathTracker:
             estimator_updated=updated,
             gate_activations=acted,
         )
-        if mark:
-            mark("compensator_limiter")
+        mark("compensator_limiter")
         return SteerCommand(sw, front), diag

@@ -8,6 +8,51 @@ east, counter-clockwise positive.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Callable, Protocol
+
+if TYPE_CHECKING:
+    import numpy as np
+
+    from .model import ErrorModel
+
+Probe = Callable[[str], None]
+"""Called with a stage's name when the stage ends (benchmarks time the cycle with it)."""
+
+
+def no_probe(stage: str) -> None:
+    """The probe of a cycle nobody times."""
+
+
+@dataclass(frozen=True, slots=True)
+class LateralResult:
+    """One cycle's answer of a lateral controller (front-wheel angle increment, rad)."""
+
+    du: float
+    status: str          # "solved", a QP solver's status name, or "lqr"
+    iterations: int      # QP iterations, all stages of this cycle
+    ok: bool             # False: must not be applied (the caller falls back)
+    stage: str = ""      # MPC: the problem that gave the answer, one of MpcController.STAGES
+
+
+@dataclass(frozen=True, slots=True)
+class Bounds:
+    """Front-wheel angle bounds (rad) and the increment bound per step (rad)."""
+
+    u_min: float
+    u_max: float
+    du_max: float
+
+
+class LateralController(Protocol):
+    """What the tracker asks of a lateral controller (MPC and LQR implement it)."""
+
+    def solve(self, xi0: "np.ndarray", model: "ErrorModel", curvature: "np.ndarray",
+              bounds: Bounds) -> LateralResult:
+        """The first wheel-angle increment (rad) for the augmented state ``xi0``, the model of
+        this cycle, the path curvature (1/m) over the horizon, and the bounds."""
+
+    def reset(self) -> None:
+        """Forget solver state (after a failure or a re-engagement)."""
 
 
 @dataclass(frozen=True, slots=True)
