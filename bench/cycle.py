@@ -26,7 +26,8 @@ import piqp
 
 from pathtrackd.daemon.config import Config, MpcConfig, config_from_dict
 from pathtrackd.daemon.core.model import ErrorModel, LateralParams
-from pathtrackd.daemon.core.mpc import MpcController, piqp_settings
+from pathtrackd.daemon.core.mpc import MpcController
+from pathtrackd.daemon.core.qp import piqp_settings
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.loop import ControlLoop
 from pathtrackd.daemon.realtime import Notifier
@@ -227,6 +228,11 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
         res = ctrl.solve_qp()
         return ctrl.last_du.copy() if res.ok else None
     record("piqp_staged", staged, lambda: MpcController(mpc_cfg))
+    try:
+        import daqp  # noqa: F401  (present: the production option mpc.solver = "daqp" is timed too)
+        record("daqp_staged", staged, lambda: MpcController(mpc_cfg.model_copy(update={"solver": "daqp"})))
+    except ImportError:
+        pass
 
     # PIQP dense on the full QP every time (setup once, update + solve)
     def dense(state, q, i):

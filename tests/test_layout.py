@@ -108,11 +108,14 @@ def test_no_circle_between_packages():
 
 
 def test_the_core_imports_only_numpy_piqp_the_standard_library_and_itself():
+    """...and DAQP, only inside the QP seam (core/qp.py) and only when chosen (a lazy import)."""
     bad = []
     for f in source_files("daemon/core"):
-        for mod, _ in imports_of(f):
+        for mod, in_fn in imports_of(f):
             top = mod.split(".")[0]
             if node_of(mod) == "daemon.core" or top in ("numpy", "piqp") or top in sys.stdlib_module_names:
+                continue
+            if top == "daqp" and in_fn and f.name == "qp.py":
                 continue
             bad.append(f"{f.relative_to(ROOT)}: {mod}")
     assert not bad, bad

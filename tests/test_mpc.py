@@ -149,7 +149,7 @@ def test_iteration_cap_gives_flagged_failure():
     res = ctrl.solve(np.array([2.0, 0.5, 0.3, 0.1, 0.0]), model, np.full(cfg.prediction_horizon + 1, 0.05),
                      Bounds(-0.02, 0.02, 0.0005))
     assert not res.ok and res.status == "max_iter_reached"
-    assert ctrl._solver is None                          # reset: next cycle sets up afresh
+    assert not ctrl._solver.set_up                       # reset: next cycle sets up afresh
 
 
 def test_resolve_with_update_matches_fresh_setup():
@@ -239,3 +239,39 @@ def test_speed_schedules_equal_the_scaled_constant_weights(speed):
         plain, _, _ = make(speed=speed, q_wheel_angle=30.0, q_wheel_angle_speed_mps=0.0)
         plain.build_qp(xi0, model, kappa, WIDE)
         assert not np.allclose(plain.hessian, sched.hessian)
+
+
+def test_daqp_behind_the_seam_gives_piqps_answers():
+    """mpc.solver = "daqp": on 200 random problems, with the rate and angle bounds active in
+    many, the staged MPC on DAQP returns PIQP's optimal sequence (two independent solvers,
+    an interior-point and an active-set one) and reaches the same stages."""
+    rng = np.random.default_rng(17)
+    piqp_ctrl, model, cfg = make()
+    daqp_ctrl = MpcController(MpcConfig(solver="daqp"))
+    stages, worst, first = set(), 0.0, 0.0
+    for _ in range(200):
+        size = rng.choice([0.01, 1.0])                           # small errors: nothing binds
+        xi0 = size * np.array([rng.normal(0, 0.8), rng.normal(0, 0.3), rng.normal(0, 0.1), rng.normal(0, 0.05),
+                               rng.uniform(-0.05, 0.05)])
+        kappa = np.full(cfg.prediction_horizon + 1, size * rng.normal(0, 0.02))
+        bounds = Bounds(-rng.uniform(0.02, 0.2), rng.uniform(0.02, 0.2), rng.uniform(0.0005, 0.005))
+        a = piqp_ctrl.solve(xi0, model, kappa, bounds)
+        b = daqp_ctrl.solve(xi0, model, kappa, bounds)
+        assert a.ok and b.ok and a.stage == b.stage
+        worst = max(worst, float(np.abs(piqp_ctrl.last_du - daqp_ctrl.last_du).max()))
+        first = max(first, abs(a.du - b.du))
+        stages.add(b.stage)
+    assert stages == {"unconstrained", "rate_bounds", "full"}
+    # both within their tolerances (PIQP eps 1e-7, DAQP's primal tolerance 1e-6) of the optimum
+    assert worst < 1e-5 and first < 1e-5, (worst, first)
+
+
+def test_daqp_without_its_package_is_a_config_error(monkeypatch):
+    """The package's absence is stood in for (a mock, said so: it is installed here)."""
+    import importlib.util
+
+    from pathtrackd.daemon.config import ConfigError, config_from_dict
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "daqp" else real(name, *a))
+    with pytest.raises(ConfigError, match="mpc: .*daqp package"):
+        config_from_dict({"mpc": {"solver": "daqp"}}, environ={})

@@ -6,37 +6,25 @@ the previewed path yaw rate). Cost sum_j |xi_j - xi_ref_j|^2_Q + R sum du^2, as 
 PIQP problem  min 1/2 dU' P dU + c' dU  s.t.  x_l <= dU <= x_u (rate),
 h_l <= L dU <= h_u (angle, L lower-triangular ones).
 
-Solved exactly, in stages from the most relaxed problem up (``MpcController.solve_qp``):
+Solved exactly (through the QP seam, ``qp.py``: PIQP by default), in stages from the most relaxed problem up (``MpcController.solve_qp``):
 the unconstrained minimiser (one linear solve), then PIQP with the rate bounds only,
 then PIQP with every constraint. A relaxed solution that satisfies the constraints it
 left out is the optimum of the full QP (it is feasible there, and no feasible point
 does better), so the answer is the same as solving the full QP every cycle, only
 cheaper when constraints are inactive (measured: ``pathtrackd bench``). A cycle starts
 at the stage whose constraints the previous answer touched, and returns to the relaxed
-stages once they are clear. Each ``piqp.DenseSolver`` is set up once and re-solved
-with ``update``.
+stages once they are clear. Each solver is set up once and re-solved with new data
+(``piqp.DenseSolver.update``; ``mpc.solver = "daqp"`` takes DAQP instead).
 """
 
 from __future__ import annotations
 
 import numpy as np
-import piqp
 
 from .model import NX, NXI, ErrorModel, power_sequence
+from .qp import QpSolver, make_qp_solver
 from .types import Bounds, LateralResult, Probe, no_probe
 from .weights import r_scale, wheel_angle_weight_scale
-
-
-def piqp_settings(cfg) -> dict:
-    """PIQP settings (attribute name -> value) of an :class:`~pathtrackd.daemon.config.MpcConfig`."""
-    return {"max_iter": cfg.max_iterations, "eps_abs": cfg.eps_abs, "eps_rel": cfg.eps_rel,
-            "preconditioner_iter": cfg.preconditioner_iter,
-            "preconditioner_reuse_on_update": cfg.preconditioner_reuse}
-
-
-def _status_name(status) -> str:
-    name = getattr(status, "name", str(status))
-    return "solved" if name == "PIQP_SOLVED" else name.removeprefix("PIQP_").lower()
 
 
 class Prediction:
@@ -121,8 +109,8 @@ class MpcController:
         self._ref = np.zeros((cfg.prediction_horizon, NXI))
         self._deviation = np.zeros(NXI * cfg.prediction_horizon)                     # free - ref
         self._dev = np.zeros((cfg.prediction_horizon, self.prediction.states.size))   # weighted states, scaled
-        self._solver: piqp.DenseSolver | None = None       # the full QP
-        self._rate_solver: piqp.DenseSolver | None = None  # rate bounds only
+        self._solver: QpSolver = make_qp_solver(cfg, self._tril)         # the full QP
+        self._rate_solver: QpSolver = make_qp_solver(cfg, None)          # rate bounds only
         self._start = 0                     # index into STAGES of the next cycle's first problem
         self._tol = cfg.eps_abs
         self.last_du = np.zeros(nc)
@@ -196,12 +184,12 @@ class MpcController:
             if x is not None and self._within_rate(x) and self._within_angle(x):
                 return self._accept(x, 0, 0)
         if self._start <= 1:
-            x, name, n = self._piqp(False)
+            x, name, n = self._qp(False)
             iters += n
             if x is not None and self._within_angle(x):
                 self._start = 1 if self._touches_rate(x) else 0
                 return self._accept(x, iters, 1)
-        x, name, n = self._piqp(True)
+        x, name, n = self._qp(True)
         iters += n
         if x is None:
             self.reset()
@@ -227,38 +215,14 @@ class MpcController:
         self.last_du[:] = x
         return LateralResult(float(x[0]), "solved", iters, True, self.STAGES[stage])
 
-    def _piqp(self, full: bool):
-        """PIQP on the full QP or the rate-bounded relaxation: ``(x or None, status, iterations)``."""
-        s = self._solver if full else self._rate_solver
-        if s is None:
-            s = piqp.DenseSolver()
-            for key, value in piqp_settings(self.cfg).items():
-                setattr(s.settings, key, value)
-            if full:
-                s.setup(self.hessian, self.gradient, None, None, self._tril, self.h_l, self.h_u, self.x_l, self.x_u)
-                self._solver = s
-            else:
-                s.setup(self.hessian, self.gradient, None, None, None, None, None, self.x_l, self.x_u)
-                self._rate_solver = s
-        elif full:
-            s.update(P=self.hessian, c=self.gradient, h_l=self.h_l, h_u=self.h_u, x_l=self.x_l, x_u=self.x_u)
-        else:
-            s.update(P=self.hessian, c=self.gradient, x_l=self.x_l, x_u=self.x_u)
-        status = s.solve()
-        res = s.result
-        n = int(res.info.iter)
-        if status == piqp.PIQP_SOLVED:
-            x = res.x                          # a view of the solver's memory, valid until its next solve
-            if np.isfinite(x).all():
-                return x, "solved", n
-        name = _status_name(status)
+    def _qp(self, full: bool):
+        """The QP solver on the full QP or the rate-bounded relaxation: ``(x or None, status, iterations)``."""
         if full:
-            self._solver = None
-        else:
-            self._rate_solver = None
-        return None, name, n
+            return self._solver.solve(self.hessian, self.gradient, self.h_l, self.h_u, self.x_l, self.x_u)
+        return self._rate_solver.solve(self.hessian, self.gradient, None, None, self.x_l, self.x_u)
 
     def reset(self) -> None:
         """Drop the solvers' internal state; the next solve sets them up afresh (Autoware)."""
-        self._solver = self._rate_solver = None
+        self._solver.reset()
+        self._rate_solver.reset()
         self._start = 0
