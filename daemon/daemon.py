@@ -19,6 +19,7 @@ from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_sess
 from .config import Config
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
+from .warmup import warm_up
 
 log = logging.getLogger("pathtrackd")
 
@@ -92,7 +93,7 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=()) -> int:
     # hands the wheel back and saves the state, never the default death with SteerRequest = 1
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, stop)
-    loop.warm_up()
+    warm_up(loop)
     apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
     log.info("ready: can %s/%s, zenoh %s %s, namespace %s, zenoh config file %s", cfg.can.interface,
              cfg.can.channel, cfg.zenoh.mode, cfg.zenoh.listen or cfg.zenoh.connect or "scouting", cfg.namespace,
@@ -111,8 +112,9 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=()) -> int:
                    "max_command_send_gap_ms": loop.max_send_gap_s * 1e3,
                    "max_command_send_gap_at": loop.max_send_gap_where,
                    "telemetry_skipped": loop.telemetry_skipped, "mode": loop.modes.mode,
-                   "modes": [m for _, m, _ in loop.mode_log], "rejected_frames": dict(can_link.codec.rejected),
-                   "rejected_paths": link.rejected_counts(), "lost_frames": can_link.codec.lost,
+                   "modes": [m for _, m, _ in loop.mode_log],
+                   "mode_times_monotonic_s": [t for t, _, _ in loop.mode_log], "rejected_frames": can_link.rejected_counts(),
+                   "rejected_paths": link.rejected_counts(), "lost_frames": can_link.lost_frames,
                    "mass_estimate_kg": loop.tracker.estimator.mass_kg, "restored_mass_kg": restored,
                    "process_start": at_start, "process_end": process_figures(),
                    "rss_kb_every_10s": loop.rss_samples}

@@ -17,9 +17,11 @@ from collections import deque
 import numpy as np
 
 from .config import Config
+from .core.gate import guard_output, ramp_towards
 from .core.tracker import PathTracker
-from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, ModeInputs, ModeMachine
+from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, FaultInputs, ModeInputs, ModeMachine, derive_faults
 from .realtime import process_figures
+from .telemetry import telemetry_record
 from pathtrackd.drivers.can_codec import INPUT_FRAMES
 from pathtrackd.drivers.state_file import state_record
 
@@ -125,21 +127,20 @@ class ControlLoop:
         if item is not None:
             self.path_seq, path, self.path_arrival = item
             self.tracker.set_path(path)
-        inputs = self.can.inputs
         stalled = lateness_s > cfg.can.input_timeout_s      # the loop itself was frozen or starved
         if stalled:
             self.stalls += 1
             self._stalled_at = now
             log.warning("cycle started %.0f ms late: inputs treated as stale", lateness_s * 1e3)
-        stale = inputs.stale(now) or (list(INPUT_FRAMES) if stalled else [])
-        state = inputs.state()
+        stale = self.can.stale(now) or (list(INPUT_FRAMES) if stalled else [])
+        state = self.can.state()
         path_age = None if self.path_arrival is None else now - self.path_arrival
         err = None
         if state is not None and self.tracker.projector is not None:
             err = self.tracker.measure(state)
         prev = self.modes.mode
         mode = self.modes.update(ModeInputs(
-            now=now, inputs_fresh=not stale, seen_all_inputs=inputs.seen_all(), path_age_s=path_age,
+            now=now, inputs_fresh=not stale, seen_all_inputs=self.can.seen_all(), path_age_s=path_age,
             autonomy_enabled=bool(state and state.autonomy_enabled), driver_override=bool(state and state.driver_override),
             lateral_error_m=err.lateral_error_m if err else None,
             heading_error_rad=err.heading_error_rad if err else None,
@@ -160,11 +161,10 @@ class ControlLoop:
                 self.tracker.observe(state)
             self.diag = None
             # not in control: SteerRequest = 0 and the angle ramps to the measured one (no step)
-            step = cfg.steering.max_steering_wheel_rate_radps * self.period
-            angle = self.sw_out + max(-step, min(step, measured - self.sw_out))
+            angle = ramp_towards(self.sw_out, measured, cfg.steering.max_steering_wheel_rate_radps * self.period)
             request = False
-        if not math.isfinite(angle):                # the last guard before the bus
-            angle, request = (measured if math.isfinite(measured) else 0.0), False
+        angle, request, tripped = guard_output(angle, request, measured)
+        if tripped:
             self.modes.fault("internal_error")
             self.mode_log.append((now, FAULT, "internal_error"))
             log.error("output guard: non-finite command, FAULT")
@@ -201,72 +201,30 @@ class ControlLoop:
         self.cycle_index += 1
 
     def _faults(self, stale, path_age, state, now: float) -> set[str]:
-        f = set()
-        if stale:
-            f.add("input_timeout")
-        e2e = sum(self.can.codec.rejected.values())
+        e2e = self.can.rejected_total()
         self._recent_rejects.append(e2e - self._last_e2e)
         self._last_e2e = e2e
-        if any(self._recent_rejects) or self.can.foreign_sender(now):
-            f.add("e2e_errors")                   # FaultFlags bit 1: E2E errors or a foreign sender
-        if path_age is None or path_age > self.cfg.modes.path_stale_s:
-            f.add("path_invalid")
-        if self.diag is not None and self.diag.solver_fallback:
-            f.add("solver_fallback")
-        if self.deadline_misses and self.stats.n and any(c > self.period for c in self.stats.recent_max):
-            f.add("deadline_misses")
-        if self._stalled_at is not None and now - self._stalled_at <= 1.0:
-            f.add("deadline_misses")              # FaultFlags bit 4 for a second after a stall
-        est = self.tracker.estimator
         v = self.cfg.vehicle
-        if not (v.mass_min_kg < est.mass_kg < v.mass_max_kg):
-            f.add("estimator_invalid")
-        if state is not None and state.driver_override:
-            f.add("driver_override")
-        if self.modes.mode == FAULT:
-            f.add("internal_error")
-        return f
+        return derive_faults(FaultInputs(
+            inputs_stale=bool(stale), e2e_errors_last_second=any(self._recent_rejects),
+            foreign_sender=self.can.foreign_sender(now), path_age_s=path_age,
+            path_stale_s=self.cfg.modes.path_stale_s,
+            solver_fallback=self.diag is not None and self.diag.solver_fallback,
+            overran_last_second=bool(self.deadline_misses and self.stats.n
+                                     and any(c > self.period for c in self.stats.recent_max)),
+            stalled_last_second=self._stalled_at is not None and now - self._stalled_at <= 1.0,
+            mass_kg=self.tracker.estimator.mass_kg, mass_min_kg=v.mass_min_kg, mass_max_kg=v.mass_max_kg,
+            driver_override=state is not None and state.driver_override, mode=self.modes.mode))
 
     def telemetry(self, compute_s: float, err, st) -> dict:
         """The telemetry record of this cycle (``st`` its ChassisState or None)."""
-        d = self.diag
-        est = self.tracker.estimator
-        zero = lambda v: float(v) if v is not None and math.isfinite(v) else 0.0
-        return {
-            "schema": "pathtrack.telemetry/1",
-            "stamp": self.wall(),
-            "cycle": self.cycle_index,
-            "mode": self.modes.mode,
-            "lateral_error": zero(err.lateral_error_m if err else None),
-            "heading_error": zero(err.heading_error_rad if err else None),
-            "front_wheel_angle_cmd": zero(self.sw_out / self.cfg.vehicle.steering_ratio),
-            "steering_wheel_angle_cmd": zero(self.sw_out),
-            "steering_wheel_angle_meas": zero(st.steering_wheel_angle_rad if st else None),
-            "compensation": zero(d.compensation if d else 0.0),
-            "mass_estimate": zero(est.mass_kg),
-            "mass_variance": zero(est.variance_kg2),
-            "mass_used": zero(self.tracker.mass_used_kg),
-            "mass_source": "estimate" if self.tracker.mass_from_estimate else "nominal",
-            "understeer_gradient": zero(self.tracker.understeer.k_us),
-            "understeer_variance": zero(self.tracker.understeer.variance),
-            "understeer_source": "learned" if self.tracker.understeer_learned else "config",
-            "error_filter_rejected": self.tracker.error_filter.rejected if self.tracker.error_filter else 0,
-            "front_wheel_angle_limit": zero(d.front_wheel_angle_limit if d else None),
-            "speed": zero(st.speed_mps if st else None),
-            "compute_time": compute_s,
-            "qp_status": d.qp_status if d else "idle",
-            "qp_iterations": d.qp_iterations if d else 0,
-            "qp_stage": d.qp_stage if d else "",
-            "faults": sorted(self.faults),
-            "rejected_frames": dict(self.can.codec.rejected),
-            "rejected_paths": self.zenoh.rejected_counts() if self.zenoh is not None else {},
-            "lost_frames": self.can.codec.lost,
-            "deadline_misses": self.deadline_misses,
-            "steer_request": self.request,
-            "path_seq": self.path_seq,
-            "telemetry_skipped": self.telemetry_skipped,
-            "solver_fallbacks": self.tracker.fallbacks,
-        }
+        return telemetry_record(
+            stamp=self.wall(), cycle=self.cycle_index, mode=self.modes.mode, tracker=self.tracker, diag=self.diag,
+            err=err, state=st, steering_wheel_cmd=self.sw_out, steer_request=self.request, faults=self.faults,
+            compute_s=compute_s, rejected_frames=self.can.rejected_counts(),
+            rejected_paths=self.zenoh.rejected_counts() if self.zenoh is not None else {},
+            lost_frames=self.can.lost_frames, deadline_misses=self.deadline_misses, path_seq=self.path_seq,
+            telemetry_skipped=self.telemetry_skipped, steering_ratio=self.cfg.vehicle.steering_ratio)
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> None:
@@ -294,39 +252,6 @@ class ControlLoop:
             delay = next_t - self.clock()
             if delay > 0:
                 time.sleep(delay)
-
-    def warm_up(self) -> None:
-        """Run every code path of a cycle once on synthetic data before READY, so first-use
-        costs (lazy imports, caches, solver set-up) are not paid in the first real cycles.
-        Uses throwaway objects: counters, estimate and mode are untouched."""
-        import json
-        from pathtrackd.drivers.can_codec import INPUT_FRAMES as names, E2ECodec, FrameSyncing
-        from pathtrackd.drivers.chassis_can import ChassisInputs
-        from pathtrackd.drivers.path_message import parse_path, path_to_message
-        db = self.can.codec.db
-        tx, rx = E2ECodec(db, rx=(), tx=names), E2ECodec(db, rx=names, tx=("STEER_COMMAND",))
-        inputs = ChassisInputs(1.0)
-        signals = {m.name: {s.name: 0 for s in m.signals if s.name not in ("CRC", "AliveCounter")}
-                   for m in (db.get_message_by_name(n) for n in names)}
-        signals["CHASSIS_MOTION"]["VehicleSpeed"] = 10.0
-        for name in names:
-            frame = tx.encode(name, signals[name])            # the sync candidate ...
-            try:
-                rx.decode(*frame)
-            except FrameSyncing:
-                pass
-            inputs.update(*rx.decode(*tx.encode(name, signals[name])), 0.0)   # ... and the frame in sequence
-        x = np.arange(0.0, 50.0, 0.5)
-        _, path = parse_path(path_to_message(x, np.zeros_like(x), 0, 0.0), self.cfg.zenoh.path_max_bytes)
-        tracker = PathTracker(self.cfg)
-        tracker.set_path(path)
-        state = inputs.state()
-        tracker.engage(state)
-        for _ in range(3):
-            err = tracker.measure(state)
-            tracker.control(state, err)
-        rx.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": 0.0, "SteerRequest": 0})
-        json.dumps(self.telemetry(0.0, err, state), allow_nan=False)
 
     def save_state(self) -> None:
         """Hand the estimates to the state writer when they have learned something since the last save."""
@@ -357,6 +282,6 @@ class ControlLoop:
     def shutdown(self) -> None:
         """Final STEER_COMMAND with SteerRequest = 0 at the measured angle; the estimate saved."""
         self.save_state()
-        st = self.can.inputs.state()
+        st = self.can.state()
         angle = st.steering_wheel_angle_rad if st is not None else self.sw_out
         self.can.send_command(angle if math.isfinite(angle) else 0.0, False)

@@ -105,3 +105,44 @@ class ModeMachine:
         if i.solver_fallback:
             return "solver_fallback"
         return None
+
+
+@dataclass(frozen=True, slots=True)
+class FaultInputs:
+    """What the CONTROLLER_STATUS fault flags are derived from, one cycle."""
+
+    inputs_stale: bool
+    e2e_errors_last_second: bool        # a frame was rejected in the last second
+    foreign_sender: bool                # a foreign frame of our ids in the last second
+    path_age_s: float | None            # None: no valid path yet
+    path_stale_s: float
+    solver_fallback: bool
+    overran_last_second: bool           # a cycle's compute exceeded the period in the last second
+    stalled_last_second: bool           # a cycle started later than the input timeout
+    mass_kg: float
+    mass_min_kg: float
+    mass_max_kg: float
+    driver_override: bool
+    mode: str
+
+
+def derive_faults(x: FaultInputs) -> set[str]:
+    """The names of the FaultFlags bits set (docs/interfaces.md §1)."""
+    f = set()
+    if x.inputs_stale:
+        f.add("input_timeout")
+    if x.e2e_errors_last_second or x.foreign_sender:
+        f.add("e2e_errors")                   # bit 1: E2E errors or a foreign sender
+    if x.path_age_s is None or x.path_age_s > x.path_stale_s:
+        f.add("path_invalid")
+    if x.solver_fallback:
+        f.add("solver_fallback")
+    if x.overran_last_second or x.stalled_last_second:
+        f.add("deadline_misses")              # bit 4, also for a second after a stall
+    if not (x.mass_min_kg < x.mass_kg < x.mass_max_kg):
+        f.add("estimator_invalid")
+    if x.driver_override:
+        f.add("driver_override")
+    if x.mode == FAULT:
+        f.add("internal_error")
+    return f

@@ -105,6 +105,7 @@ class ChassisCan:
 
     def __init__(self, bus: can.BusABC, db, timeout_s: float):
         self.bus = bus
+        self.dbc = db                                 # the cantools database every frame comes from
         self.codec = E2ECodec(db, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
         self.inputs = ChassisInputs(timeout_s)
         self._own_ids = {db.get_message_by_name(n).frame_id for n in OUTPUT_FRAMES}
@@ -171,6 +172,30 @@ class ChassisCan:
             return
         self.codec.rejected["foreign_sender"] += 1
         self.foreign_seen_at = now
+
+    # ------------------------------------------------------------ the port the loop uses
+    def state(self):
+        """The latest ChassisState, or None before every input frame was seen once."""
+        return self.inputs.state()
+
+    def stale(self, now: float) -> list[str]:
+        """The input frames older than the timeout at ``now`` (s, the loop's clock)."""
+        return self.inputs.stale(now)
+
+    def seen_all(self) -> bool:
+        return self.inputs.seen_all()
+
+    def rejected_counts(self) -> dict[str, int]:
+        """Frames dropped since start, by reason (docs/interfaces.md §1)."""
+        return dict(self.codec.rejected)
+
+    def rejected_total(self) -> int:
+        return sum(self.codec.rejected.values())
+
+    @property
+    def lost_frames(self) -> int:
+        """Frames the counters say never arrived."""
+        return self.codec.lost
 
     def foreign_sender(self, now: float) -> bool:
         """True while a foreign frame of our ids was seen within the last ECHO_WINDOW_S."""

@@ -29,6 +29,7 @@ from pathtrackd.drivers.zenoh_link import ZenohLink, zenoh_config
 from pathtrackd.daemon.config import config_from_dict
 from pathtrackd.daemon.loop import ControlLoop
 from pathtrackd.daemon.realtime import Notifier, share_gil_finely
+from pathtrackd.daemon.warmup import warm_up
 
 EPISODES = ("dlc", "roundabout")
 
@@ -93,7 +94,7 @@ def _progress(loop: ControlLoop, vt: VehicleThread, quiet: bool) -> None:
         if quiet:
             continue
         d = loop.diag
-        st = loop.can.inputs.state()
+        st = loop.can.state()
         e = vt.vehicle.errors[-1] if vt.vehicle.errors else 0.0
         print(f"  {vt.episode:<10s} t={vt.vehicle.t:5.1f}s  mode={loop.modes.mode:<8s} "
               f"speed={(st.speed_mps * 3.6 if st else 0):5.1f} km/h  lateral error={e:+.3f} m  "
@@ -114,7 +115,7 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
     link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
     loop = ControlLoop(cfg, can_link, link, Notifier(""))
-    loop.warm_up()
+    warm_up(loop)
     vehicle = VirtualVehicle(cfg, vehicle_bus, EPISODES[0], db=db)
     sc = vehicle.scenario
     publisher = PathPublisher(planner_session, cfg.namespace, sc.path.x, sc.path.y, 10.0, sc.profile.target_mps)
@@ -145,7 +146,7 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
     print(f"  loop: {stats.get('cycles', 0)} cycles, compute p50 {stats.get('compute_p50_ms', 0):.2f} ms, "
           f"p99 {stats.get('compute_p99_ms', 0):.2f} ms, max {stats.get('compute_max_ms', 0):.2f} ms, "
           f"lateness p99 {stats.get('lateness_p99_ms', 0):.2f} ms, deadline misses {loop.deadline_misses}")
-    print(f"  frames rejected {dict(can_link.codec.rejected) or 0}, paths rejected {link.rejected_counts() or 0}")
+    print(f"  frames rejected {can_link.rejected_counts() or 0}, paths rejected {link.rejected_counts() or 0}")
     if plot_path and vt.traces:
         try:
             _plot(plot_path, vt)

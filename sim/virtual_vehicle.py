@@ -278,7 +278,9 @@ def main(argv=None) -> int:
         vv.step(time.monotonic())
         next_t += period
         time.sleep(max(0.0, next_t - time.monotonic()))
-    print(json.dumps(vv.summary()), flush=True)
+    # when its last frames went out, on the monotonic clock every process shares: the
+    # daemon's mode changes after it are the end of the drive, not the drive
+    print(json.dumps({**vv.summary(), "ended_monotonic_s": time.monotonic()}), flush=True)
     bus.shutdown()
     return 0
 

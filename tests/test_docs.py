@@ -85,3 +85,7 @@ def test_the_telemetry_table_lists_every_field_the_loop_sends():
     documented = set(re.findall(r"`(\w+)`", "\n".join(l.split("|")[1] for l in table.splitlines()
                                                        if l.startswith("| `"))))
     assert documented == set(record) - {"schema"}, (set(record) ^ documented)
+    # and the record is what the model says, field by field (strict types)
+    from pathtrackd.daemon.telemetry import Telemetry
+    Telemetry.model_validate(record)
+    assert set(Telemetry.model_fields) - {"schema_"} == set(record) - {"schema"}

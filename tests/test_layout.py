@@ -18,8 +18,6 @@ import sys
 import zipfile
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ["daemon/core", "daemon", "drivers", "config", "sim", "bench"]
 PRODUCTION = {"daemon.core", "daemon", "drivers", "config"}

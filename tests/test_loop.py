@@ -225,6 +225,9 @@ def test_telemetry_on_zenoh(h):
                 "faults", "rejected_frames", "rejected_paths", "lost_frames", "deadline_misses"):
         assert key in rec
     assert rec["schema"] == "pathtrack.telemetry/1" and rec["mode"] == ACTIVE
+    from pathtrackd.daemon.telemetry import Telemetry
+    for r in got:
+        Telemetry.model_validate(r)                              # every record as the model says
     assert rec["qp_status"] == "solved" and rec["qp_stage"] in ("unconstrained", "rate_bounds", "full")
     # beyond the contract's minimum: which mass and understeer gradient the model uses
     assert rec["mass_source"] in ("estimate", "nominal") and rec["understeer_source"] in ("learned", "config")
@@ -402,3 +405,32 @@ def test_cycle_stats_count_send_gaps_and_take_their_percentiles():
     assert s["send_gaps_over_ms"] == {"20": 6, "50": 1, "100": 0}    # five at 25 ms, one at 60 ms
     assert s["send_interval_p99_ms"] == pytest.approx(10.0)         # 6 long ones of 1000 sit above p99
     assert 25.0 <= s["send_interval_p999_ms"] <= 60.0
+
+
+def test_hand_back_ramp_and_output_guard_are_pure_functions():
+    """The loop's two last steps, hand-derived: the ramp moves at most one rate step towards
+    the measured angle; the guard replaces a non-finite angle and trips FAULT."""
+    from pathtrackd.daemon.core.gate import guard_output, ramp_towards
+    assert ramp_towards(0.0, 1.0, 0.1) == pytest.approx(0.1)
+    assert ramp_towards(0.5, 0.45, 0.1) == pytest.approx(0.45)          # the last, shorter step
+    assert ramp_towards(0.0, -3.0, 0.1) == pytest.approx(-0.1)
+    assert guard_output(0.3, True, 0.2) == (0.3, True, False)
+    assert guard_output(float("nan"), True, 0.2) == (0.2, False, True)
+    assert guard_output(float("inf"), True, float("nan")) == (0.0, False, True)
+
+
+def test_fault_flags_derived_beside_the_mode_machine():
+    from pathtrackd.daemon.modes import FAULT, FaultInputs, derive_faults
+    calm = dict(inputs_stale=False, e2e_errors_last_second=False, foreign_sender=False, path_age_s=0.1,
+                path_stale_s=1.0, solver_fallback=False, overran_last_second=False, stalled_last_second=False,
+                mass_kg=3500.0, mass_min_kg=2500.0, mass_max_kg=5000.0, driver_override=False, mode=ACTIVE)
+    assert derive_faults(FaultInputs(**calm)) == set()
+    cases = {"inputs_stale": "input_timeout", "foreign_sender": "e2e_errors", "e2e_errors_last_second": "e2e_errors",
+             "solver_fallback": "solver_fallback", "stalled_last_second": "deadline_misses",
+             "overran_last_second": "deadline_misses", "driver_override": "driver_override"}
+    for key, fault in cases.items():
+        assert derive_faults(FaultInputs(**{**calm, key: True})) == {fault}, key
+    assert derive_faults(FaultInputs(**{**calm, "path_age_s": None})) == {"path_invalid"}
+    assert derive_faults(FaultInputs(**{**calm, "path_age_s": 1.5})) == {"path_invalid"}
+    assert derive_faults(FaultInputs(**{**calm, "mass_kg": 5000.0})) == {"estimator_invalid"}
+    assert derive_faults(FaultInputs(**{**calm, "mode": FAULT})) == {"internal_error"}

@@ -53,3 +53,18 @@ class OutputGate:
         for name in acted:
             self.counts[name] += 1
         return out, tuple(acted)
+
+
+def ramp_towards(current_rad: float, target_rad: float, max_step_rad: float) -> float:
+    """One step of the hand-back ramp: from ``current_rad`` towards ``target_rad`` by at most
+    ``max_step_rad`` (rad of steering wheel; the rate limit times the period), never a jump."""
+    return current_rad + max(-max_step_rad, min(max_step_rad, target_rad - current_rad))
+
+
+def guard_output(angle_rad: float, request: bool, measured_rad: float) -> tuple[float, bool, bool]:
+    """The last guard before the bus: ``(angle, request, tripped)``. A non-finite angle is
+    replaced by the measured one (0 when that is not finite either) with SteerRequest 0,
+    and ``tripped`` tells the caller to go to FAULT."""
+    if math.isfinite(angle_rad):
+        return angle_rad, request, False
+    return (measured_rad if math.isfinite(measured_rad) else 0.0), False, True

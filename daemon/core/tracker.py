@@ -117,6 +117,16 @@ class PathTracker:
         """True when the model is built with the learned understeer gradient."""
         return self.cfg.estimator.learn_understeer and self.understeer.confident
 
+    @property
+    def mass_source(self) -> str:
+        """Which mass the model uses: ``estimate`` or ``nominal``."""
+        return "estimate" if self.mass_from_estimate else "nominal"
+
+    @property
+    def understeer_source(self) -> str:
+        """Which understeer gradient the model uses: ``learned`` or ``config``."""
+        return "learned" if self.understeer_learned else "config"
+
     def model_params(self, mass_kg: float) -> LateralParams:
         """The lateral parameters of this cycle's model: the config's, or with the learned K_us."""
         if self.understeer_learned:
@@ -200,10 +210,10 @@ class PathTracker:
             mass_estimate=self.estimator.mass_kg,
             mass_variance=self.estimator.variance_kg2,
             mass_used=mass,
-            mass_source="estimate" if self.mass_from_estimate else "nominal",
+            mass_source=self.mass_source,
             understeer_gradient=params.understeer_gradient(mass),
             understeer_variance=self.understeer.variance,
-            understeer_source="learned" if self.understeer_learned else "config",
+            understeer_source=self.understeer_source,
             front_wheel_angle_limit=bound,
             speed=state.speed_mps,
             qp_status=res.status,

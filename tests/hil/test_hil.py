@@ -119,6 +119,15 @@ def assert_kept_its_period(res: dict) -> None:
     print(info)
 
 
+def modes_while_driving(res: dict) -> list[str]:
+    """The daemon's modes up to the vehicle's last frames (monotonic clock, shared by the
+    processes). When the drive ends the inputs stop: DEGRADED, and STANDBY 0.2 s later if
+    the harness's SIGTERM comes after that (it may, on a loaded machine); those are not
+    part of what a test judges."""
+    d, end = res["daemon"], res["vehicle"]["ended_monotonic_s"]
+    return [m for m, t in zip(d["modes"], d["mode_times_monotonic_s"]) if t <= end]
+
+
 def handed_back_then_resumed(modes: list[str]) -> bool:
     """STANDBY -> ACTIVE, later DEGRADED -> STANDBY (the hand-back), later ACTIVE again, no FAULT;
     a loaded machine may add DEGRADED <-> ACTIVE blips in between, which this allows."""
@@ -143,7 +152,7 @@ def test_can_fault_matrix_across_processes(interface):
     assert rej["crc"] >= 0.5 * v["injected"]["crc"] and rej["length"] == v["injected"]["length"]
     assert_kept_its_period(res)           # bad frames cost no time the loop does not have
     # the 30 ms gap of one frame stays under the 50 ms timeout; 0.5 s without inputs hands back
-    assert handed_back_then_resumed(d["modes"])
+    assert handed_back_then_resumed(modes_while_driving(res))
     assert v["max_lateral_error_m"] < 0.3
     print(f"bad frames: longest command gap {v['max_command_gap_ms']:.1f} ms, rejected {rej}")
 
@@ -161,8 +170,8 @@ def test_unknown_id_flood_and_delayed_burst(interface):
     if interface == "udp_multicast":
         assert res["udp_receive_buffer_errors"] == 0
     assert_kept_its_period(res)           # the burst is decoded without a gap in the commands
-    modes = d["modes"]
-    assert modes[:3] == ["STANDBY", "ACTIVE", "DEGRADED"] and "FAULT" not in modes
+    modes = modes_while_driving(res)
+    assert modes[:3] == ["STANDBY", "ACTIVE", "DEGRADED"] and "FAULT" not in d["modes"]
     assert modes[3] == "ACTIVE" and "STANDBY" not in modes[1:]           # the burst recovers, no hand-back
     assert v["max_lateral_error_m"] < 0.15
     print(f"flood + burst: longest command gap {v['max_command_gap_ms']:.1f} ms at the vehicle, "
@@ -179,10 +188,12 @@ def test_a_100_mb_put_and_a_million_point_path_mid_drive():
     17 deadline misses, +196 MB never returned)."""
     res = harness("big_puts", "udp_multicast")
     d, v = res["daemon"], res["vehicle"]
+    assert v["max_lateral_error_m"] < 0.15                   # the drive went on as usual
     assert res["big_puts"]["rc"] == 0, res["big_puts"]["stderr"]
     assert d["rejected_paths"] == {"too_large": 1}
     assert_kept_its_period(res)
-    assert d["modes"][:2] == ["STANDBY", "ACTIVE"] and "STANDBY" not in d["modes"][1:] and "FAULT" not in d["modes"]
+    modes = modes_while_driving(res)
+    assert modes[:2] == ["STANDBY", "ACTIVE"] and "STANDBY" not in modes[1:] and "FAULT" not in d["modes"]
     rss = d["process_end"]["rss_kb"] - d["process_start"]["rss_kb"]
     assert rss < 32 * 1024, f"{rss} kB more at the end"       # measured +15.7 MB (a plain drive: ~+30 MB)
     print(f"big puts: deadline misses {d['deadline_misses']}, rss {rss / 1024:+.1f} MB")
