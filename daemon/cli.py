@@ -242,6 +242,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from pathtrackd.sim.replay import main_replay
+    from pathtrackd.sim.signal_map import MapError
+    try:
+        return main_replay(args)
+    except MapError as err:
+        raise ConfigError(str(err)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     from pathtrackd import __version__
     parser = _Parser(prog="pathtrackd", description=__doc__.splitlines()[0])
@@ -295,6 +304,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-speed", type=float, default=60.0, metavar="MPS", help="critical-speed search bound (default 60)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
     p.set_defaults(func=_cmd_analyze)
+
+    p = sub.add_parser("replay", help="a CAN log through the estimator, open loop, faster than real time")
+    p.add_argument("log", help="any log python-can reads: candump -l, ASC, BLF, TRC; MF4 with the replay extra")
+    p.add_argument("--map", required=True, metavar="NAME|FILE",
+                   help="signal map from the log's DBC onto our chassis state; a bare name is a shipped map "
+                        "(config/maps: rav4_2017, j1939_truck)")
+    p.add_argument("--dbc", metavar="FILE", help="the log's DBC (the map names which)")
+    p.add_argument("--config", metavar="FILE", help="our vehicle TOML to replay against (the map's [vehicle] "
+                                                   "goes over it; default built-in)")
+    p.add_argument("--channel", type=_number(int, 0), metavar="N", help="only this channel of a multi-channel log")
+    p.add_argument("--report", metavar="DIR", help="write replay.json and replay.png to DIR")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
+    p.set_defaults(func=_cmd_replay)
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments; 'robustness' runs the matrix "
                                    "of plants that are not the config")

@@ -1,0 +1,306 @@
+"""``pathtrackd replay LOG``: a CAN log run open loop through the same estimator objects
+the daemon uses, faster than real time.
+
+Any log python-can reads (candump -l, ASC, BLF, TRC; MF4 with the ``replay`` extra's
+asammdf). The log's own DBC decodes it and a signal map (``sim/signal_map.py``,
+shipped ones in ``config/maps/``) turns its signals into our ChassisState. Every 10 ms
+of log time with all mapped fields fresh, the state goes to ``PathTracker.observe``:
+the mass estimator and the understeer learner, with the daemon's gating.
+
+What a log cannot say is reported, not guessed: a field the map leaves out, the
+reason a frame was dropped, whether the estimate became confident. ``engaged`` is
+whether the mode machine's engagement conditions held at any tick: these logs carry no
+map-frame position and no path, so it is false with its reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import cantools
+import numpy as np
+
+from pathtrackd.daemon.config import Config, config_from_dict, load_config
+from pathtrackd.daemon.core.tracker import PathTracker
+
+from .signal_map import ESTIMATOR_FIELDS, MapError, MapState, SignalMap, j1939_not_available, load_map, \
+    toyota_checksum_ok
+
+TICK_S = 0.01
+
+
+@dataclass
+class ReplayResult:
+    log: str
+    map: str
+    log_s: float = 0.0
+    wall_s: float = 0.0
+    frames: int = 0
+    decoded: int = 0
+    checksums_verified: int = 0
+    rejected: Counter = field(default_factory=Counter)
+    ticks: int = 0
+    states: int = 0
+    missing: Counter = field(default_factory=Counter)       # mapped field -> ticks it was missing
+    brake_ticks: int = 0
+    brake_updates: int = 0                                   # estimator updates while the brake was on
+    estimator_updates: int = 0
+    mass_estimate_kg: float = math.nan
+    mass_variance_kg2: float = math.nan
+    mass_confident: bool = False
+    mass_prior_kg: float = math.nan
+    understeer_gradient: float = math.nan
+    understeer_variance: float = math.nan
+    understeer_confident: bool = False
+    understeer_updates: int = 0
+    engaged: bool = False
+    engaged_reason: str = ""
+    unmapped: list = field(default_factory=list)
+    notes: list = field(default_factory=list)
+    trace: dict = field(default_factory=dict)               # t, mass, variance, k_us (per tick with a state)
+
+    def summary(self) -> dict:
+        out = {k: v for k, v in self.__dict__.items() if k != "trace"}
+        out["rejected"] = dict(self.rejected)
+        out["missing"] = dict(self.missing)
+        for k, v in list(out.items()):
+            if isinstance(v, float) and not math.isfinite(v):
+                out[k] = None
+        return out
+
+
+def replay_config(smap: SignalMap, base: Config | None) -> Config:
+    """Our config with the map's ``[vehicle]`` over it (the log's vehicle is not ours); the
+    nominal mass and the estimator's prior follow the log vehicle's unladen mass."""
+    data = {section: model.model_dump() for section, model in (base or Config())}
+    data["vehicle"].update(smap.vehicle)
+    if "mass_unladen_kg" in smap.vehicle:
+        data["control"]["nominal_mass_kg"] = float(smap.vehicle["mass_unladen_kg"])
+    try:
+        return config_from_dict(data, environ={})
+    except Exception as err:
+        raise MapError(f"{smap.name}: [vehicle] does not make a valid config: {err}") from None
+
+
+def load_log_dbc(smap: SignalMap, dbc_path: str | None):
+    path = Path(dbc_path) if dbc_path else None
+    if path is None:
+        raise MapError(f"map {smap.name} decodes with {smap.dbc or 'a DBC'}: give it with --dbc FILE")
+    kw = {"strict": smap.dbc_strict}
+    if smap.frame_id_mask:
+        kw["frame_id_mask"] = smap.frame_id_mask
+    try:
+        return cantools.database.load_file(str(path), **kw)
+    except Exception as err:
+        raise MapError(f"--dbc {path}: {err}") from None
+
+
+def read_frames(log: str):
+    """``(timestamp, id, data, is_extended, channel, kind)`` of every frame, ``kind`` "data",
+    "error" or "remote". A candump -l file is parsed here (python-can's reader builds a
+    validated Message per line: two thirds of a replay's time); every other format goes
+    through ``can.LogReader``."""
+    path = Path(log)
+    if path.suffix.lower() == ".log":
+        with open(path, "r", errors="replace") as fh:
+            first = fh.readline()
+        if first.startswith("(") and "#" in first:
+            return _candump_frames(path)
+    try:
+        reader = can.LogReader(str(log))
+    except ImportError as err:
+        raise MapError(f"{log}: reading it needs an optional package ({err}); pip install 'pathtrackd[replay]'") \
+            from None
+    return ((float(m.timestamp), m.arbitration_id, bytes(m.data), m.is_extended_id, m.channel,
+             "error" if m.is_error_frame else "remote" if m.is_remote_frame else "data") for m in reader)
+
+
+def _candump_frames(path: Path):
+    with open(path, "r", errors="replace") as fh:
+        for line in fh:
+            parts = line.split()
+            if len(parts) < 3 or not parts[0].startswith("("):
+                continue
+            try:
+                t = float(parts[0][1:-1])
+                ident, _, payload = parts[2].partition("#")
+                if payload.startswith("R"):
+                    yield t, int(ident, 16), b"", len(ident) > 3, parts[1], "remote"
+                    continue
+                fid = int(ident, 16)
+                yield t, fid, bytes.fromhex(payload), len(ident) > 3, parts[1], \
+                    "error" if fid & 0x20000000 else "data"
+            except ValueError:
+                yield 0.0, -1, b"", False, parts[1], "unparsable"
+
+
+def replay(log: str, map_name: str, dbc_path: str | None, config: Config | None = None,
+           channel: int | None = None) -> ReplayResult:
+    """Replay ``log`` through the estimator. ``channel``: only frames of this channel (MF4 and
+    other multi-channel logs; None = all)."""
+    smap = load_map(map_name)
+    db = load_log_dbc(smap, dbc_path)
+    cfg = replay_config(smap, config)
+    tracker = PathTracker(cfg)
+    res = ReplayResult(log=str(log), map=smap.name, unmapped=smap.unmapped,
+                       mass_prior_kg=tracker.estimator.mass_kg)
+    ms = MapState(smap)
+    wanted = {m for m, _ in smap.signals}
+    mask = smap.frame_id_mask
+    by_id = {(m.frame_id & mask if mask else m.frame_id): m for m in db.messages if m.name in wanted}
+    has_checksum = {fid: any(s.name == "CHECKSUM" for s in m.signals) for fid, m in by_id.items()}
+    t_first = t_last = next_tick = None
+    trace_t, trace_m, trace_v, trace_k = [], [], [], []
+    wall0 = time.perf_counter()
+    for t, arb_id, payload, _extended, chan, kind in read_frames(log):
+        if kind != "data":
+            res.rejected["bus_error" if kind == "error" else kind if kind == "unparsable" else "format"] += 1
+            continue
+        if channel is not None and chan not in (channel, str(channel), None):
+            continue
+        res.frames += 1
+        if t_first is None:
+            t_first = next_tick = t
+        t_last = t
+        while next_tick <= t:                                # ticks of log time up to this frame
+            _tick(tracker, ms, res, next_tick, trace_t, trace_m, trace_v, trace_k)
+            next_tick += TICK_S
+        fid = arb_id & mask if mask else arb_id
+        m = by_id.get(fid)
+        if m is None:
+            continue                                  # not a message the map reads (most of a bus)
+        data = payload
+        if len(data) < m.length:
+            data = data + bytes(m.length - len(data))   # loggers strip trailing zero bytes
+        if smap.checksum == "toyota" and has_checksum[fid]:
+            res.checksums_verified += 1
+            if not toyota_checksum_ok(arb_id, data[:m.length]):
+                res.rejected["checksum"] += 1
+                continue
+        try:
+            raw = m.decode(data[:m.length], decode_choices=False, scaling=False)
+        except Exception:
+            res.rejected["decode"] += 1
+            continue
+        values = {}
+        for s in m.signals:
+            if (m.name, s.name) not in smap.signals:
+                continue
+            r = raw[s.name]
+            if smap.j1939_not_available and isinstance(r, int) and j1939_not_available(r, s.length):
+                res.rejected["not_available"] += 1
+                continue
+            values[s.name] = float(r) * s.scale + s.offset
+        res.decoded += 1
+        ms.update(m.name, values, t)
+    res.wall_s = time.perf_counter() - wall0
+    res.log_s = (t_last - t_first) if t_first is not None else 0.0
+    est, us = tracker.estimator, tracker.understeer
+    res.estimator_updates = est.updates
+    res.mass_estimate_kg, res.mass_variance_kg2, res.mass_confident = est.mass_kg, est.variance_kg2, est.confident
+    res.understeer_gradient, res.understeer_variance = us.k_us, us.variance
+    res.understeer_confident, res.understeer_updates = us.confident, us.updates
+    missing_needed = [f for f in ESTIMATOR_FIELDS if f in smap.unmapped]
+    if missing_needed:
+        res.notes.append(f"the map gives no {', '.join(missing_needed)}: the mass cannot be estimated")
+    if not res.mass_confident:
+        why = ("no sample passed the estimator's gating (standstill, braking, cornering, no drive torque, or "
+               "missing fields)" if res.estimator_updates == 0 else
+               f"{res.estimator_updates} updates left the variance at {est.variance_kg2:.0f} kg^2, above the "
+               f"confidence bound {cfg.estimator.confident_variance_kg2:.0f}")
+        res.notes.append(f"mass not confident: {why}")
+    res.engaged = False
+    res.engaged_reason = ("the log has no map-frame position and no path: the controller cannot engage"
+                          if "pos_x_m" in smap.unmapped else "no path given")
+    res.trace = {"t": np.array(trace_t), "mass": np.array(trace_m), "variance": np.array(trace_v),
+                 "k_us": np.array(trace_k)}
+    return res
+
+
+def _tick(tracker, ms, res, t, trace_t, trace_m, trace_v, trace_k) -> None:
+    res.ticks += 1
+    state, missing = ms.state(t)
+    if state is None:
+        for f in missing:
+            res.missing[f] += 1
+        return
+    res.states += 1
+    before = tracker.estimator.updates
+    tracker.observe(state)
+    if state.brake_active:
+        res.brake_ticks += 1
+        res.brake_updates += tracker.estimator.updates - before
+    if res.states % 10 == 0:
+        trace_t.append(t)
+        trace_m.append(tracker.estimator.mass_kg)
+        trace_v.append(tracker.estimator.variance_kg2)
+        trace_k.append(tracker.understeer.k_us)
+
+
+def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
+    """``replay.json`` and ``replay.png`` (mass +- sigma, the understeer gradient, the rejects)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "replay.json"]
+    paths[0].write_text(json.dumps(res.summary(), indent=1))
+    try:
+        from .report import pyplot
+        plt = pyplot()
+    except ImportError:
+        return paths
+    tr = res.trace
+    fig, ax = plt.subplots(3, 1, figsize=(8, 8), constrained_layout=True)
+    if tr["t"].size:
+        t = tr["t"] - tr["t"][0]
+        sd = np.sqrt(tr["variance"])
+        ax[0].plot(t, tr["mass"], label="estimate")
+        ax[0].fill_between(t, tr["mass"] - sd, tr["mass"] + sd, alpha=0.3, label="+- 1 sigma")
+        ax[1].plot(t, tr["k_us"] * 1e3)
+    ax[0].set_ylabel("mass (kg)")
+    ax[0].legend(loc="best")
+    ax[0].set_title(f"{Path(res.log).name} with map {res.map}: {res.estimator_updates} updates, "
+                    f"{'confident' if res.mass_confident else 'not confident'}")
+    ax[1].set_ylabel("K_us (mrad per m/s^2)")
+    ax[1].set_title("understeer gradient" + ("" if res.understeer_updates else " (no steady cornering in the log)"))
+    ax[1].set_xlabel("log time (s)")
+    reasons = dict(res.rejected)
+    if reasons:
+        ax[2].barh(list(reasons), list(reasons.values()))
+    else:
+        ax[2].text(0.5, 0.5, "none dropped", ha="center", va="center", transform=ax[2].transAxes)
+        ax[2].set_axis_off()
+    ax[2].set_title(f"frames dropped by reason, of {res.frames} ({res.decoded} decoded, "
+                    f"{res.checksums_verified} checksums verified)")
+    paths.append(out / "replay.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
+
+
+def main_replay(args) -> int:
+    cfg = load_config(args.config) if args.config else None
+    res = replay(args.log, args.map, args.dbc, cfg, channel=args.channel)
+    if args.report:
+        write_report(res, args.report)
+    s = res.summary()
+    if args.json:
+        print(json.dumps(s))
+    else:
+        print(f"{res.log}: {res.log_s:.1f} s of log in {res.wall_s:.2f} s ({res.log_s / max(res.wall_s, 1e-9):.0f}x), "
+              f"{res.frames} frames, {res.decoded} decoded, dropped {dict(res.rejected) or 0}")
+        print(f"  mass {res.mass_estimate_kg:.0f} kg, sigma {math.sqrt(res.mass_variance_kg2):.0f} kg, "
+              f"{res.estimator_updates} updates, {'confident' if res.mass_confident else 'not confident'} "
+              f"(prior {res.mass_prior_kg:.0f} kg)")
+        print(f"  understeer gradient {res.understeer_gradient * 1e3:.2f} mrad/(m/s^2), {res.understeer_updates} "
+              f"updates; engaged: {res.engaged} ({res.engaged_reason})")
+        for note in res.notes:
+            print(f"  note: {note}")
+        if res.unmapped:
+            print(f"  not in the log: {', '.join(res.unmapped)}")
+    return 0
