@@ -90,12 +90,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     missing = vehicle_keys_left_to_defaults(args.config)
     warnings = [f"{args.config} leaves {len(missing)} vehicle parameters to the built-in EV18 defaults "
                 f"({', '.join(missing)}); `pathtrackd check-config --complete` lists them"] if missing else []
-    return run_daemon(cfg, warnings)
+    return run_daemon(cfg, warnings, record_dir=args.record)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from pathtrackd.sim.demo import run_demo
-    return run_demo(plot_path=args.plot, quiet=args.quiet)
+    return run_demo(plot_path=args.plot, quiet=args.quiet, record_dir=args.record)
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
@@ -276,11 +276,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; overrides zenoh.connect)")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; overrides zenoh.listen)")
+    p.add_argument("--record", metavar="DIR", help="record the drive to MCAP files in DIR (the record extra; under "
+                                                   "systemd: $LOGS_DIRECTORY)")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", help="daemon + virtual vehicle + path publisher on embedded defaults")
     p.add_argument("--plot", default="out/demo.png", metavar="FILE", help="summary figure (default out/demo.png)")
     p.add_argument("--quiet", action="store_true", help="no live progress lines")
+    p.add_argument("--record", metavar="DIR", help="record the drive to MCAP files in DIR (the record extra)")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("bench", help="cycle budget per stage, QP solvers side by side, horizon scaling")
@@ -306,8 +309,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_analyze)
 
     p = sub.add_parser("replay", help="a CAN log through the estimator, open loop, faster than real time")
-    p.add_argument("log", help="any log python-can reads: candump -l, ASC, BLF, TRC; MF4 with the replay extra")
-    p.add_argument("--map", required=True, metavar="NAME|FILE",
+    p.add_argument("log", help="any log python-can reads: candump -l, ASC, BLF, TRC; MF4 with the replay extra; "
+                               "or a pathtrackd .mcap recording (re-run cycle by cycle and compared)")
+    p.add_argument("--map", metavar="NAME|FILE",
                    help="signal map from the log's DBC onto our chassis state; a bare name is a shipped map "
                         "(config/maps: rav4_2017, j1939_truck)")
     p.add_argument("--dbc", metavar="FILE", help="the log's DBC (the map names which)")

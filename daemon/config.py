@@ -396,6 +396,14 @@ def config_from_dict(data: Mapping[str, Any], environ: Mapping[str, str] | None 
         raise ConfigError(_format_validation_error(err)) from None
 
 
+def load_config_text(text: str) -> Config:
+    """A config from TOML text (a recording's, as :func:`dump_toml` wrote it); no environment."""
+    try:
+        return config_from_dict(tomllib.loads(text), environ={})
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"not valid TOML ({err})") from None
+
+
 def load_config(path: str | Path | None, environ: Mapping[str, str] | None = None) -> Config:
     """Load a TOML file (None = built-in defaults) and apply environment overrides."""
     data: dict[str, Any] = {}

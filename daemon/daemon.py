@@ -29,7 +29,25 @@ def _fail(what: str) -> int:
     return 2
 
 
-def run_daemon(cfg: Config, warnings: list[str] = ()) -> int:
+def make_recorder(cfg: Config, directory: str):
+    """An MCAP recorder for this config: the version, the effective config and the DBC go in
+    as metadata and attachments. Raises RecorderUnavailable without the record extra."""
+    from pathlib import Path
+
+    from pathtrackd import __version__
+    from pathtrackd.drivers.can_codec import shipped_dbc
+    from pathtrackd.drivers.recorder import McapRecorder
+
+    from .config import dump_toml
+    from .telemetry import Telemetry
+    toml = dump_toml(cfg)
+    dbc = Path(cfg.can.dbc_file) if cfg.can.dbc_file else shipped_dbc()
+    return McapRecorder(directory, metadata={"version": __version__, "vehicle": cfg.vehicle.id, "config_toml": toml},
+                        attachments={"config.toml": toml.encode(), dbc.name: dbc.read_bytes()},
+                        extra_schemas={"/telemetry": Telemetry.model_json_schema(by_alias=True)})
+
+
+def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None) -> int:
     """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line)."""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
     try:
@@ -45,9 +63,18 @@ def run_daemon(cfg: Config, warnings: list[str] = ()) -> int:
     except ZenohUnavailable as err:
         bus.shutdown()
         return _fail(str(err))
+    recorder = None
+    if record_dir:
+        from pathtrackd.drivers.recorder import RecorderUnavailable
+        try:
+            recorder = make_recorder(cfg, record_dir)
+        except (RecorderUnavailable, OSError) as err:
+            bus.shutdown()
+            session.close()
+            return _fail(f"--record {record_dir}: {err}")
     ready = []
     try:
-        return _run(cfg, db, bus, session, ready, warnings)
+        return _run(cfg, db, bus, session, ready, warnings, recorder)
     except Exception as err:                  # past the resources: close them, never a hang
         log.exception("%s", "internal error" if ready else "start-up failed")
         for close in (bus.shutdown, session.close):
@@ -62,13 +89,13 @@ def run_daemon(cfg: Config, warnings: list[str] = ()) -> int:
         return _fail(f"start-up failed: {what}")
 
 
-def _run(cfg: Config, db, bus, session, ready: list, warnings=()) -> int:
+def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
     notifier = Notifier()
     writer = StateWriter(cfg.daemon.state_file) if cfg.daemon.state_file else None
-    loop = ControlLoop(cfg, can_link, link, notifier, state_writer=writer)
+    loop = ControlLoop(cfg, can_link, link, notifier, state_writer=writer, recorder=recorder)
     restored = None
     if cfg.daemon.state_file:
         rec, why = load_state(cfg.daemon.state_file, cfg.vehicle)
@@ -118,6 +145,10 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=()) -> int:
                    "mass_estimate_kg": loop.tracker.estimator.mass_kg, "restored_mass_kg": restored,
                    "process_start": at_start, "process_end": process_figures(),
                    "rss_kb_every_10s": loop.rss_samples}
+        if recorder is not None:
+            recorder.close()
+            summary["recording"] = {"files": [str(f) for f in recorder.files], "written": recorder.written,
+                                    "dropped": recorder.dropped, "errors": recorder.errors}
         print(json.dumps(summary), flush=True)
         if writer is not None:
             writer.close()

@@ -30,6 +30,11 @@ log = logging.getLogger("pathtrackd")
 STATS_WINDOW = 6000            # cycles kept for percentiles (60 s at 100 Hz)
 
 
+def state_record_of(state) -> dict | None:
+    """A ChassisState as a dict of its fields (None stays None)."""
+    return None if state is None else {k: getattr(state, k) for k in state.__dataclass_fields__}
+
+
 class CycleStats:
     """Compute time, lateness and STEER_COMMAND send interval of the recent cycles, in seconds
     (preallocated rings), and a count of every send interval over the thresholds since start."""
@@ -79,8 +84,9 @@ class CycleStats:
 
 class ControlLoop:
     def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time,
-                 state_writer=None, probe=None):
-        """``probe(stage)``, when given, is told as each stage of the tracker's cycle ends."""
+                 state_writer=None, probe=None, recorder=None):
+        """``probe(stage)``, when given, is told as each stage of the tracker's cycle ends;
+        ``recorder`` (drivers/recorder.py), when given, gets what each cycle saw and did."""
         self.cfg = cfg
         self.can = can_link
         self.zenoh = zenoh_link
@@ -116,6 +122,12 @@ class ControlLoop:
         self._saved_updates: tuple[int, int] | None = None
         self.stalls = 0                       # cycles that started later than the input timeout
         self._stalled_at: float | None = None
+        self.recorder = recorder
+        self._frames_rx: list = []             # this cycle's raw frames, for the recorder
+        self._frames_tx: list = []
+        self._recorded_path = None             # (seq, ReferencePath) whose points were recorded last
+        if recorder is not None:
+            can_link.tap = self._record_frame
 
     # ------------------------------------------------------------------ one cycle
     def cycle(self, now: float, lateness_s: float = 0.0) -> None:
@@ -127,6 +139,8 @@ class ControlLoop:
         if item is not None:
             self.path_seq, path, self.path_arrival = item
             self.tracker.set_path(path)
+            if self.recorder is not None:
+                self._record_path(self._ns(now), self.path_seq, path)
         stalled = lateness_s > cfg.can.input_timeout_s      # the loop itself was frozen or starved
         if stalled:
             self.stalls += 1
@@ -146,19 +160,26 @@ class ControlLoop:
             heading_error_rad=err.heading_error_rad if err else None,
             solver_fallback=bool(self.diag and self.diag.solver_fallback and prev in IN_CONTROL),
             foreign_sender=self.can.foreign_sender(now)))
+        engaged = False
         if mode != prev:
             self.mode_log.append((now, mode, self.modes.reason))
             log.info("mode %s -> %s (%s)", prev, mode, self.modes.reason)
+            if self.recorder is not None:
+                self.recorder.record("/mode", self._ns(now), {"mode": mode, "reason": self.modes.reason})
             if mode == ACTIVE and prev == STANDBY:
                 self.tracker.engage(state)
+                engaged = True
 
         measured = state.steering_wheel_angle_rad if state is not None else self.sw_out
+        action = "none"
         if mode in IN_CONTROL and state is not None and err is not None:
             cmd, self.diag = self.tracker.control(state, err)
             angle, request = cmd.steering_wheel_angle_rad, True
+            action = "control"
         else:
             if state is not None and not stale:
                 self.tracker.observe(state)
+                action = "observe"
             self.diag = None
             # not in control: SteerRequest = 0 and the angle ramps to the measured one (no step)
             angle = ramp_towards(self.sw_out, measured, cfg.steering.max_steering_wheel_rate_radps * self.period)
@@ -169,6 +190,13 @@ class ControlLoop:
             self.mode_log.append((now, FAULT, "internal_error"))
             log.error("output guard: non-finite command, FAULT")
         self.sw_out, self.request = angle, request
+        if self.recorder is not None:
+            est = self.tracker.estimator
+            cycle_record = {
+                "cycle": self.cycle_index, "t": now, "action": action, "measured": err is not None,
+                "engage": engaged, "path_seq": self.path_seq if item is not None else None,
+                "state": state_record_of(state), "command_rad": angle, "request": request,
+                "mass_kg": est.mass_kg, "mass_variance_kg2": est.variance_kg2, "mode": mode}
         sent_at = self.clock()
         self.can.send_command(angle, request, now)
         if self._last_send_at is not None:
@@ -184,6 +212,8 @@ class ControlLoop:
         if self.cycle_index % self._status_every == 0:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
             self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
+        if self.recorder is not None:
+            self._record_cycle(self._ns(now), cycle_record)
         compute = self.clock() - t_start
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
@@ -192,13 +222,49 @@ class ControlLoop:
                     log.warning("overload: cycle took %.1f ms, telemetry dropped (%d so far); control continues",
                                 compute * 1e3, self.telemetry_skipped)
             else:
-                self.zenoh.publish_telemetry(self.telemetry(compute, err, state))
+                record = self.telemetry(compute, err, state)
+                self.zenoh.publish_telemetry(record)
+                if self.recorder is not None:
+                    self.recorder.record("/telemetry", self._ns(now), record)
         if self.cycle_index % self._watchdog_every == 0:
             self.notifier.watchdog()
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:
             self.save_state()
         self.stats.add(self.clock() - t_start, lateness_s)
         self.cycle_index += 1
+
+    def _ns(self, t: float) -> int:
+        """A log time for the recorder: the wall clock now, in ns (MCAP's convention)."""
+        return int(self.wall() * 1e9)
+
+    def _record_frame(self, direction: str, frame_id: int, data: bytes, t_bus: float) -> None:
+        (self._frames_rx if direction == "rx" else self._frames_tx).append((frame_id, data, t_bus))
+
+    def _record_path(self, t_ns: int, seq: int, path) -> None:
+        """A path the loop took. A planner re-sends the same geometry with a new seq at 10 Hz:
+        that is recorded as ``same_as`` the last one (its points are encoded once, not ten
+        times a second on the writer thread, whose long encodes would hold the interpreter)."""
+        last = self._recorded_path
+        if last is not None and last[1].x.size == path.x.size and np.array_equal(last[1].x, path.x) \
+                and np.array_equal(last[1].y, path.y) and np.array_equal(last[1].curvature, path.curvature):
+            self.recorder.record("/path", t_ns, {"seq": seq, "same_as": last[0]})
+            return
+        self._recorded_path = (seq, path)
+        self.recorder.record("/path", t_ns, lambda: {
+            "seq": seq, "x": path.x.tolist(), "y": path.y.tolist(),
+            "heading": path.heading_unwrapped.tolist(), "curvature": path.curvature.tolist()})
+
+    def _record_cycle(self, t_ns: int, record: dict) -> None:
+        """One cycle's records: the core's inputs and outputs, and the frames read and written
+        (encoded on the writer thread)."""
+        rx, tx = self._frames_rx, self._frames_tx
+        self._frames_rx, self._frames_tx = [], []
+        rec = self.recorder
+        rec.record("/cycle", t_ns, record)
+        if rx:
+            rec.record("/can/rx", t_ns, lambda: {"frames": [{"id": i, "data": d.hex(), "t_bus": t} for i, d, t in rx]})
+        if tx:
+            rec.record("/can/tx", t_ns, lambda: {"frames": [{"id": i, "data": d.hex()} for i, d, _ in tx]})
 
     def _faults(self, stale, path_age, state, now: float) -> set[str]:
         e2e = self.can.rejected_total()

@@ -117,6 +117,9 @@ class ChassisCan:
         self._sent: dict[tuple[int, bytes], float] = {}
         self._sent_pruned_at = -math.inf
         self.foreign_seen_at: float | None = None     # last frame of our ids that we did not send
+        # optional tap(direction "rx" | "tx", id, data bytes, bus timestamp s): every raw frame
+        # read or written, for a recorder (None: no cost beyond one test per frame)
+        self.tap = None
 
     @classmethod
     def from_config(cls, can_cfg) -> "ChassisCan":
@@ -140,6 +143,8 @@ class ChassisCan:
                 break
             if msg is None:
                 break
+            if self.tap is not None:
+                self.tap("rx", msg.arbitration_id, bytes(msg.data), msg.timestamp or 0.0)
             if msg.is_error_frame:
                 self.bus_errors += 1
                 self.codec.rejected["bus_error"] += 1
@@ -208,6 +213,8 @@ class ChassisCan:
             if now - self._sent_pruned_at > ECHO_WINDOW_S:       # forget what can no longer echo
                 self._sent = {k: t for k, t in self._sent.items() if now - t <= ECHO_WINDOW_S}
                 self._sent_pruned_at = now
+        if self.tap is not None:
+            self.tap("tx", frame_id, data, 0.0)
         try:
             self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False), timeout=0.002)
             return True

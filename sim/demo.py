@@ -102,7 +102,7 @@ def _progress(loop: ControlLoop, vt: VehicleThread, quiet: bool) -> None:
     loop.stop_requested = True
 
 
-def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int:
+def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record_dir: str | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
     cfg = demo_config()
     share_gil_finely()
@@ -114,7 +114,11 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
     can_link = ChassisCan(daemon_bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
-    loop = ControlLoop(cfg, can_link, link, Notifier(""))
+    recorder = None
+    if record_dir:
+        from pathtrackd.daemon.daemon import make_recorder
+        recorder = make_recorder(cfg, record_dir)
+    loop = ControlLoop(cfg, can_link, link, Notifier(""), recorder=recorder)
     warm_up(loop)
     vehicle = VirtualVehicle(cfg, vehicle_bus, EPISODES[0], db=db)
     sc = vehicle.scenario
@@ -153,6 +157,11 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False) -> int
             print(f"  figure: {plot_path}")
         except ImportError:
             print("  (no figure: matplotlib not installed; pip install -e '.[sim]')")
+    if recorder is not None:
+        recorder.close()
+        print(f"  recording: {', '.join(str(f) for f in recorder.files)} ({recorder.written} records, "
+              f"{recorder.dropped} dropped, {recorder.errors} lost to write errors); "
+              f"replay it: pathtrackd replay {recorder.files[-1] if recorder.files else 'FILE.mcap'}")
     link.close()
     planner_session.close()
     can_link.close()

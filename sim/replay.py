@@ -243,6 +243,56 @@ def _tick(tracker, ms, res, t, trace_t, trace_m, trace_v, trace_k) -> None:
         trace_k.append(tracker.understeer.k_us)
 
 
+def replay_recording(path: str, config: Config | None = None) -> dict:
+    """Re-run a pathtrackd MCAP recording through a fresh PathTracker, cycle by cycle as the
+    loop ran it (path taken, errors measured, engagement, control or observe), and compare
+    the commands and the estimates with the recorded ones."""
+    from pathtrackd.daemon.config import load_config_text
+    from pathtrackd.daemon.core.path import ReferencePath
+    from pathtrackd.daemon.core.types import ChassisState
+    from pathtrackd.drivers.recorder import read_records, recording_metadata
+    meta = recording_metadata(path)
+    cfg = config or (load_config_text(meta["config_toml"]) if "config_toml" in meta else Config())
+    tracker = PathTracker(cfg)
+    paths, cycles = {}, []
+    wall0 = time.perf_counter()
+    for topic, _, rec in read_records(path, ("/path", "/cycle")):
+        if topic == "/path":
+            paths[rec["seq"]] = paths[rec["same_as"]] if "same_as" in rec else rec
+        else:
+            cycles.append(rec)
+    out = {"recording": str(path), "version": meta.get("version"), "cycles": len(cycles), "control_cycles": 0,
+           "max_command_diff_rad": 0.0, "max_mass_diff_kg": 0.0, "max_mass_variance_diff_kg2": 0.0}
+    for rec in cycles:
+        if rec["path_seq"] is not None:
+            p = paths[rec["path_seq"]]
+            tracker.set_path(ReferencePath(np.array(p["x"]), np.array(p["y"]), np.array(p["heading"]),
+                                           np.array(p["curvature"])))
+        state = ChassisState(**rec["state"]) if rec["state"] is not None else None
+        err = tracker.measure(state) if rec["measured"] else None
+        if rec["engage"]:
+            tracker.engage(state)
+        if rec["action"] == "control":
+            cmd, _ = tracker.control(state, err)
+            out["control_cycles"] += 1
+            out["max_command_diff_rad"] = max(out["max_command_diff_rad"],
+                                              abs(cmd.steering_wheel_angle_rad - rec["command_rad"]))
+        elif rec["action"] == "observe":
+            tracker.observe(state)
+        est = tracker.estimator
+        out["max_mass_diff_kg"] = max(out["max_mass_diff_kg"], abs(est.mass_kg - rec["mass_kg"]))
+        out["max_mass_variance_diff_kg2"] = max(out["max_mass_variance_diff_kg2"],
+                                                abs(est.variance_kg2 - rec["mass_variance_kg2"]))
+    out["wall_s"] = time.perf_counter() - wall0
+    out["log_s"] = (cycles[-1]["t"] - cycles[0]["t"]) if cycles else 0.0
+    out["identical"] = out["max_command_diff_rad"] == 0.0 and out["max_mass_diff_kg"] == 0.0 and \
+        out["max_mass_variance_diff_kg2"] == 0.0
+    est = tracker.estimator
+    out.update(estimator_updates=est.updates, mass_estimate_kg=est.mass_kg, mass_variance_kg2=est.variance_kg2,
+               mass_confident=est.confident, engaged=any(r["engage"] for r in cycles))
+    return out
+
+
 def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
     """``replay.json`` and ``replay.png`` (mass +- sigma, the understeer gradient, the rejects)."""
     out = Path(out_dir)
@@ -285,6 +335,17 @@ def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
 
 def main_replay(args) -> int:
     cfg = load_config(args.config) if args.config else None
+    if str(args.log).endswith(".mcap"):
+        out = replay_recording(args.log, cfg)
+        if args.json:
+            print(json.dumps(out))
+        else:
+            print(f"{args.log}: {out['cycles']} cycles ({out['control_cycles']} in control) re-run in "
+                  f"{out['wall_s']:.2f} s; {'identical' if out['identical'] else 'DIFFERENT'}: command "
+                  f"{out['max_command_diff_rad']:.3g} rad, mass {out['max_mass_diff_kg']:.3g} kg at most")
+        return 0
+    if not args.map:
+        raise MapError(f"{args.log}: a CAN log needs --map (shipped: rav4_2017, j1939_truck)")
     res = replay(args.log, args.map, args.dbc, cfg, channel=args.channel)
     if args.report:
         write_report(res, args.report)

@@ -28,7 +28,7 @@ DB = load_dbc()
 
 
 class Harness:
-    def __init__(self, scenario="dlc", **cfg_over):
+    def __init__(self, scenario="dlc", recorder=None, **cfg_over):
         port = free_port()
         chan = f"test-loop-{port}"
         self.cfg = config_from_dict({"can": {"interface": "virtual", "channel": chan},
@@ -44,7 +44,7 @@ class Harness:
         self.link = ZenohLink(self.s1, self.cfg.namespace, self.cfg.zenoh.path_max_bytes, 1.0, clock=clock,
                               path_parser=self.cfg.zenoh.path_parser)
         self.loop = ControlLoop(self.cfg, ChassisCan(self.dbus, DB, self.cfg.can.input_timeout_s), self.link,
-                                Notifier(""), clock=time.perf_counter)
+                                Notifier(""), clock=time.perf_counter, recorder=recorder)
         self.vehicle = VirtualVehicle(self.cfg, self.vbus, scenario, db=DB)
         sc = self.vehicle.scenario
         self.pub = PathPublisher(self.s2, self.cfg.namespace, sc.path.x, sc.path.y)
