@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import time
 
-import pytest
 
 from pathtrackd.daemon.daemon import make_recorder
 from pathtrackd.daemon.telemetry import Telemetry
