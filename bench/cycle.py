@@ -29,7 +29,7 @@ from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
 from pathtrackd.daemon.core.qp import piqp_settings
 from pathtrackd.daemon.core.types import Bounds
-from pathtrackd.daemon.loop import ControlLoop
+from pathtrackd.daemon.loop import ControlLoop, state_record_of
 from pathtrackd.daemon.realtime import Notifier
 from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
 from pathtrackd.drivers.chassis_can import ChassisCan
@@ -40,7 +40,7 @@ from pathtrackd.sim.scenarios import make_scenario
 from pathtrackd.sim.sensors import SensorParams, Sensors
 
 STAGES = ("decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve", "compensator_limiter",
-          "encode", "telemetry")
+          "encode", "telemetry", "record")
 
 
 def pct(values_s) -> dict:
@@ -89,7 +89,9 @@ class CycleBench:
         self.braking = False
         self.t = 0.0
 
-    def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False) -> dict:
+    def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False, paced: bool = False) -> dict:
+        """``paced``: one cycle per 10 ms of wall time, as the daemon runs (what a recorder's
+        writer process sees); otherwise back to back."""
         loop, tracker = self.loop, self.loop.tracker
         codec, inputs = loop.can.codec, loop.can.inputs
         times = np.zeros((cycles, len(STAGES)))
@@ -145,8 +147,23 @@ class CycleBench:
                 codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": cmd.steering_wheel_angle_rad, "SteerRequest": 1})
                 mark("encode")
                 to_encode[k] = last[0] - t0
-                json.dumps(loop.telemetry(0.0, err, state), separators=(",", ":"))
+                record = loop.telemetry(0.0, err, state)
+                json.dumps(record, separators=(",", ":"))
                 mark("telemetry")
+                if loop.recorder is not None:              # what ControlLoop.cycle adds when recording
+                    t_ns = loop._ns(self.t)
+                    est = tracker.estimator
+                    for fid, data in raw:
+                        loop._record_frame("rx", fid, data, self.t)
+                    loop._record_frame("tx", 0x200, b"\0" * 8, 0.0)
+                    loop._record_cycle(t_ns, {
+                        "cycle": k, "t": self.t, "action": "control", "measured": True, "engage": False,
+                        "path_seq": None, "state": state_record_of(state), "command_rad": cmd.steering_wheel_angle_rad,
+                        "request": True, "mass_kg": est.mass_kg, "mass_variance_kg2": est.variance_kg2,
+                        "mode": "ACTIVE"})
+                    if k % 10 == 0:
+                        loop.recorder.record("/telemetry", t_ns, record)
+                mark("record")
                 total[k] = time.perf_counter() - t0
                 if trace_alloc:
                     alloc.append(tracemalloc.get_traced_memory()[1] - base)
@@ -159,6 +176,8 @@ class CycleBench:
                 self.torque, self.brake, self.braking = self.driver.command(self.t, self.plant.s.vx, 0.01)
                 self.plant.step(cmd.steering_wheel_angle_rad, self.torque, self.brake)
                 self.t += 0.01
+                if paced:
+                    time.sleep(max(0.0, t0 + 0.01 - time.perf_counter()))
         finally:
             gc.callbacks.remove(on_gc)
             self.probe.to = None
@@ -426,6 +445,38 @@ def machine() -> dict:
             "piqp": getattr(piqp, "__version__", "?"), "platform": platform.platform()}
 
 
+def recording_cost(cycles: int) -> dict:
+    """The same cycles at the daemon's 100 Hz with an MCAP recorder attached (the record
+    extra), one run with and one without, so the difference is the recording's: its stage
+    (the loop thread's calls) and the whole cycle."""
+    import tempfile
+    try:
+        from pathtrackd.daemon.daemon import make_recorder
+        from pathtrackd.drivers.recorder import RecorderUnavailable
+    except ImportError:
+        return {}
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label in ("without", "with"):
+            bench = CycleBench()
+            try:
+                if label == "with":
+                    try:
+                        bench.loop.recorder = make_recorder(bench.cfg, tmp)
+                    except RecorderUnavailable:
+                        return {}
+                bench.run(50, capture=False)
+                res = bench.run(cycles, capture=False, paced=True)
+                out[label] = {"cycle": pct(res["total"]), "record_stage": pct(res["times"][:, STAGES.index("record")])}
+                if bench.loop.recorder is not None:
+                    bench.loop.recorder.close()
+                    out[label]["records"] = bench.loop.recorder.written
+                    out[label]["dropped"] = bench.loop.recorder.dropped
+            finally:
+                bench.close()
+    return out
+
+
 def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = True) -> dict:
     bench = CycleBench()
     try:
@@ -445,6 +496,7 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
             "cycles": cycles,
             "solvers": compare_solvers(bench.qps, bench.cfg.mpc),
         }
+        out["recording"] = recording_cost(min(cycles, 1000))
         if with_scaling:
             out["horizon_scaling"] = horizon_scaling(bench)
         out["path_stall"] = path_stall()
@@ -474,6 +526,12 @@ def format_report(r: dict) -> str:
         lines.append(f"{name:<22s}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{diff:>12s}"
                      f"{s['p50_us'] / base['p50_us']:>9.2f}x{s['p99_us'] / base['p99_us']:>9.2f}x"
                      + (f"  ({s['failures']} failed)" if s["failures"] else ""))
+    if r.get("recording"):
+        w, wo = r["recording"]["with"], r["recording"]["without"]
+        lines += ["", f"recording (MCAP, the loop's own calls): record stage p50 {w['record_stage']['p50_us']:.1f} us, "
+                      f"p99 {w['record_stage']['p99_us']:.1f} us; whole cycle p99 {w['cycle']['p99_us']:.0f} us with, "
+                      f"{wo['cycle']['p99_us']:.0f} us without ({w.get('records', 0)} records, "
+                      f"{w.get('dropped', 0)} dropped)"]
     if "horizon_scaling" in r:
         lines += ["", f"{'horizon N_p = N_c':<22s}{'build us':>10s}{'dense us':>10s}{'sparse us':>10s}"]
         for n, h in r["horizon_scaling"].items():

@@ -250,21 +250,21 @@ class ControlLoop:
             self.recorder.record("/path", t_ns, {"seq": seq, "same_as": last[0]})
             return
         self._recorded_path = (seq, path)
-        self.recorder.record("/path", t_ns, lambda: {
-            "seq": seq, "x": path.x.tolist(), "y": path.y.tolist(),
-            "heading": path.heading_unwrapped.tolist(), "curvature": path.curvature.tolist()})
+        self.recorder.record("/path", t_ns, {"seq": seq, "x": path.x, "y": path.y,
+                                             "heading": path.heading_unwrapped, "curvature": path.curvature})
 
     def _record_cycle(self, t_ns: int, record: dict) -> None:
         """One cycle's records: the core's inputs and outputs, and the frames read and written
-        (encoded on the writer thread)."""
+        (encoded in the writer process)."""
         rx, tx = self._frames_rx, self._frames_tx
         self._frames_rx, self._frames_tx = [], []
         rec = self.recorder
         rec.record("/cycle", t_ns, record)
         if rx:
-            rec.record("/can/rx", t_ns, lambda: {"frames": [{"id": i, "data": d.hex(), "t_bus": t} for i, d, t in rx]})
+            rec.record("/can/rx", t_ns, {"frames": rx})             # [id, data, t_bus] each, bytes as hex
         if tx:
-            rec.record("/can/tx", t_ns, lambda: {"frames": [{"id": i, "data": d.hex()} for i, d, _ in tx]})
+            rec.record("/can/tx", t_ns, {"frames": tx})
+        rec.flush()
 
     def _faults(self, stale, path_age, state, now: float) -> set[str]:
         e2e = self.can.rejected_total()

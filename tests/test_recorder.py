@@ -4,8 +4,8 @@ replayed bit for bit; a full queue and a full disk cost records, counted, never 
 from __future__ import annotations
 
 import os
+import signal
 import time
-
 
 from pathtrackd.daemon.daemon import make_recorder
 from pathtrackd.daemon.telemetry import Telemetry
@@ -44,30 +44,32 @@ def test_a_recorded_drive_replays_bit_for_bit(tmp_path):
     assert topics["/mode"] >= 2 and topics["/path"] >= 1 and topics["/telemetry"] >= 70
 
 
-def test_a_full_queue_drops_and_counts_and_never_waits(tmp_path, monkeypatch):
-    monkeypatch.setattr(rec_mod, "WRITE_PERIOD_S", 2.0)         # the writer sleeps: the queue fills
-    r = McapRecorder(tmp_path, queue_size=5)
-    r.record("/mode", 1, {"mode": "STANDBY", "reason": "x"})
-    time.sleep(0.3)                                             # the writer took it and sleeps
-    t0 = time.perf_counter()
-    for k in range(200):
-        r.record("/mode", k, {"mode": "ACTIVE", "reason": str(k)})
-    spent = time.perf_counter() - t0
-    assert r.dropped == 195                                      # 5 queued, the rest refused
-    assert spent < 0.5, spent                                    # put_nowait: never a wait
+def test_a_stalled_writer_fills_the_queue_records_are_dropped_counted_never_waited_for(tmp_path):
+    """The writer process stopped (SIGSTOP): the pipe fills, then the bounded buffer; every
+    flush still returns at once, and what did not fit is counted."""
+    r = McapRecorder(tmp_path, max_pending_bytes=100_000)
+    os.kill(r.pid, signal.SIGSTOP)
+    try:
+        t0 = time.perf_counter()
+        for k in range(5000):                   # one record per "cycle", 400 bytes each: 2 MB
+            r.record("/mode", k, {"mode": "ACTIVE", "reason": os.urandom(200).hex()})
+            r.flush()
+        spent = time.perf_counter() - t0
+    finally:
+        os.kill(r.pid, signal.SIGCONT)
+    assert r.dropped > 0 and spent < 2.0, (r.dropped, spent)
     r.close()
-    assert r.written == 6
+    assert r.written + r.dropped == 5000 and r.errors == 0
 
 
-def test_a_full_disk_loses_records_counted_and_never_blocks(tmp_path, monkeypatch):
-    """Each file is opened on /dev/full: the kernel's real ENOSPC on the first flush."""
-    real_open = open
-    monkeypatch.setattr(rec_mod, "open", lambda path, mode="r", *a, **k: real_open("/dev/full", mode, buffering=0),
-                        raising=False)
-    r = McapRecorder(tmp_path)
+def test_a_full_disk_loses_records_counted_and_never_blocks(tmp_path):
+    """The file the writer opens is a link to /dev/full: the kernel's real ENOSPC."""
+    (tmp_path / "t-000.mcap").symlink_to("/dev/full")
+    r = McapRecorder(tmp_path, prefix="t")
     t0 = time.perf_counter()
     for k in range(300):                                       # 3 MB that zstd cannot shrink: chunks flush
         r.record("/mode", k, {"mode": "ACTIVE", "reason": os.urandom(5000).hex()})
+        r.flush()
     assert time.perf_counter() - t0 < 0.5
     r.close()
     assert r.errors > 0 and r.dropped == 0 and r.written < 300
