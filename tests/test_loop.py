@@ -214,8 +214,9 @@ def test_telemetry_on_zenoh(h):
     h.run(3.0)                                 # simulated time: as fast as the machine runs it
     last = max(c for c in range(first, h.loop.cycle_index) if c % h.cfg.zenoh.telemetry_every_n_cycles == 0)
     deadline = time.monotonic() + 20
-    while not (got and got[-1]["cycle"] == last) and time.monotonic() < deadline:
+    while not (got and got[-1]["cycle"] >= last - 10 * h.loop.telemetry_skipped) and time.monotonic() < deadline:
         time.sleep(0.01)                       # wait for the last record, however slow the machine
+    time.sleep(0.05)
     sub.undeclare()
     cycles = [r["cycle"] for r in got]
     rec = got[-1]
@@ -235,10 +236,13 @@ def test_telemetry_on_zenoh(h):
     assert rec["mass_used"] == pytest.approx(expected_mass)
     assert rec["understeer_variance"] > 0 and isinstance(rec["error_filter_rejected"], int)
     # every record from the first one the subscriber saw (before Zenoh matched the two
-    # sessions some may have gone) to the last, 10 cycles apart, none lost or repeated
-    assert cycles[-1] == last and h.loop.telemetry_skipped == 0
-    assert cycles == list(range(cycles[0], last + 1, h.cfg.zenoh.telemetry_every_n_cycles)), cycles
-    assert len(cycles) >= 20, cycles                             # of 30: matched within the first second
+    # sessions some may have gone) on, 10 cycles apart, none lost or repeated; a cycle that
+    # ran late skips its record (counted: telemetry is dropped first, control never)
+    n = h.cfg.zenoh.telemetry_every_n_cycles
+    skipped = h.loop.telemetry_skipped
+    assert all(c % n == 0 for c in cycles) and all(b > a for a, b in zip(cycles, cycles[1:])), cycles
+    assert (last - cycles[0]) // n + 1 - len(cycles) <= skipped, (cycles, skipped)
+    assert len(cycles) >= 20 - skipped, cycles                   # of 30: matched within the first second
 
 
 def send_raw(h, payload: bytes):

@@ -1,5 +1,5 @@
-"""`pathtrackd replay`: real recordings made by others (../shared/data, or the folder
-$PATHTRACKD_DATA names) through the daemon's estimator with the shipped signal maps.
+"""`pathtrackd replay`: real recordings made by others (in the folder $PATHTRACKD_DATA names,
+or beside the checkout) through the daemon's estimator with the shipped signal maps.
 Where the recordings are not on the machine the real-log tests are skipped; the map and
 decoder rules below run everywhere."""
 
