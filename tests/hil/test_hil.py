@@ -190,7 +190,9 @@ def test_a_100_mb_put_and_a_million_point_path_mid_drive():
     d, v = res["daemon"], res["vehicle"]
     assert v["max_lateral_error_m"] < 0.15                   # the drive went on as usual
     assert res["big_puts"]["rc"] == 0, res["big_puts"]["stderr"]
-    assert d["rejected_paths"] == {"too_large": 1}
+    # the one past Zenoh refused by its length; beside it only the planner's own paths, one
+    # superseded by the next while the worker was busy (seen once on a loaded machine)
+    assert d["rejected_paths"].get("too_large") == 1 and set(d["rejected_paths"]) <= {"too_large", "superseded"}
     assert_kept_its_period(res)
     modes = modes_while_driving(res)
     assert modes[:2] == ["STANDBY", "ACTIVE"] and "STANDBY" not in modes[1:] and "FAULT" not in d["modes"]
