@@ -151,7 +151,7 @@ class CycleBench:
                 json.dumps(record, separators=(",", ":"))
                 mark("telemetry")
                 if loop.recorder is not None:              # what ControlLoop.cycle adds when recording
-                    t_ns = loop._ns(self.t)
+                    t_ns = loop._log_time_ns()
                     est = tracker.estimator
                     for fid, data in raw:
                         loop._record_frame("rx", fid, data, self.t)

@@ -140,7 +140,7 @@ class ControlLoop:
             self.path_seq, path, self.path_arrival = item
             self.tracker.set_path(path)
             if self.recorder is not None:
-                self._record_path(self._ns(now), self.path_seq, path)
+                self._record_path(self._log_time_ns(), self.path_seq, path)
         stalled = lateness_s > cfg.can.input_timeout_s      # the loop itself was frozen or starved
         if stalled:
             self.stalls += 1
@@ -165,7 +165,7 @@ class ControlLoop:
             self.mode_log.append((now, mode, self.modes.reason))
             log.info("mode %s -> %s (%s)", prev, mode, self.modes.reason)
             if self.recorder is not None:
-                self.recorder.record("/mode", self._ns(now), {"mode": mode, "reason": self.modes.reason})
+                self.recorder.record("/mode", self._log_time_ns(), {"mode": mode, "reason": self.modes.reason})
             if mode == ACTIVE and prev == STANDBY:
                 self.tracker.engage(state)
                 engaged = True
@@ -213,7 +213,7 @@ class ControlLoop:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
             self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
         if self.recorder is not None:
-            self._record_cycle(self._ns(now), cycle_record)
+            self._record_cycle(self._log_time_ns(), cycle_record)
         compute = self.clock() - t_start
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
@@ -225,7 +225,7 @@ class ControlLoop:
                 record = self.telemetry(compute, err, state)
                 self.zenoh.publish_telemetry(record)
                 if self.recorder is not None:
-                    self.recorder.record("/telemetry", self._ns(now), record)
+                    self.recorder.record("/telemetry", self._log_time_ns(), record)
         if self.cycle_index % self._watchdog_every == 0:
             self.notifier.watchdog()
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:
@@ -233,7 +233,7 @@ class ControlLoop:
         self.stats.add(self.clock() - t_start, lateness_s)
         self.cycle_index += 1
 
-    def _ns(self, t: float) -> int:
+    def _log_time_ns(self) -> int:
         """A log time for the recorder: the wall clock now, in ns (MCAP's convention)."""
         return int(self.wall() * 1e9)
 
@@ -242,8 +242,8 @@ class ControlLoop:
 
     def _record_path(self, t_ns: int, seq: int, path) -> None:
         """A path the loop took. A planner re-sends the same geometry with a new seq at 10 Hz:
-        that is recorded as ``same_as`` the last one (its points are encoded once, not ten
-        times a second on the writer thread, whose long encodes would hold the interpreter)."""
+        that is recorded as ``same_as`` the last one (its points are pickled, sent and
+        written once, not ten times a second)."""
         last = self._recorded_path
         if last is not None and last[1].x.size == path.x.size and np.array_equal(last[1].x, path.x) \
                 and np.array_equal(last[1].y, path.y) and np.array_equal(last[1].curvature, path.curvature):
