@@ -1,4 +1,4 @@
-"""The ``pathtrackd`` console script (docs/interfaces.md §3).
+"""pathtrackd: the path-tracking controller daemon and its desk tools (docs/interfaces.md §3).
 
 Exit codes: 0 success, 2 bad configuration / resource (one line on stderr naming it).
 """
