@@ -122,7 +122,8 @@ class MpcConfig(_Section):
     min_speed_mps: float = Field(1.0, gt=0.05, le=10, description="speed floor of the model")
     solver: Literal["piqp", "daqp"] = Field(
         "piqp", description="QP solver: piqp (interior point, the design's choice) or daqp (dual active set, the "
-                            "optional daqp extra; 2.2x faster at p99 on the lane change's QPs, same answers)")
+                            "optional daqp extra; the same answers; raw DAQP is 2.2x faster than the staged PIQP, behind the "
+                            "staged seam the bench measured 0.8x-1.6x at p99)")
     max_iterations: int = Field(40, ge=5, le=500, description="QP iteration cap (PIQP's; DAQP gets 25x as many "
                                                                "active-set steps)")
     eps_abs: float = Field(1e-7, gt=0, le=1e-2, description="PIQP absolute tolerance")

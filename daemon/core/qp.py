@@ -7,9 +7,10 @@ with a constraint matrix G,  h_l <= G x <= h_u.  The MPC makes one per problem s
 - ``piqp`` (the design's choice): ``piqp.DenseSolver``, set up once, then ``update`` and
   ``solve``: its allocation-free re-solve is the warm start.
 - ``daqp`` (``mpc.solver = "daqp"``, the optional ``daqp`` extra): a dual active-set
-  solver, exact on these small dense QPs; `pathtrackd bench` measured it 2.2x faster at
-  p99 on the captured lane-change QPs. ``tests/test_mpc.py`` checks both against OSQP and
-  each other. It is imported only when chosen, so the vehicle's install needs PIQP alone.
+  solver, exact on these small dense QPs. Called alone on the captured lane-change QPs it
+  is 2.2x faster than the staged PIQP at p99; behind this seam, staged like PIQP, the bench
+  measured 181 us against PIQP's 149 us at p99 on a quiet machine and 210 against 327 us
+  on a loaded one. ``tests/test_mpc.py`` checks it against PIQP. It is imported only when chosen, so the vehicle's install needs PIQP alone.
 """
 
 from __future__ import annotations
