@@ -29,7 +29,7 @@ from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
 from pathtrackd.daemon.core.qp import piqp_settings
 from pathtrackd.daemon.core.types import Bounds
-from pathtrackd.daemon.loop import ControlLoop, state_record_of
+from pathtrackd.daemon.loop import ControlLoop, cycle_record
 from pathtrackd.daemon.realtime import Notifier
 from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
 from pathtrackd.drivers.chassis_can import ChassisCan
@@ -152,15 +152,12 @@ class CycleBench:
                 mark("telemetry")
                 if loop.recorder is not None:              # what ControlLoop.cycle adds when recording
                     t_ns = loop._log_time_ns()
-                    est = tracker.estimator
                     for fid, data in raw:
                         loop._record_frame("rx", fid, data, self.t)
                     loop._record_frame("tx", 0x200, b"\0" * 8, 0.0)
-                    loop._record_cycle(t_ns, {
-                        "cycle": k, "t": self.t, "action": "control", "measured": True, "engage": False,
-                        "path_seq": None, "state": state_record_of(state), "command_rad": cmd.steering_wheel_angle_rad,
-                        "request": True, "mass_kg": est.mass_kg, "mass_variance_kg2": est.variance_kg2,
-                        "mode": "ACTIVE"})
+                    loop._record_cycle(t_ns, cycle_record(k, self.t, "control", True, False, None, state,
+                                                          cmd.steering_wheel_angle_rad, True, tracker.estimator,
+                                                          "ACTIVE"))
                     if k % 10 == 0:
                         loop.recorder.record("/telemetry", t_ns, record)
                 mark("record")

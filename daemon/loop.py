@@ -19,6 +19,7 @@ import numpy as np
 from .config import Config
 from .core.gate import guard_output, ramp_towards
 from .core.tracker import PathTracker
+from .core.types import no_probe
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, FaultInputs, ModeInputs, ModeMachine, derive_faults
 from .realtime import process_figures
 from .telemetry import telemetry_record
@@ -33,6 +34,14 @@ STATS_WINDOW = 6000            # cycles kept for percentiles (60 s at 100 Hz)
 def state_record_of(state) -> dict | None:
     """A ChassisState as a dict of its fields (None stays None)."""
     return None if state is None else {k: getattr(state, k) for k in state.__dataclass_fields__}
+
+
+def cycle_record(cycle: int, t: float, action: str, measured: bool, engage: bool, path_seq, state,
+                 command_rad: float, request: bool, estimator, mode: str) -> dict:
+    """The recorder's ``/cycle`` record: what the core got and gave (drivers/recorder.py)."""
+    return {"cycle": cycle, "t": t, "action": action, "measured": measured, "engage": engage, "path_seq": path_seq,
+            "state": state_record_of(state), "command_rad": command_rad, "request": request,
+            "mass_kg": estimator.mass_kg, "mass_variance_kg2": estimator.variance_kg2, "mode": mode}
 
 
 class CycleStats:
@@ -94,7 +103,7 @@ class ControlLoop:
         self.clock = clock
         self.wall = wall
         self.period = cfg.control.period_s
-        self.tracker = PathTracker(cfg, probe) if probe is not None else PathTracker(cfg)
+        self.tracker = PathTracker(cfg, probe or no_probe)
         self.modes = ModeMachine(cfg.modes)
         self.stats = CycleStats()
         self._last_send_at: float | None = None
@@ -191,12 +200,9 @@ class ControlLoop:
             log.error("output guard: non-finite command, FAULT")
         self.sw_out, self.request = angle, request
         if self.recorder is not None:
-            est = self.tracker.estimator
-            cycle_record = {
-                "cycle": self.cycle_index, "t": now, "action": action, "measured": err is not None,
-                "engage": engaged, "path_seq": self.path_seq if item is not None else None,
-                "state": state_record_of(state), "command_rad": angle, "request": request,
-                "mass_kg": est.mass_kg, "mass_variance_kg2": est.variance_kg2, "mode": mode}
+            cycle_rec = cycle_record(self.cycle_index, now, action, err is not None, engaged,
+                                     self.path_seq if item is not None else None, state, angle, request,
+                                     self.tracker.estimator, mode)
         sent_at = self.clock()
         self.can.send_command(angle, request, now)
         if self._last_send_at is not None:
@@ -213,7 +219,7 @@ class ControlLoop:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
             self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
         if self.recorder is not None:
-            self._record_cycle(self._log_time_ns(), cycle_record)
+            self._record_cycle(self._log_time_ns(), cycle_rec)
         compute = self.clock() - t_start
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control

@@ -310,7 +310,3 @@ def recording_metadata(path: str | Path) -> dict[str, str]:
                 return dict(m.metadata)
     return {}
 
-
-def environment_directory() -> str:
-    """The directory systemd made for the unit's recordings ($LOGS_DIRECTORY), or ''."""
-    return os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
