@@ -251,6 +251,16 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise ConfigError(str(err)) from None
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    from pathtrackd.drivers.zenoh_link import ZenohUnavailable
+    from pathtrackd.sim.view import main_view
+    cfg = load_config(args.config)
+    try:
+        return main_view(args, cfg)
+    except ZenohUnavailable as err:
+        raise ConfigError(str(err)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     from pathtrackd import __version__
     parser = _Parser(prog="pathtrackd", description=__doc__.splitlines()[0])
@@ -321,6 +331,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", metavar="DIR", help="write replay.json and replay.png to DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
     p.set_defaults(func=_cmd_replay)
+
+    p = sub.add_parser("view", help="Foxglove live view: telemetry and path from Zenoh on a WebSocket (the view extra)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="the daemon's Zenoh endpoint, e.g. tcp/10.0.0.5:7447 (repeatable; default zenoh.connect)")
+    p.add_argument("--config", metavar="FILE", help="the daemon's vehicle TOML: namespace and [zenoh] settings "
+                                                   "(default built-in)")
+    p.add_argument("--namespace", help="Zenoh key prefix (default pathtrack/<vehicle.id> of the config)")
+    p.add_argument("--zenoh-mode", choices=["peer", "client"], help="Zenoh session mode (default zenoh.mode)")
+    p.add_argument("--host", default="127.0.0.1", help="WebSocket address to serve on (default 127.0.0.1)")
+    p.add_argument("--port", type=_number(int, 0, 65535), default=8765,
+                   help="WebSocket port (default 8765, Foxglove's; 0: any free port, printed)")
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments; 'robustness' runs the matrix "
                                    "of plants that are not the config")

@@ -41,6 +41,9 @@ class Telemetry(BaseModel):
     error_filter_rejected: int = Field(ge=0, description="measurements the error filter's gate refused")
     front_wheel_angle_limit: float = Field(description="the rollover bound this cycle (rad)")
     speed: float = Field(description="measured speed (m/s)")
+    pose_x: float = Field(description="INS position of the CG, map frame east (m)")
+    pose_y: float = Field(description="INS position of the CG, map frame north (m)")
+    pose_heading: float = Field(description="INS yaw in the map frame (rad, counter-clockwise from east)")
     compute_time: float = Field(description="this cycle's compute time (s)")
     qp_status: str
     qp_iterations: int = Field(ge=0)
@@ -81,6 +84,8 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "error_filter_rejected": tracker.error_filter.rejected if tracker.error_filter else 0,
         "front_wheel_angle_limit": _finite(d.front_wheel_angle_limit if d else None),
         "speed": _finite(state.speed_mps if state else None),
+        "pose_x": _finite(state.pos_x_m if state else None), "pose_y": _finite(state.pos_y_m if state else None),
+        "pose_heading": _finite(state.heading_rad if state else None),
         "compute_time": compute_s,
         "qp_status": d.qp_status if d else "idle", "qp_iterations": d.qp_iterations if d else 0,
         "qp_stage": d.qp_stage if d else "",

@@ -127,6 +127,8 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     vt = VehicleThread(vehicle, publisher)
     print(f"pathtrackd demo: virtual CAN '{cfg.can.channel}', Zenoh {cfg.zenoh.listen[0]}, "
           f"namespace {cfg.namespace}; episodes: {', '.join(EPISODES)}", flush=True)
+    print(f"watch it live (the view extra): pathtrackd view --connect {cfg.zenoh.listen[0]} "
+          f"--namespace {cfg.namespace}", flush=True)
     pub_thread.start()
     time.sleep(0.3)
     vt.start()

@@ -171,3 +171,29 @@ def test_it_lives_beside_python_daemon():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd="/", timeout=60)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "site-packages" in out.stdout
+
+
+RUNTIME = {"numpy", "piqp", "can", "zenoh", "pydantic", "cantools"}      # pyproject's dependencies
+
+
+def test_production_imports_only_the_runtime_and_loads_the_extras_lazily():
+    """What runs on the vehicle needs only the lean runtime; an extra (mcap for --record,
+    daqp for mpc.solver) is imported inside the function that needs it, never at import
+    time, and the live view's foxglove-sdk never by production code at all."""
+    bad = []
+    for pkg in ("daemon", "drivers", "daemon/core"):
+        for f in source_files(pkg):
+            for mod, in_fn in imports_of(f):
+                top = mod.split(".")[0]
+                if top in RUNTIME or top in sys.stdlib_module_names or top == "pathtrackd":
+                    continue
+                if in_fn and top in ("mcap", "daqp") and f.name != "cli.py":
+                    continue
+                bad.append(f"{f.relative_to(ROOT)}: {mod}{' (lazy)' if in_fn else ''}")
+    assert not bad, bad
+    import re
+    import tomllib
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    names = {re.split(r"[<>=!~ ;\[]", d)[0] for d in deps}
+    import_names = {"python-can": "can", "eclipse-zenoh": "zenoh"}
+    assert {import_names.get(n, n) for n in names} == RUNTIME, names
