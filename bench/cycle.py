@@ -14,7 +14,6 @@ record, which the bench makes every cycle (the daemon every 10th, after the comm
 from __future__ import annotations
 
 import gc
-import json
 import os
 import platform
 import time
@@ -29,7 +28,8 @@ from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
 from pathtrackd.daemon.core.qp import piqp_settings
 from pathtrackd.daemon.core.types import Bounds
-from pathtrackd.daemon.loop import ControlLoop, cycle_record
+from pathtrackd.daemon.loop import ControlLoop
+from pathtrackd.daemon.telemetry import telemetry_json
 from pathtrackd.daemon.realtime import Notifier
 from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
 from pathtrackd.drivers.chassis_can import ChassisCan
@@ -147,19 +147,20 @@ class CycleBench:
                 codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": cmd.steering_wheel_angle_rad, "SteerRequest": 1})
                 mark("encode")
                 to_encode[k] = last[0] - t0
-                record = loop.telemetry(0.0, err, state)
-                json.dumps(record, separators=(",", ":"))
+                payload = telemetry_json(loop.telemetry(0.0, err, state))
                 mark("telemetry")
                 if loop.recorder is not None:              # what ControlLoop.cycle adds when recording
+                    rec = loop.recorder
                     t_ns = loop._log_time_ns()
-                    for fid, data in raw:
-                        loop._record_frame("rx", fid, data, self.t)
-                    loop._record_frame("tx", 0x200, b"\0" * 8, 0.0)
-                    loop._record_cycle(t_ns, cycle_record(k, self.t, "control", True, False, None, state,
-                                                          cmd.steering_wheel_angle_rad, True, tracker.estimator,
-                                                          "ACTIVE"))
+                    for fid, data in raw:                  # the CAN tap, per frame in and out
+                        rec.frame("rx", fid, data, self.t)
+                    rec.frame("tx", 0x200, b"\0" * 8, 0.0)
+                    est = tracker.estimator
+                    rec.cycle(t_ns, k, self.t, "control", True, False, None, state, cmd.steering_wheel_angle_rad,
+                              True, est.mass_kg, est.variance_kg2, "ACTIVE")
+                    rec.flush()
                     if k % 10 == 0:
-                        loop.recorder.record("/telemetry", t_ns, record)
+                        rec.record_json("/telemetry", t_ns, payload)
                 mark("record")
                 total[k] = time.perf_counter() - t0
                 if trace_alloc:

@@ -22,26 +22,13 @@ from .core.tracker import PathTracker
 from .core.types import no_probe
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, FaultInputs, ModeInputs, ModeMachine, derive_faults
 from .realtime import process_figures
-from .telemetry import telemetry_record
+from .telemetry import telemetry_json, telemetry_record
 from pathtrackd.drivers.can_codec import INPUT_FRAMES
 from pathtrackd.drivers.state_file import state_record
 
 log = logging.getLogger("pathtrackd")
 
 STATS_WINDOW = 6000            # cycles kept for percentiles (60 s at 100 Hz)
-
-
-def state_record_of(state) -> dict | None:
-    """A ChassisState as a dict of its fields (None stays None)."""
-    return None if state is None else {k: getattr(state, k) for k in state.__dataclass_fields__}
-
-
-def cycle_record(cycle: int, t: float, action: str, measured: bool, engage: bool, path_seq, state,
-                 command_rad: float, request: bool, estimator, mode: str) -> dict:
-    """The recorder's ``/cycle`` record: what the core got and gave (drivers/recorder.py)."""
-    return {"cycle": cycle, "t": t, "action": action, "measured": measured, "engage": engage, "path_seq": path_seq,
-            "state": state_record_of(state), "command_rad": command_rad, "request": request,
-            "mass_kg": estimator.mass_kg, "mass_variance_kg2": estimator.variance_kg2, "mode": mode}
 
 
 class CycleStats:
@@ -132,11 +119,9 @@ class ControlLoop:
         self.stalls = 0                       # cycles that started later than the input timeout
         self._stalled_at: float | None = None
         self.recorder = recorder
-        self._frames_rx: list = []             # this cycle's raw frames, for the recorder
-        self._frames_tx: list = []
         self._recorded_path = None             # (seq, ReferencePath) whose points were recorded last
         if recorder is not None:
-            can_link.tap = self._record_frame
+            can_link.tap = recorder.frame
 
     # ------------------------------------------------------------------ one cycle
     def cycle(self, now: float, lateness_s: float = 0.0) -> None:
@@ -199,10 +184,6 @@ class ControlLoop:
             self.mode_log.append((now, FAULT, "internal_error"))
             log.error("output guard: non-finite command, FAULT")
         self.sw_out, self.request = angle, request
-        if self.recorder is not None:
-            cycle_rec = cycle_record(self.cycle_index, now, action, err is not None, engaged,
-                                     self.path_seq if item is not None else None, state, angle, request,
-                                     self.tracker.estimator, mode)
         sent_at = self.clock()
         self.can.send_command(angle, request, now)
         if self._last_send_at is not None:
@@ -218,8 +199,12 @@ class ControlLoop:
         if self.cycle_index % self._status_every == 0:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
             self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
-        if self.recorder is not None:
-            self._record_cycle(self._log_time_ns(), cycle_rec)
+        if self.recorder is not None:                 # after the send: its frame is in the record
+            est = self.tracker.estimator
+            self.recorder.cycle(self._log_time_ns(), self.cycle_index, now, action, err is not None, engaged,
+                                self.path_seq if item is not None else None, state, angle, request,
+                                est.mass_kg, est.variance_kg2, mode)
+            self.recorder.flush()
         compute = self.clock() - t_start
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
@@ -228,10 +213,10 @@ class ControlLoop:
                     log.warning("overload: cycle took %.1f ms, telemetry dropped (%d so far); control continues",
                                 compute * 1e3, self.telemetry_skipped)
             else:
-                record = self.telemetry(compute, err, state)
-                self.zenoh.publish_telemetry(record)
-                if self.recorder is not None:
-                    self.recorder.record("/telemetry", self._log_time_ns(), record)
+                payload = telemetry_json(self.telemetry(compute, err, state))
+                self.zenoh.publish_telemetry(payload)
+                if self.recorder is not None:             # the same bytes, not encoded twice
+                    self.recorder.record_json("/telemetry", self._log_time_ns(), payload)
         if self.cycle_index % self._watchdog_every == 0:
             self.notifier.watchdog()
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:
@@ -242,9 +227,6 @@ class ControlLoop:
     def _log_time_ns(self) -> int:
         """A log time for the recorder: the wall clock now, in ns (MCAP's convention)."""
         return int(self.wall() * 1e9)
-
-    def _record_frame(self, direction: str, frame_id: int, data: bytes, t_bus: float) -> None:
-        (self._frames_rx if direction == "rx" else self._frames_tx).append((frame_id, data, t_bus))
 
     def _record_path(self, t_ns: int, seq: int, path) -> None:
         """A path the loop took. A planner re-sends the same geometry with a new seq at 10 Hz:
@@ -258,19 +240,6 @@ class ControlLoop:
         self._recorded_path = (seq, path)
         self.recorder.record("/path", t_ns, {"seq": seq, "x": path.x, "y": path.y,
                                              "heading": path.heading_unwrapped, "curvature": path.curvature})
-
-    def _record_cycle(self, t_ns: int, record: dict) -> None:
-        """One cycle's records: the core's inputs and outputs, and the frames read and written
-        (encoded in the writer process)."""
-        rx, tx = self._frames_rx, self._frames_tx
-        self._frames_rx, self._frames_tx = [], []
-        rec = self.recorder
-        rec.record("/cycle", t_ns, record)
-        if rx:
-            rec.record("/can/rx", t_ns, {"frames": rx})             # [id, data, t_bus] each, bytes as hex
-        if tx:
-            rec.record("/can/tx", t_ns, {"frames": tx})
-        rec.flush()
 
     def _faults(self, stale, path_age, state, now: float) -> set[str]:
         e2e = self.can.rejected_total()

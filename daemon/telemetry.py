@@ -8,6 +8,7 @@ validation on the 100 Hz path) with :func:`telemetry_record`.
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Literal
 
@@ -57,6 +58,11 @@ class Telemetry(BaseModel):
     path_seq: int | None
     telemetry_skipped: int = Field(ge=0)
     solver_fallbacks: int = Field(ge=0)
+
+
+def telemetry_json(record: dict) -> bytes:
+    """A record as the bytes put on ``<ns>/telemetry`` (strict JSON, compact)."""
+    return json.dumps(record, allow_nan=False, separators=(",", ":")).encode()
 
 
 def _finite(v) -> float:

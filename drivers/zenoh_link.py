@@ -139,8 +139,9 @@ class ZenohLink:
         with self._lock:
             return dict(self.rejected)
 
-    def publish_telemetry(self, record: dict) -> None:
-        self._pub.put(json.dumps(record, allow_nan=False, separators=(",", ":")))
+    def publish_telemetry(self, payload: bytes) -> None:
+        """Puts one telemetry record, already encoded (daemon.telemetry.telemetry_json)."""
+        self._pub.put(payload)
 
     def close(self) -> None:
         for obj in (self._sub, self._token, self._pub):

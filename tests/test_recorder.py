@@ -22,7 +22,7 @@ def test_a_recorded_drive_replays_bit_for_bit(tmp_path):
     h = Harness()
     recorder = make_recorder(h.cfg, str(tmp_path))
     h.loop.recorder = recorder
-    h.loop.can.tap = h.loop._record_frame
+    h.loop.can.tap = recorder.frame
     try:
         h.run(8.0)
     finally:
@@ -35,13 +35,17 @@ def test_a_recorded_drive_replays_bit_for_bit(tmp_path):
     assert out["estimator_updates"] > 0
     meta = recording_metadata(recorder.files[0])
     assert meta["vehicle"] == h.cfg.vehicle.id and "[mpc]" in meta["config_toml"] and meta["version"]
-    topics = {}
+    topics, slots = {}, 0
     for topic, _, record in read_records(recorder.files[0]):
         topics[topic] = topics.get(topic, 0) + 1
         if topic == "/telemetry":
             Telemetry.model_validate(record)
+        if topic == "/cycle" and record["cycle"] % h.cfg.zenoh.telemetry_every_n_cycles == 0:
+            slots += 1
     assert topics["/cycle"] == 800 and topics["/can/rx"] > 700 and topics["/can/tx"] > 700
-    assert topics["/mode"] >= 2 and topics["/path"] >= 1 and topics["/telemetry"] >= 70
+    assert topics["/mode"] >= 2 and topics["/path"] >= 1
+    # every telemetry record sent is recorded; a cycle that ran late skips its record (counted)
+    assert topics["/telemetry"] == slots - h.loop.telemetry_skipped and topics["/telemetry"] >= 40
 
 
 def test_a_stalled_writer_fills_the_queue_records_are_dropped_counted_never_waited_for(tmp_path):
@@ -89,3 +93,40 @@ def test_record_without_the_mcap_package_is_one_line_exit_2(tmp_path, monkeypatc
     assert main(["run", "--config", str(cfg), "--record", str(tmp_path / "rec")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("pathtrackd: --record") and "pip install 'pathtrackd[record]'" in err[-1]
+
+
+def test_a_packed_cycle_reaches_the_file_exactly(tmp_path):
+    """The loop packs a cycle (struct, no pickle); the writer process rebuilds its records:
+    every field as it was, floats to the bit, bools as bools, None as None, frames of any
+    length, and the telemetry's JSON bytes as they were sent."""
+    from dataclasses import asdict
+
+    from helpers import chassis
+    r = McapRecorder(tmp_path, prefix="p")
+    state = chassis(speed_mps=13.9 + 1e-13, yaw_rate_radps=-0.1, brake_active=True, heading_rad=3.0)
+    r.frame("rx", 0x110, bytes(range(8)), 12.345678901234)
+    r.frame("rx", 0x7FF, bytes(range(64)), 0.0)            # an FD frame, kept whole
+    r.frame("tx", 0x200, b"\x01\x02", 0.0)
+    r.record("/mode", 1797264959_700000000, {"mode": "DEGRADED", "reason": "path_stale"})
+    r.cycle(1797264959_700000001, 42, 0.1 + 0.2, "observe", True, False, 17, state, -0.123456789, False,
+            3512.25, 1e-3, "DEGRADED")
+    r.flush()
+    r.record_json("/telemetry", 1797264959_700000002, b'{"schema":"pathtrack.telemetry/1","cycle":42}')
+    r.cycle(1797264959_710000000, 43, 1.0, "none", False, True, None, None, 0.0, True, 3000.0, 4e4, "STANDBY")
+    r.flush()
+    r.close()
+    assert (r.written, r.dropped, r.errors) == (6, 0, 0)
+    got = list(read_records(r.files[0]))
+    assert [t for t, _, _ in got] == ["/mode", "/cycle", "/can/rx", "/can/tx", "/telemetry", "/cycle"]
+    rec1 = got[1][2]
+    assert got[1][1] == 1797264959_700000001
+    assert rec1 == {"cycle": 42, "t": 0.1 + 0.2, "action": "observe", "measured": True, "engage": False,
+                    "path_seq": 17, "state": asdict(state), "command_rad": -0.123456789, "request": False,
+                    "mass_kg": 3512.25, "mass_variance_kg2": 1e-3, "mode": "DEGRADED"}
+    assert type(rec1["state"]["brake_active"]) is bool and rec1["state"]["speed_mps"] == 13.9 + 1e-13
+    assert got[2][2]["frames"] == [[0x110, bytes(range(8)).hex(), 12.345678901234],
+                                   [0x7FF, bytes(range(64)).hex(), 0.0]]
+    assert got[3][2]["frames"] == [[0x200, "0102", 0.0]]
+    assert got[4][2] == {"schema": "pathtrack.telemetry/1", "cycle": 42}
+    rec2 = got[5][2]                                       # no frames: no /can records
+    assert rec2["state"] is None and rec2["path_seq"] is None and rec2["engage"] is True and rec2["mode"] == "STANDBY"

@@ -138,7 +138,7 @@ def test_unauthenticated_or_wrong_password_peers_cannot_connect(secured, tmp_pat
     subs = [s.declare_subscriber(f"{NS}/telemetry", counter(s)) for s in [observer] + outsiders]
     time.sleep(0.5)
     for i in range(20):
-        d.link.publish_telemetry({"cycle": i})
+        d.link.publish_telemetry(json.dumps({"cycle": i}).encode())
         time.sleep(0.02)
     assert wait_for(lambda: got[id(observer)] >= 15)
     assert [got[id(s)] for s in outsiders] == [0, 0]
@@ -233,7 +233,7 @@ def test_mutual_tls_only_the_planner_certificate_may_put_a_path(tls_secured, tmp
     assert put_path_until_accepted(d.link, planner, seq=1)
     assert d.link.take_path()[0] == 1
     for i in range(10):
-        d.link.publish_telemetry({"cycle": i})
+        d.link.publish_telemetry(json.dumps({"cycle": i}).encode())
         time.sleep(0.02)
     assert wait_for(lambda: len(got) >= 5)       # the observer still reads telemetry
     assert list(impostor.liveliness().get(f"{NS}/status", timeout=0.5)) == []
