@@ -34,10 +34,8 @@ from pathtrackd.daemon.realtime import Notifier
 from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
 from pathtrackd.drivers.chassis_can import ChassisCan
 from pathtrackd.sim.virtual_vehicle import chassis_frames
-from pathtrackd.sim.driver import SpeedDriver
-from pathtrackd.sim.plant import PlantState, VehiclePlant, plant_params
+from pathtrackd.sim.rig import Rig
 from pathtrackd.sim.scenarios import make_scenario
-from pathtrackd.sim.sensors import SensorParams, Sensors
 
 STAGES = ("decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve", "compensator_limiter",
           "encode", "telemetry", "record")
@@ -76,18 +74,10 @@ class CycleBench:
         self.vehicle_codec = E2ECodec(db, rx=(), tx=INPUT_FRAMES)
         self.scenario = make_scenario("dlc")
         sc = self.scenario
-        self.pp = plant_params(self.cfg.vehicle, sc.default_load_kg, sc.default_mu)
-        p = sc.path
-        self.plant = VehiclePlant(self.pp, state=PlantState(x=float(p.x[0]), y=float(p.y[0]),
-                                                            psi=float(p.heading[0]), vx=sc.profile.start_mps))
-        self.sensors = Sensors(SensorParams(), 0)
-        self.driver = SpeedDriver(self.pp, sc.profile)
+        self.rig = Rig(self.cfg, sc)                     # the scenario's load and friction, rtk sensors
         self.loop.tracker.set_path(sc.path)
         self.qps: list[tuple] = []
         self.states: list[tuple] = []
-        self.torque = self.brake = 0.0
-        self.braking = False
-        self.t = 0.0
 
     def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False, paced: bool = False) -> dict:
         """``paced``: one cycle per 10 ms of wall time, as the daemon runs (what a recorder's
@@ -117,7 +107,8 @@ class CycleBench:
                 gc_pauses.append(time.perf_counter() - gc_start[0])
         gc.callbacks.append(on_gc)
         engaged = False
-        first = self.sensors.measure(self.plant, self.torque, self.braking, self.pp.drive_ratio)
+        rig = self.rig
+        first = rig.measure()
         for name, values in chassis_frames(first).items():   # each input's sync candidate, as on a bus
             try:
                 codec.decode(*self.vehicle_codec.encode(name, values))
@@ -125,7 +116,7 @@ class CycleBench:
                 pass
         try:
             for k in range(cycles):
-                meas = self.sensors.measure(self.plant, self.torque, self.braking, self.pp.drive_ratio)
+                meas = rig.measure()
                 raw = [self.vehicle_codec.encode(n, v) for n, v in chassis_frames(meas).items()]
                 row[0] = times[k]
                 if trace_alloc:
@@ -134,7 +125,7 @@ class CycleBench:
                 t0 = last[0] = time.perf_counter()
                 for fid, data in raw:                         # decode: what ChassisCan.poll does per frame
                     name, values = codec.decode(fid, data)
-                    inputs.update(name, values, self.t)
+                    inputs.update(name, values, rig.t)
                 state = inputs.state()
                 mark("decode")
                 err = tracker.measure(state)
@@ -153,10 +144,10 @@ class CycleBench:
                     rec = loop.recorder
                     t_ns = loop._log_time_ns()
                     for fid, data in raw:                  # the CAN tap, per frame in and out
-                        rec.frame("rx", fid, data, self.t)
+                        rec.frame("rx", fid, data, rig.t)
                     rec.frame("tx", 0x200, b"\0" * 8, 0.0)
                     est = tracker.estimator
-                    rec.cycle(t_ns, k, self.t, "control", True, False, None, state, cmd.steering_wheel_angle_rad,
+                    rec.cycle(t_ns, k, rig.t, "control", True, False, None, state, cmd.steering_wheel_angle_rad,
                               True, est.mass_kg, est.variance_kg2, "ACTIVE")
                     rec.flush()
                     if k % 10 == 0:
@@ -171,9 +162,7 @@ class CycleBench:
                                      c.x_u.copy(), c.last_du.copy()))
                     self.states.append((tracker.controller_state, diag.mass_used, max(state.speed_mps, 1.0),
                                         err.station_m, diag.front_wheel_angle_limit))
-                self.torque, self.brake, self.braking = self.driver.command(self.t, self.plant.s.vx, 0.01)
-                self.plant.step(cmd.steering_wheel_angle_rad, self.torque, self.brake)
-                self.t += 0.01
+                rig.advance(cmd.steering_wheel_angle_rad)
                 if paced:
                     time.sleep(max(0.0, t0 + 0.01 - time.perf_counter()))
         finally:
@@ -465,7 +454,8 @@ def recording_cost(cycles: int) -> dict:
                         return {}
                 bench.run(50, capture=False)
                 res = bench.run(cycles, capture=False, paced=True)
-                out[label] = {"cycle": pct(res["total"]), "record_stage": pct(res["times"][:, STAGES.index("record")])}
+                out[label] = {"cycle": pct(res["total"]), "decode_to_encode": pct(res["to_encode"]),
+                              "record_stage": pct(res["times"][:, STAGES.index("record")])}
                 if bench.loop.recorder is not None:
                     bench.loop.recorder.close()
                     out[label]["records"] = bench.loop.recorder.written
@@ -526,10 +516,11 @@ def format_report(r: dict) -> str:
                      + (f"  ({s['failures']} failed)" if s["failures"] else ""))
     if r.get("recording"):
         w, wo = r["recording"]["with"], r["recording"]["without"]
-        lines += ["", f"recording (MCAP, the loop's own calls): record stage p50 {w['record_stage']['p50_us']:.1f} us, "
-                      f"p99 {w['record_stage']['p99_us']:.1f} us; whole cycle p99 {w['cycle']['p99_us']:.0f} us with, "
-                      f"{wo['cycle']['p99_us']:.0f} us without ({w.get('records', 0)} records, "
-                      f"{w.get('dropped', 0)} dropped)"]
+        lines += ["", f"recording (MCAP, the loop's own calls, at 100 Hz): record stage (after the send) p50 "
+                      f"{w['record_stage']['p50_us']:.1f} us, p99 {w['record_stage']['p99_us']:.1f} us; decode to "
+                      f"encode p99 {w['decode_to_encode']['p99_us']:.0f} us with, {wo['decode_to_encode']['p99_us']:.0f} "
+                      f"us without; whole cycle p99 {w['cycle']['p99_us']:.0f} us with, {wo['cycle']['p99_us']:.0f} us "
+                      f"without ({w.get('records', 0)} records, {w.get('dropped', 0)} dropped)"]
     if "horizon_scaling" in r:
         lines += ["", f"{'horizon N_p = N_c':<22s}{'build us':>10s}{'dense us':>10s}{'sparse us':>10s}"]
         for n, h in r["horizon_scaling"].items():

@@ -133,6 +133,14 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     scale = _plant_scale(args.plant_scale)
     if args.plant:
         load_config(args.plant, environ={})        # a bad plant file: exit 2 before anything runs
+    if args.record and args.scenario in ("all", "robustness"):
+        raise ConfigError(f"--record: one scenario at a time (not '{args.scenario}')")
+    if args.record:
+        from pathtrackd.drivers.recorder import RecorderUnavailable, check_available
+        try:
+            check_available()
+        except RecorderUnavailable as err:
+            raise ConfigError(str(err)) from None
     if args.scenario == "robustness":
         args.sensors = args.sensors or "field"
         return _robustness(args, base)
@@ -151,8 +159,13 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     opts = RunOptions(args.scenario, controller=args.controller, estimator=args.estimator, load_kg=args.load,
                       mu=args.mu, speed_kmh=args.speed, delay_ms=args.delay_ms, seed=args.seed, shape=args.shape,
                       outlier_probability=args.outliers, plant_file=args.plant, plant_scale=scale,
-                      sensors=args.sensors)
-    result = run(opts, base)
+                      sensors=args.sensors, record=args.record)
+    try:
+        result = run(opts, base)
+    except FileExistsError as err:
+        raise ConfigError(str(err)) from None
+    except ImportError as err:                     # the record extra
+        raise ConfigError(f"sim --record: {err}") from None
     if args.plot:
         from pathlib import Path
 
@@ -328,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", help="our vehicle TOML to replay against (the map's [vehicle] "
                                                    "goes over it; default built-in)")
     p.add_argument("--channel", type=_number(int, 0), metavar="N", help="only this channel of a multi-channel log")
+    p.add_argument("--path", metavar="FILE", help="a recording only: track this path (a pathtrack.path/1 message) "
+                                                  "instead of the recorded one")
     p.add_argument("--report", metavar="DIR", help="write replay.json and replay.png to DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
     p.set_defaults(func=_cmd_replay)
@@ -378,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_number(int, 0), default=0, help="random seed of sensors and outliers (default 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout and nothing else")
     p.add_argument("--plot", metavar="DIR", help="write figures (and for 'all' the table) to DIR")
+    p.add_argument("--record", metavar="FILE.mcap", help="write the run to FILE.mcap in the daemon's recording layout "
+                                                         "(/cycle, /path) plus the plant's truth (/truth); the record "
+                                                         "extra; 'pathtrackd replay FILE.mcap' re-runs it")
     p.set_defaults(func=_cmd_sim)
     return parser
 

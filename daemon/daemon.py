@@ -29,9 +29,11 @@ def _fail(what: str) -> int:
     return 2
 
 
-def make_recorder(cfg: Config, directory: str):
+def make_recorder(cfg: Config, directory: str, first_name: str | None = None, extra_schemas: dict | None = None,
+                  metadata: dict[str, str] | None = None):
     """An MCAP recorder for this config: the version, the effective config and the DBC go in
-    as metadata and attachments. Raises RecorderUnavailable without the record extra."""
+    as metadata and attachments (``metadata``, ``extra_schemas``: the simulator's own, e.g.
+    its truth). Raises RecorderUnavailable without the record extra."""
     from pathlib import Path
 
     from pathtrackd import __version__
@@ -42,9 +44,11 @@ def make_recorder(cfg: Config, directory: str):
     from .telemetry import Telemetry
     toml = dump_toml(cfg)
     dbc = Path(cfg.can.dbc_file) if cfg.can.dbc_file else shipped_dbc()
-    return McapRecorder(directory, metadata={"version": __version__, "vehicle": cfg.vehicle.id, "config_toml": toml},
+    return McapRecorder(directory, metadata={"version": __version__, "vehicle": cfg.vehicle.id, "config_toml": toml,
+                                             **(metadata or {})},
                         attachments={"config.toml": toml.encode(), dbc.name: dbc.read_bytes()},
-                        extra_schemas={"/telemetry": Telemetry.model_json_schema(by_alias=True)})
+                        extra_schemas={"/telemetry": Telemetry.model_json_schema(by_alias=True), **(extra_schemas or {})},
+                        first_name=first_name)
 
 
 def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None) -> int:

@@ -108,7 +108,8 @@ def check_available() -> None:
 
 
 class McapRecorder:
-    """Writes records to ``directory/<prefix>-<n>.mcap`` in a writer process.
+    """Writes records to ``directory/<prefix>-<n>.mcap`` in a writer process (the first file
+    named ``first_name`` when given: ``sim --record FILE.mcap``).
 
     The loop's side is :meth:`record` (append to this cycle's batch) and :meth:`flush`, once
     per cycle: the batch is pickled (bytes and numpy arrays as they are) and written to a
@@ -122,7 +123,7 @@ class McapRecorder:
     def __init__(self, directory: str | Path, metadata: dict[str, str] | None = None,
                  attachments: dict[str, bytes] | None = None, max_bytes: int = 256 * 1024 * 1024,
                  max_seconds: float = 600.0, max_pending_bytes: int = 8 * 1024 * 1024,
-                 extra_schemas: dict | None = None, prefix: str | None = None):
+                 extra_schemas: dict | None = None, prefix: str | None = None, first_name: str | None = None):
         check_available()
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
@@ -151,7 +152,7 @@ class McapRecorder:
         settings = {"directory": str(self.directory), "metadata": dict(metadata or {}),
                     "attachments": dict(attachments or {}), "max_bytes": int(max_bytes),
                     "max_seconds": float(max_seconds), "schemas": {**SCHEMAS, **(extra_schemas or {})},
-                    "prefix": prefix or time.strftime("pathtrackd-%Y%m%d-%H%M%S")}
+                    "prefix": prefix or time.strftime("pathtrackd-%Y%m%d-%H%M%S"), "first_name": first_name}
         self._proc = ctx.Process(target=_writer_main, args=(reader, child_result, settings),
                                  name="pathtrackd-recorder", daemon=True)
         self._proc.start()
@@ -359,7 +360,8 @@ class _Writer:
     def _open(self) -> None:
         from mcap.writer import Writer
         s = self.s
-        path = Path(s["directory"]) / f"{s['prefix']}-{len(self.files):03d}.mcap"
+        name = s["first_name"] if s["first_name"] and not self.files else f"{s['prefix']}-{len(self.files):03d}.mcap"
+        path = Path(s["directory"]) / name
         self.fh = open(path, "wb")
         self.w = Writer(self.fh, chunk_size=CHUNK_BYTES)
         self.w.start(profile="", library="pathtrackd")

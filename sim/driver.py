@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .plant import G
+
 
 @dataclass
 class SpeedProfile:
@@ -50,7 +52,7 @@ class SpeedDriver:
         self._integral = max(-6.0, min(6.0, self._integral + err * period_s))
         a_cmd = a_ref + self.kp * err + self.ki * self._integral
         resist = (0.5 * p.air_density * p.drag_area_m2 * speed_mps ** 2
-                  + p.rolling_resistance * p.mass_unladen_kg * 9.80665)
+                  + p.rolling_resistance * p.mass_unladen_kg * G)
         force = (p.mass_unladen_kg + p.rot_mass_kg) * a_cmd + resist
         if force >= 0.0:
             torque = min(force * p.wheel_radius_m / (p.drive_ratio * p.efficiency), p.max_motor_torque_nm)

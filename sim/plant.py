@@ -35,7 +35,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import NamedTuple
 
-G = 9.80665
+G = 9.80665                  # standard gravity (m/s^2): the simulator's one value (the controller has its own)
 PAYLOAD_GYRATION_M = 1.0
 
 

@@ -243,46 +243,84 @@ def _tick(tracker, ms, res, t, trace_t, trace_m, trace_v, trace_k) -> None:
         trace_k.append(tracker.understeer.k_us)
 
 
-def replay_recording(path: str, config: Config | None = None) -> dict:
+def replay_recording(path: str, config: Config | None = None, path_file: str | None = None,
+                     traces: dict | None = None) -> dict:
     """Re-run a pathtrackd MCAP recording through a fresh PathTracker, cycle by cycle as the
     loop ran it (path taken, errors measured, engagement, control or observe), and compare
-    the commands and the estimates with the recorded ones."""
+    the commands and the estimates with the recorded ones. ``config`` replays against
+    another tuning; ``path_file`` (a ``pathtrack.path/1`` message) replaces the recorded
+    paths from the first cycle that took one. ``traces``, when given, is filled per cycle:
+    t, measured and recorded steering-wheel angle, the re-run command, e_d, mass, variance,
+    K_us (and the simulator's true e_d when the recording has /truth)."""
     from pathtrackd.daemon.config import load_config_text
     from pathtrackd.daemon.core.path import ReferencePath
     from pathtrackd.daemon.core.types import ChassisState
+    from pathtrackd.drivers.path_message import PathRejected, parse_path
     from pathtrackd.drivers.recorder import read_records, recording_metadata
     meta = recording_metadata(path)
     cfg = config or (load_config_text(meta["config_toml"]) if "config_toml" in meta else Config())
     tracker = PathTracker(cfg)
-    paths, cycles = {}, []
+    given = None
+    if path_file:
+        try:
+            _, given = parse_path(Path(path_file).read_bytes(), cfg.zenoh.path_max_bytes,
+                                  cfg.path.curvature_smoothing_m)
+        except PathRejected as err:
+            raise MapError(f"--path {path_file}: rejected ({err.reason}: {err})") from None
+        except OSError as err:
+            raise MapError(f"--path {path_file}: {err.strerror}") from None
+    paths, cycles, truth = {}, [], {}
     wall0 = time.perf_counter()
-    for topic, _, rec in read_records(path, ("/path", "/cycle")):
+    for topic, t_ns, rec in read_records(path, ("/path", "/cycle", "/truth")):
         if topic == "/path":
             paths[rec["seq"]] = paths[rec["same_as"]] if "same_as" in rec else rec
-        else:
+        elif topic == "/cycle":
             cycles.append(rec)
-    out = {"recording": str(path), "version": meta.get("version"), "cycles": len(cycles), "control_cycles": 0,
+        else:
+            truth[t_ns] = rec["e_d"]
+    out = {"recording": str(path), "version": meta.get("version"), "source": meta.get("source", "daemon"),
+           "config": "given" if config else "recorded", "path": path_file or "recorded",
+           "cycles": len(cycles), "control_cycles": 0,
            "max_command_diff_rad": 0.0, "max_mass_diff_kg": 0.0, "max_mass_variance_diff_kg2": 0.0}
+    tr = traces if traces is not None else {}
+    for key in ("t", "sw_meas", "sw_recorded", "sw_replayed", "e_d", "mass", "variance", "k_us", "e_d_true"):
+        tr[key] = []
+    path_set = False
     for rec in cycles:
-        if rec["path_seq"] is not None:
-            p = paths[rec["path_seq"]]
-            tracker.set_path(ReferencePath(np.array(p["x"]), np.array(p["y"]), np.array(p["heading"]),
-                                           np.array(p["curvature"])))
+        if rec["path_seq"] is not None and not (given is not None and path_set):
+            if given is not None:
+                tracker.set_path(given)
+            else:
+                p = paths[rec["path_seq"]]
+                tracker.set_path(ReferencePath(np.array(p["x"]), np.array(p["y"]), np.array(p["heading"]),
+                                               np.array(p["curvature"])))
+            path_set = True
         state = ChassisState(**rec["state"]) if rec["state"] is not None else None
         err = tracker.measure(state) if rec["measured"] else None
         if rec["engage"]:
             tracker.engage(state)
+        command = math.nan
         if rec["action"] == "control":
             cmd, _ = tracker.control(state, err)
+            command = cmd.steering_wheel_angle_rad
             out["control_cycles"] += 1
-            out["max_command_diff_rad"] = max(out["max_command_diff_rad"],
-                                              abs(cmd.steering_wheel_angle_rad - rec["command_rad"]))
+            out["max_command_diff_rad"] = max(out["max_command_diff_rad"], abs(command - rec["command_rad"]))
         elif rec["action"] == "observe":
             tracker.observe(state)
         est = tracker.estimator
         out["max_mass_diff_kg"] = max(out["max_mass_diff_kg"], abs(est.mass_kg - rec["mass_kg"]))
         out["max_mass_variance_diff_kg2"] = max(out["max_mass_variance_diff_kg2"],
                                                 abs(est.variance_kg2 - rec["mass_variance_kg2"]))
+        if traces is not None:
+            tr["t"].append(rec["t"])
+            tr["sw_meas"].append(state.steering_wheel_angle_rad if state is not None else math.nan)
+            tr["sw_recorded"].append(rec["command_rad"] if rec["request"] else math.nan)
+            tr["sw_replayed"].append(command)
+            tr["e_d"].append(err.lateral_error_m if err is not None else math.nan)
+            tr["mass"].append(est.mass_kg)
+            tr["variance"].append(est.variance_kg2)
+            tr["k_us"].append(tracker.understeer.k_us)
+            tr["e_d_true"].append(truth.get(int(round(rec["t"] * 1e9)), math.nan) if truth else math.nan)
     out["wall_s"] = time.perf_counter() - wall0
     out["log_s"] = (cycles[-1]["t"] - cycles[0]["t"]) if cycles else 0.0
     out["identical"] = out["max_command_diff_rad"] == 0.0 and out["max_mass_diff_kg"] == 0.0 and \
@@ -290,7 +328,54 @@ def replay_recording(path: str, config: Config | None = None) -> dict:
     est = tracker.estimator
     out.update(estimator_updates=est.updates, mass_estimate_kg=est.mass_kg, mass_variance_kg2=est.variance_kg2,
                mass_confident=est.confident, engaged=any(r["engage"] for r in cycles))
+    if traces is not None:
+        e = np.array(tr["e_d"], dtype=float)
+        out["max_lateral_error_m"] = float(np.nanmax(np.abs(e))) if np.isfinite(e).any() else None
+        d = np.array(tr["sw_replayed"], dtype=float) - np.array(tr["sw_meas"], dtype=float)
+        out["command_minus_measured_rms_rad"] = float(np.sqrt(np.nanmean(d ** 2))) if np.isfinite(d).any() else None
     return out
+
+
+def write_recording_report(out: dict, traces: dict, out_dir: str) -> list[Path]:
+    """``replay.json`` and ``replay.png`` of a recording's replay: the re-run command against
+    the measured (and the recorded) steering-wheel angle, the lateral error, mass +- sigma
+    and the understeer gradient."""
+    dest = Path(out_dir)
+    dest.mkdir(parents=True, exist_ok=True)
+    paths = [dest / "replay.json"]
+    paths[0].write_text(json.dumps(out, indent=1))
+    try:
+        from .report import pyplot
+        plt = pyplot()
+    except ImportError:
+        return paths
+    tr = {k: np.array(v, dtype=float) for k, v in traces.items()}
+    t = tr["t"] - tr["t"][0] if tr["t"].size else tr["t"]
+    fig, ax = plt.subplots(4, 1, figsize=(9, 10), sharex=True, constrained_layout=True)
+    ax[0].plot(t, tr["sw_meas"], lw=1, label="measured")
+    ax[0].plot(t, tr["sw_recorded"], lw=1, label="commanded (recorded)")
+    ax[0].plot(t, tr["sw_replayed"], "--", lw=1, label="commanded (replayed)")
+    ax[0].set(ylabel="steering wheel (rad)", title=f"{Path(out['recording']).name}: config {out['config']}, path "
+              f"{out['path']}; {'identical' if out['identical'] else 'max command diff %.3g rad' % out['max_command_diff_rad']}")
+    ax[0].legend(fontsize=8)
+    ax[1].plot(t, tr["e_d"], lw=1, label="as the controller saw it")
+    if np.isfinite(tr["e_d_true"]).any():
+        ax[1].plot(t, tr["e_d_true"], lw=1, label="true (simulator)")
+    ax[1].set(ylabel="lateral error (m)")
+    ax[1].legend(fontsize=8)
+    sd = np.sqrt(tr["variance"])
+    ax[2].plot(t, tr["mass"], label="estimate")
+    ax[2].fill_between(t, tr["mass"] - sd, tr["mass"] + sd, alpha=0.3, label="+- 1 sigma")
+    ax[2].set(ylabel="mass (kg)")
+    ax[2].legend(fontsize=8)
+    ax[3].plot(t, tr["k_us"] * 1e3)
+    ax[3].set(ylabel="K_us (mrad per m/s^2)", xlabel="time (s)")
+    for a in ax:
+        a.grid(True, alpha=0.3)
+    paths.append(dest / "replay.png")
+    fig.savefig(paths[-1], dpi=90)
+    plt.close(fig)
+    return paths
 
 
 def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
@@ -336,7 +421,10 @@ def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
 def main_replay(args) -> int:
     cfg = load_config(args.config) if args.config else None
     if str(args.log).endswith(".mcap"):
-        out = replay_recording(args.log, cfg)
+        traces: dict = {}
+        out = replay_recording(args.log, cfg, path_file=args.path, traces=traces)
+        if args.report:
+            write_recording_report(out, traces, args.report)
         if args.json:
             print(json.dumps(out))
         else:
@@ -344,6 +432,9 @@ def main_replay(args) -> int:
                   f"{out['wall_s']:.2f} s; {'identical' if out['identical'] else 'DIFFERENT'}: command "
                   f"{out['max_command_diff_rad']:.3g} rad, mass {out['max_mass_diff_kg']:.3g} kg at most")
         return 0
+    if args.path:
+        raise MapError("--path: a CAN log through a foreign DBC has no map-frame position to track a path with "
+                       "(the shipped maps give none); --path works with a pathtrackd .mcap recording")
     if not args.map:
         raise MapError(f"{args.log}: a CAN log needs --map (shipped: rav4_2017, j1939_truck)")
     res = replay(args.log, args.map, args.dbc, cfg, channel=args.channel)

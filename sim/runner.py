@@ -13,13 +13,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pathtrackd.daemon.config import Config, config_from_dict, load_config
-from pathtrackd.daemon.core.path import PathProjector
 from pathtrackd.daemon.core.tracker import PathTracker
 
-from .driver import SpeedDriver
-from .plant import ActuatorParams, PlantState, VehiclePlant, linear_understeer_gradient, plant_params
+from .plant import G, ActuatorParams, linear_understeer_gradient
+from .rig import Rig
 from .scenarios import Scenario, make_scenario
-from .sensors import Sensors, sensor_params
 
 CONTROLLERS = ("lqr", "mpc", "mffrls-mpc")
 MASS_TOLERANCE = 0.02          # mass_converged_s: first time after which the error stays within 2 %
@@ -43,6 +41,7 @@ class RunOptions:
     plant_scale: dict = field(default_factory=dict)  # plant parameter factors, see sim.plant.PLANT_SCALES
     sensors: str = "rtk"               # sensor profile, see sim.sensors.SENSOR_PROFILES
     constant_speed: bool = False       # start at the target speed (no acceleration phase)
+    record: str | None = None          # FILE.mcap: the run in the recorder's layout, truth included
 
 
 @dataclass
@@ -101,14 +100,52 @@ def oscillation(t: np.ndarray, e_d: np.ndarray, window_s: float = 10.0, floor_m:
     return bool(lo < hi and ac[lo:hi].max() >= periodicity)
 
 
-def plant_for(opts: RunOptions, base: Config, load_kg: float, mu: float, period_s: float):
-    """The plant's parameters: its own vehicle file (or the controller's), scaled by
-    ``opts.plant_scale``, the actuator of ``opts``."""
+def rig_for(opts: RunOptions, base: Config, sc: Scenario) -> Rig:
+    """The run's world: the plant from its own vehicle file (or the controller's), scaled by
+    ``opts.plant_scale``, the actuator and sensors of ``opts``."""
     plant_cfg = load_config(opts.plant_file, environ={}) if opts.plant_file else base
     st = plant_cfg.steering
     act = ActuatorParams(dead_time_s=opts.delay_ms / 1000.0, lag_s=opts.lag_ms / 1000.0,
                          max_rate_radps=st.max_steering_wheel_rate_radps, max_angle_rad=st.max_steering_wheel_angle_rad)
-    return plant_params(plant_cfg.vehicle, load_kg, mu, act, scale=opts.plant_scale)
+    pc = base.path
+    return Rig(plant_cfg, sc, opts.load_kg, opts.mu, act, opts.plant_scale, opts.sensors, opts.seed,
+               opts.outlier_probability, truth_window_m=(pc.search_behind_m, pc.search_ahead_m))
+
+
+TRUTH_SCHEMA = {"type": "object", "description": "the plant's true state after the cycle's measurement (SI "
+                                                "units, map frame; e_d, e_phi against the path)",
+                "properties": {k: {"type": "number"} for k in ("x", "y", "psi", "vx", "vy", "r", "sw_angle", "e_d",
+                                                               "e_phi", "ltr", "mass_kg")}}
+
+
+def _recorder(opts: RunOptions, cfg: Config, pp, sc):
+    """An MCAP recorder writing exactly ``opts.record`` (the daemon's layout, plus /truth)."""
+    from pathlib import Path
+
+    from pathtrackd.daemon.daemon import make_recorder
+    target = Path(opts.record)
+    if target.exists():
+        raise FileExistsError(f"sim --record {target}: the file exists")
+    meta = {"source": "sim", "scenario": sc.name, "controller": opts.controller, "sensors": opts.sensors,
+            "seed": str(opts.seed), "plant_mass_kg": repr(pp.mass_kg), "plant_scale": repr(opts.plant_scale),
+            "plant_understeer_gradient": repr(linear_understeer_gradient(pp))}
+    return make_recorder(cfg, str(target.parent), first_name=target.name, extra_schemas={"/truth": TRUTH_SCHEMA},
+                         metadata=meta)
+
+
+def _record_step(recorder, k: int, t: float, meas, command: float, tracker, path, s, err, mass_kg: float) -> None:
+    """One simulated cycle as the loop records one: /path at the start, /cycle, and /truth."""
+    t_ns = int(round(t * 1e9))
+    if k == 0:
+        recorder.record("/path", t_ns, {"seq": 0, "x": path.x, "y": path.y, "heading": path.heading_unwrapped,
+                                        "curvature": path.curvature})
+    est = tracker.estimator
+    recorder.cycle(t_ns, k, t, "control", True, k == 0, 0 if k == 0 else None, meas, command, True, est.mass_kg,
+                   est.variance_kg2, "ACTIVE")
+    recorder.record("/truth", t_ns, {"x": s.x, "y": s.y, "psi": s.psi, "vx": s.vx, "vy": s.vy, "r": s.r,
+                                     "sw_angle": s.sw_angle, "e_d": err.lateral_error_m, "e_phi": err.heading_error_rad,
+                                     "ltr": s.ltr, "mass_kg": mass_kg})
+    recorder.flush()
 
 
 def run(opts: RunOptions, base: Config | None = None) -> RunResult:
@@ -117,29 +154,23 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape)
     if opts.constant_speed:
         sc.profile.start_mps = sc.profile.target_mps
-    load = sc.default_load_kg if opts.load_kg is None else opts.load_kg
-    mu = sc.default_mu if opts.mu is None else opts.mu
     period = cfg.control.period_s
-    pp = plant_for(opts, base, load, mu, period)
+    rig = rig_for(opts, base, sc)
+    pp, load, mu, plant = rig.params, rig.load_kg, rig.mu, rig.plant
     path = sc.path
-    start = PlantState(x=float(path.x[0]), y=float(path.y[0]), psi=float(path.heading[0]), vx=sc.profile.start_mps)
-    plant = VehiclePlant(pp, period, state=start)
-    sensors = Sensors(sensor_params(opts.sensors, outlier_probability=opts.outlier_probability), opts.seed, period)
-    driver = SpeedDriver(pp, sc.profile)
     tracker = PathTracker(cfg)
     tracker.set_path(path)
-    truth = PathProjector(path, cfg.path.search_behind_m, cfg.path.search_ahead_m)
 
     n = int(round(sc.duration_s / period))
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
                                    "ltr", "speed", "compute_s", "compensation", "limit", "mass_used",
                                    "e_d_seen", "e_phi_seen", "k_us", "v_y", "k_us_learner", "k_us_learned")}
-    torque, brake, braking = 0.0, 0.0, False
+    recorder = _recorder(opts, cfg, pp, sc) if opts.record else None
     wall0 = time.perf_counter()
     fallbacks = 0
     for k in range(n):
         t = k * period
-        meas = sensors.measure(plant, torque, braking, pp.drive_ratio)
+        meas = rig.measure()
         if k == 0:
             tracker.engage(meas)
         c0 = time.perf_counter()
@@ -147,7 +178,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         tr["compute_s"][k] = time.perf_counter() - c0
         fallbacks += diag.solver_fallback
         s = plant.s
-        err = truth.errors(s.x, s.y, s.psi, s.vx, s.r, s.vy)
+        err = rig.errors()
         tr["t"][k], tr["x"][k], tr["y"][k], tr["station"][k] = t, s.x, s.y, err.station_m
         tr["e_d"][k], tr["e_phi"][k] = err.lateral_error_m, err.heading_error_rad
         tr["sw_cmd"][k], tr["sw_meas"][k] = cmd.steering_wheel_angle_rad, s.sw_angle
@@ -156,9 +187,15 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         tr["mass_used"][k], tr["k_us"][k], tr["v_y"][k] = diag.mass_used, diag.understeer_gradient, s.vy
         tr["e_d_seen"][k], tr["e_phi_seen"][k] = diag.lateral_error, diag.heading_error
         tr["k_us_learner"][k], tr["k_us_learned"][k] = tracker.understeer.k_us, diag.understeer_source == "learned"
-        torque, brake, braking = driver.command(t, s.vx, period)
-        plant.step(cmd.steering_wheel_angle_rad, torque, brake)
+        if recorder is not None:
+            _record_step(recorder, k, t, meas, cmd.steering_wheel_angle_rad, tracker, path, s, err, pp.mass_kg)
+        rig.advance(cmd.steering_wheel_angle_rad)
     wall = time.perf_counter() - wall0
+    if recorder is not None:
+        recorder.close()
+        if recorder.dropped or recorder.errors:
+            raise OSError(f"sim --record {opts.record}: {recorder.dropped} records dropped, {recorder.errors} "
+                          f"lost to write errors")
 
     win = (tr["station"] >= sc.metric_from_m) & (tr["station"] <= sc.metric_to_m)
     if not win.any():
@@ -179,7 +216,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         "rms_lateral_error_m": float(np.sqrt(np.mean(tr["e_d"][win] ** 2))),
         "max_heading_error_rad": float(np.abs(tr["e_phi"][win]).max()),
         "path_peak_lat_accel_mps2": float(sc.profile.target_mps ** 2 * np.abs(path.curvature).max()),
-        "friction_limit_mps2": float(mu * 9.80665),
+        "friction_limit_mps2": float(mu * G),
         "max_ltr": float(np.abs(tr["ltr"]).max()),
         "steering_rate_rms": float(np.sqrt(np.mean(rate[win[1:]] ** 2))),
         "steering_cmd_rate_rms": float(np.sqrt(np.mean(cmd_rate[win[1:]] ** 2))),

@@ -13,6 +13,8 @@ import numpy as np
 
 from pathtrackd.daemon.core.types import ChassisState
 
+from .plant import G
+
 # CAN resolution per signal (docs/interfaces.md §1)
 QUANT = {
     "speed": 0.01, "long_accel": 0.001, "yaw_rate": 0.0001, "sw_angle": 0.001, "sw_rate": 0.001,
@@ -87,7 +89,7 @@ class Sensors:
         ins = self._ins = (a * self._ins[0] + b * p.pos_std * n[11], a * self._ins[1] + b * p.pos_std * n[12],
                            a * self._ins[2] + b * p.heading_std * n[13])
         grade = plant.p.grade_rad
-        long_accel = s.ax + 9.80665 * math.sin(grade) + p.long_accel_bias + p.long_accel_std * n[1]
+        long_accel = s.ax + G * math.sin(grade) + p.long_accel_bias + p.long_accel_std * n[1]
         torque = motor_torque_nm + p.torque_std * n[6]
         if p.outlier_probability > 0.0 and rng.random() < p.outlier_probability:
             sign = 1.0 if rng.random() < 0.5 else -1.0

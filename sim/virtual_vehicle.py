@@ -23,11 +23,9 @@ import can
 import numpy as np
 
 from pathtrackd.daemon.config import Config, load_config
-from pathtrackd.daemon.core.path import PathProjector
-from pathtrackd.sim.driver import SpeedDriver
-from pathtrackd.sim.plant import ActuatorParams, PlantState, VehiclePlant, parse_plant_scale, plant_params
+from pathtrackd.sim.plant import ActuatorParams, parse_plant_scale
+from pathtrackd.sim.rig import Rig
 from pathtrackd.sim.scenarios import make_scenario
-from pathtrackd.sim.sensors import Sensors, sensor_params
 
 from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
 from pathtrackd.drivers.chassis_can import open_bus, parse_can_options
@@ -112,21 +110,10 @@ class VirtualVehicle:
         cfg = self.cfg
         self.scenario = make_scenario(scenario)
         sc = self.scenario
-        load = sc.default_load_kg if load_kg is None else load_kg
-        mu = sc.default_mu if mu is None else mu
         act = ActuatorParams(max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
                              max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
-        self.params = plant_params(cfg.vehicle, load, mu, act, scale=self.plant_scale)
-        p = sc.path
-        self.plant = VehiclePlant(self.params, cfg.control.period_s,
-                                  state=PlantState(x=float(p.x[0]), y=float(p.y[0]), psi=float(p.heading[0]),
-                                                   vx=sc.profile.start_mps))
-        self.sensors = Sensors(sensor_params(self.sensor_profile, outlier_probability=outlier_probability), seed,
-                               cfg.control.period_s)
-        self.driver = SpeedDriver(self.params, sc.profile)
-        self.truth = PathProjector(p)
-        self.t = 0.0
-        self.torque, self.brake, self.braking = 0.0, 0.0, False
+        self.rig = Rig(cfg, sc, load_kg, mu, act, self.plant_scale, self.sensor_profile, seed, outlier_probability)
+        self.params, self.plant = self.rig.params, self.rig.plant
         self.last_command = (None, 0.0, False)    # (arrival, angle, request)
         self.errors: list[float] = []
         self.heading_errors: list[float] = []
@@ -136,6 +123,11 @@ class VirtualVehicle:
         self.bus_errors = 0
         self.in_control_cycles = 0
         self.command_stamps: list[float] = []   # receive timestamps of valid commands (s)
+
+    @property
+    def t(self) -> float:
+        """Simulated time since the last reset (s)."""
+        return self.rig.t
 
     def _receive(self, now: float) -> None:
         while True:
@@ -164,10 +156,8 @@ class VirtualVehicle:
         controlled = request and arrival is not None and now - arrival <= COMMAND_TIMEOUT_S and math.isfinite(angle)
         sw_cmd = angle if controlled else s.sw_angle
         self.in_control_cycles += controlled
-        self.torque, self.brake, self.braking = self.driver.command(self.t, s.vx, self.plant.period_s)
-        self.plant.step(sw_cmd, self.torque, self.brake)
-        self.t += self.plant.period_s
-        err = self.truth.errors(s.x, s.y, s.psi, s.vx, s.r, s.vy)
+        self.rig.advance(sw_cmd)
+        err = self.rig.errors()
         self.errors.append(err.lateral_error_m)
         self.heading_errors.append(err.heading_error_rad)
         self.stations.append(err.station_m)
@@ -175,7 +165,7 @@ class VirtualVehicle:
         self._send()
 
     def _send(self) -> None:
-        m = self.sensors.measure(self.plant, self.torque, self.braking, self.params.drive_ratio)
+        m = self.rig.measure()
         autonomy = self.autonomy and self.t >= self.autonomy_after_s
         frames = chassis_frames(m, self.driver_override, autonomy)
         f, t = self.faults, self.t

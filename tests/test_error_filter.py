@@ -16,34 +16,26 @@ from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.path import PathProjector
 from pathtrackd.daemon.core.tracker import PathTracker
 from pathtrackd.daemon.core.types import TrackingErrors
-from pathtrackd.sim.driver import SpeedDriver
-from pathtrackd.sim.plant import PlantState, VehiclePlant, plant_params
+from pathtrackd.sim.rig import Rig
 from pathtrackd.sim.scenarios import make_scenario
-from pathtrackd.sim.sensors import Sensors, sensor_params
 
 
 def drive(scenario="dlc", seed=0, scale=None, seconds=None):
     """Closed loop (the filter in the tracker); per cycle: truth, raw projection, filtered."""
     cfg = Config()
     sc = make_scenario(scenario)
-    pp = plant_params(cfg.vehicle, sc.default_load_kg, sc.default_mu, scale=scale or {})
+    rig = Rig(cfg, sc, plant_scale=scale, sensors="field", seed=seed)
     path = sc.path
-    plant = VehiclePlant(pp, state=PlantState(x=float(path.x[0]), y=float(path.y[0]), psi=float(path.heading[0]),
-                                              vx=sc.profile.start_mps))
-    sensors = Sensors(sensor_params("field"), seed)
-    driver = SpeedDriver(pp, sc.profile)
     tracker = PathTracker(cfg)
     tracker.set_path(path)
-    truth, raw = PathProjector(path), PathProjector(path)
+    raw = PathProjector(path)
     rows = []
-    torque, brake = 0.0, 0.0
-    braking = False
     for k in range(int((seconds or sc.duration_s) / 0.01)):
-        meas = sensors.measure(plant, torque, braking, pp.drive_ratio)
+        meas = rig.measure()
         if k == 0:
             tracker.engage(meas)
-        s = plant.s
-        t_err = truth.errors(s.x, s.y, s.psi, s.vx, s.r, s.vy)
+        s = rig.plant.s
+        t_err = rig.errors()
         r_err = raw.errors(meas.pos_x_m, meas.pos_y_m, meas.heading_rad, meas.speed_mps, meas.yaw_rate_radps)
         f_err = tracker.measure(meas)
         cmd, _ = tracker.control(meas, f_err)
@@ -51,8 +43,7 @@ def drive(scenario="dlc", seed=0, scale=None, seconds=None):
                      t_err.heading_error_rad, r_err.heading_error_rad, f_err.heading_error_rad,
                      t_err.lateral_error_rate_mps, f_err.lateral_error_rate_mps, s.vy,
                      tracker.error_filter.lateral_velocity_mps))
-        torque, brake, braking = driver.command(k * 0.01, s.vx, 0.01)
-        plant.step(cmd.steering_wheel_angle_rad, torque, brake)
+        rig.advance(cmd.steering_wheel_angle_rad)
     return np.array(rows[100:]), tracker       # after the first second
 
 

@@ -8,7 +8,8 @@ import pytest
 from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.cli import main
 from pathtrackd.sim.plant import PLANT_SCALES, ActuatorParams, linear_understeer_gradient, parse_plant_scale, plant_params
-from pathtrackd.sim.runner import RunOptions, plant_for
+from pathtrackd.sim.runner import RunOptions, rig_for
+from pathtrackd.sim.scenarios import make_scenario
 from pathtrackd.sim.sensors import SENSOR_PROFILES, sensor_params
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,8 +58,8 @@ def test_bad_scales_are_refused(text):
 
 def test_plant_file_and_scale_reach_the_truth_not_the_controller(tmp_path):
     van = ROOT / "config" / "euro_van.toml"
-    opts = RunOptions("straight", plant_file=str(van), plant_scale={"rear_stiffness": 0.5})
-    p = plant_for(opts, Config(), 0.0, 1.0, 0.01)
+    opts = RunOptions("straight", plant_file=str(van), plant_scale={"rear_stiffness": 0.5}, load_kg=0.0, mu=1.0)
+    p = rig_for(opts, Config(), make_scenario("straight")).params
     from pathtrackd.daemon.config import load_config
     v = load_config(van, environ={}).vehicle
     assert p.mass_kg == v.mass_unladen_kg and p.ca_rear_npr == 0.5 * v.cornering_stiffness_rear_npr
@@ -86,7 +87,7 @@ def test_virtual_vehicle_takes_the_plant_scale_and_sensor_profile():
                             sensors="field")
         assert vv.params.ca_front_npr == pytest.approx(1.2 * VEH.cornering_stiffness_front_npr)
         assert vv.params.ca_rear_npr == pytest.approx(0.7 * VEH.cornering_stiffness_rear_npr)
-        assert vv.sensors.p == sensor_params("field", outlier_probability=0.0)
+        assert vv.rig.sensors.p == sensor_params("field", outlier_probability=0.0)
         vv.reset("dlc", seed=1)                 # a new episode keeps the plant's own parameters
         assert vv.params.ca_rear_npr == pytest.approx(0.7 * VEH.cornering_stiffness_rear_npr)
     finally:

@@ -130,3 +130,40 @@ def test_a_packed_cycle_reaches_the_file_exactly(tmp_path):
     assert got[4][2] == {"schema": "pathtrack.telemetry/1", "cycle": 42}
     rec2 = got[5][2]                                       # no frames: no /can records
     assert rec2["state"] is None and rec2["path_seq"] is None and rec2["engage"] is True and rec2["mode"] == "STANDBY"
+
+
+def test_a_simulated_run_recorded_replays_bit_for_bit_and_against_another_path(tmp_path, capsys):
+    """`sim dlc --record FILE` writes the daemon's layout plus the plant's truth; `replay`
+    re-runs it identically; with `--path` (the lane change 0.5 m to the left) the replayed
+    controller sees the offset and commands differently; `--report` draws it."""
+    import json
+
+    import numpy as np
+
+    from pathtrackd.daemon.cli import main
+    from pathtrackd.drivers.path_message import path_to_message
+    from pathtrackd.sim.scenarios import make_scenario
+    rec = tmp_path / "dlc.mcap"
+    assert main(["sim", "dlc", "--record", str(rec), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert main(["sim", "dlc", "--record", str(rec)]) == 2              # never over an existing file
+    capsys.readouterr()
+    truth = [r for t, _, r in read_records(rec, ("/truth",))]
+    assert len(truth) == round(metrics["sim_time_s"] / 0.01)
+    assert recording_metadata(rec)["source"] == "sim"
+    assert max(abs(r["e_d"]) for r in truth) >= metrics["max_lateral_error_m"]   # the metric's window is a part
+    assert main(["replay", str(rec), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["identical"] and out["cycles"] == len(truth) and out["control_cycles"] == len(truth)
+    path = make_scenario("dlc").path
+    (tmp_path / "left.json").write_bytes(path_to_message(path.x, np.asarray(path.y) + 0.5, seq=1, stamp=0.0))
+    assert main(["replay", str(rec), "--path", str(tmp_path / "left.json"), "--report", str(tmp_path / "r"),
+                 "--json"]) == 0
+    moved = json.loads(capsys.readouterr().out)
+    assert not moved["identical"] and moved["path"].endswith("left.json")
+    assert 0.4 < moved["max_lateral_error_m"] < 0.6 and moved["max_command_diff_rad"] > 0.05
+    assert (tmp_path / "r" / "replay.png").stat().st_size > 10_000
+    assert json.loads((tmp_path / "r" / "replay.json").read_text())["cycles"] == len(truth)
+    (tmp_path / "bad.json").write_bytes(path_to_message([0.0, 1.0, 0.0], [0.0, 0.0, 0.0], seq=1, stamp=0.0))
+    assert main(["replay", str(rec), "--path", str(tmp_path / "bad.json")]) == 2
+    assert "direction_change" in capsys.readouterr().err
