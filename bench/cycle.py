@@ -2,13 +2,14 @@
 scaling, and the simulator's real-time factor. A benchmark: it prints figures, it
 asserts nothing. Ratios matter more than absolute times on a shared machine.
 
-The cycle is driven with simulated inputs: the double lane change on the simulator's
-plant, its sensor readings encoded into the five CAN frames by the vehicle side of
-the codec (not timed), then timed on the controller side exactly as the loop does it:
-decode (DBC + E2E) -> errors -> estimator -> model build -> QP update -> QP solve ->
-compensator, limiter and gate -> encode STEER_COMMAND -> telemetry record as JSON.
-"Decode to encode" is the issue's control cycle; "whole cycle" adds the telemetry
-record, which the bench makes every cycle (the daemon every 10th, after the command).
+The cycle is the daemon's own ``ControlLoop.cycle``, driven by the virtual vehicle over
+an in-process python-can bus: the double lane change on the simulator's plant, its sensor
+readings encoded into the five CAN frames by the vehicle side of the codec (not timed);
+then, timed by the loop's probe: poll and decode (DBC + E2E) -> errors -> estimator ->
+model build -> QP update -> QP solve -> compensator, limiter and gate -> send
+STEER_COMMAND -> faults and CONTROLLER_STATUS -> record -> telemetry as JSON. "Decode to encode" is the issue's control
+cycle; "whole cycle" adds the mode machine's bookkeeping, the record and the telemetry,
+which the bench makes every cycle (the daemon every 10th, after the command).
 """
 
 from __future__ import annotations
@@ -23,22 +24,20 @@ import can
 import numpy as np
 import piqp
 
-from pathtrackd.daemon.config import Config, MpcConfig, config_from_dict
+from pathtrackd.daemon.config import MpcConfig, config_from_dict
 from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
 from pathtrackd.daemon.core.qp import piqp_settings
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.loop import ControlLoop
-from pathtrackd.daemon.telemetry import telemetry_json
+from pathtrackd.daemon.modes import ACTIVE
 from pathtrackd.daemon.realtime import Notifier
-from pathtrackd.drivers.can_codec import FrameSyncing, INPUT_FRAMES, E2ECodec, load_dbc
+from pathtrackd.drivers.can_codec import load_dbc
 from pathtrackd.drivers.chassis_can import ChassisCan
-from pathtrackd.sim.virtual_vehicle import chassis_frames
-from pathtrackd.sim.rig import Rig
-from pathtrackd.sim.scenarios import make_scenario
+from pathtrackd.sim.virtual_vehicle import VirtualVehicle
 
 STAGES = ("decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve", "compensator_limiter",
-          "encode", "telemetry", "record")
+          "encode", "status", "record", "telemetry")
 
 
 def pct(values_s) -> dict:
@@ -61,29 +60,90 @@ class StageProbe:
             self.to(stage)
 
 
-class CycleBench:
-    """The DLC closed loop with every stage of the controller's cycle timed."""
+class PathFeed:
+    """The planner's side of the loop in-process: the scenario's path, handed to the loop as
+    Zenoh would every ``every_s`` (s of the loop's clock), and telemetry counted, not sent.
+    The bench times the loop, not the network."""
 
-    def __init__(self, cfg: Config | None = None):
-        self.cfg = cfg or config_from_dict({"daemon": {"rt_priority": 0, "lock_memory": False}}, environ={})
+    def __init__(self, path, every_s: float = 1.0):
+        self.path, self.every_s = path, every_s
+        self.seq = 0
+        self.now = 0.0
+        self._due = -1.0
+        self.telemetry_bytes = 0
+
+    def take_path(self):
+        if self.now < self._due:
+            return None
+        self._due = self.now + self.every_s
+        self.seq += 1
+        return self.seq, self.path, self.now
+
+    def rejected_counts(self) -> dict[str, int]:
+        return {}
+
+    def publish_telemetry(self, payload: bytes) -> None:
+        self.telemetry_bytes += len(payload)
+
+
+class CycleBench:
+    """The DLC closed loop through the daemon's own ``ControlLoop.cycle``, every stage timed.
+
+    The virtual vehicle (the simulator's plant behind the vehicle side of the codec) sends
+    the five input frames on an in-process python-can bus and reads the command back
+    (untimed); the loop polls, decodes, runs the tracker, sends, records and makes
+    telemetry exactly as on the vehicle, with telemetry every cycle."""
+
+    def __init__(self, telemetry_every_n_cycles: int = 1, recorder_dir: str | None = None):
+        """``recorder_dir``: record to MCAP there (the record extra), as ``run --record``."""
+        self.cfg = config_from_dict({"daemon": {"rt_priority": 0, "lock_memory": False},
+                                     "zenoh": {"telemetry_every_n_cycles": telemetry_every_n_cycles}}, environ={})
+        recorder = None
+        if recorder_dir is not None:
+            from pathtrackd.daemon.daemon import make_recorder
+            recorder = make_recorder(self.cfg, recorder_dir)
         db = load_dbc()
-        self._bus = can.Bus(interface="virtual", channel=f"bench-{os.getpid()}")
+        channel = f"bench-{os.getpid()}-{id(self)}"
+        self._bus = can.Bus(interface="virtual", channel=channel)
+        self._vehicle_bus = can.Bus(interface="virtual", channel=channel)
         self.probe = StageProbe()
-        self.loop = ControlLoop(self.cfg, ChassisCan(self._bus, db, self.cfg.can.input_timeout_s), None, Notifier(""),
-                                probe=self.probe)
-        self.vehicle_codec = E2ECodec(db, rx=(), tx=INPUT_FRAMES)
-        self.scenario = make_scenario("dlc")
-        sc = self.scenario
-        self.rig = Rig(self.cfg, sc)                     # the scenario's load and friction, rtk sensors
-        self.loop.tracker.set_path(sc.path)
+        self.vehicle = VirtualVehicle(self.cfg, self._vehicle_bus, "dlc", db=db)   # the scenario's load and friction
+        self.scenario = self.vehicle.scenario
+        self._can = ChassisCan(self._bus, db, self.cfg.can.input_timeout_s)
+        self._recorder = recorder
+        self.now = 0.0
+        self._start_drive()
         self.qps: list[tuple] = []
         self.states: list[tuple] = []
+
+    def _start_drive(self) -> None:
+        """A new loop (tracker, modes) on the same bus, the vehicle at the start of the lane change."""
+        self.vehicle.reset("dlc")
+        self.feed = PathFeed(self.scenario.path)
+        self.feed.now = self.now
+        self.loop = ControlLoop(self.cfg, self._can, self.feed, Notifier(""), probe=self.probe, recorder=self._recorder)
+
+    def _step(self) -> None:
+        """The vehicle's half period: it reads the last command, steps and sends its frames."""
+        self.vehicle.step(self.now)
+        self.now += 0.5 * self.loop.period
+        self.feed.now = self.now
+
+    def engage(self, max_cycles: int = 500) -> None:
+        """Untimed cycles until the loop is in control (the mode machine's own way there)."""
+        for _ in range(max_cycles):
+            if self.loop.modes.mode == ACTIVE:
+                return
+            self._step()
+            self.loop.cycle(self.now)
+            self.now += 0.5 * self.loop.period
+        raise RuntimeError(f"bench: the loop did not engage ({self.loop.modes.mode}, {self.loop.modes.reason})")
 
     def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False, paced: bool = False) -> dict:
         """``paced``: one cycle per 10 ms of wall time, as the daemon runs (what a recorder's
         writer process sees); otherwise back to back."""
+        self.engage()
         loop, tracker = self.loop, self.loop.tracker
-        codec, inputs = loop.can.codec, loop.can.inputs
         times = np.zeros((cycles, len(STAGES)))
         total = np.zeros(cycles)
         to_encode = np.zeros(cycles)
@@ -91,11 +151,14 @@ class CycleBench:
         idx = {name: i for i, name in enumerate(STAGES)}
         row = [None]
         last = [0.0]
+        encoded = [0.0]
 
         def mark(name):
             t = time.perf_counter()
             row[0][idx[name]] += t - last[0]
             last[0] = t
+            if name == "encode":
+                encoded[0] = t
         self.probe.to = mark
         gc_pauses = []
         gc_start = [0.0]
@@ -106,72 +169,44 @@ class CycleBench:
             else:
                 gc_pauses.append(time.perf_counter() - gc_start[0])
         gc.callbacks.append(on_gc)
-        engaged = False
-        rig = self.rig
-        first = rig.measure()
-        for name, values in chassis_frames(first).items():   # each input's sync candidate, as on a bus
-            try:
-                codec.decode(*self.vehicle_codec.encode(name, values))
-            except FrameSyncing:
-                pass
         try:
             for k in range(cycles):
-                meas = rig.measure()
-                raw = [self.vehicle_codec.encode(n, v) for n, v in chassis_frames(meas).items()]
+                if self.vehicle.t >= self.scenario.duration_s:      # the end of the lane change: again (untimed)
+                    self.probe.to = None
+                    self._start_drive()
+                    self.engage()
+                    loop, tracker = self.loop, self.loop.tracker
+                    self.probe.to = mark
+                self._step()
                 row[0] = times[k]
                 if trace_alloc:
                     tracemalloc.reset_peak()
                     base = tracemalloc.get_traced_memory()[0]
                 t0 = last[0] = time.perf_counter()
-                for fid, data in raw:                         # decode: what ChassisCan.poll does per frame
-                    name, values = codec.decode(fid, data)
-                    inputs.update(name, values, rig.t)
-                state = inputs.state()
-                mark("decode")
-                err = tracker.measure(state)
-                mark("errors")
-                if not engaged:
-                    tracker.engage(state)
-                    engaged = True
-                cmd, diag = tracker.control(state, err)
-                loop.diag = diag
-                codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": cmd.steering_wheel_angle_rad, "SteerRequest": 1})
-                mark("encode")
-                to_encode[k] = last[0] - t0
-                payload = telemetry_json(loop.telemetry(0.0, err, state))
-                mark("telemetry")
-                if loop.recorder is not None:              # what ControlLoop.cycle adds when recording
-                    rec = loop.recorder
-                    t_ns = loop._log_time_ns()
-                    for fid, data in raw:                  # the CAN tap, per frame in and out
-                        rec.frame("rx", fid, data, rig.t)
-                    rec.frame("tx", 0x200, b"\0" * 8, 0.0)
-                    est = tracker.estimator
-                    rec.cycle(t_ns, k, rig.t, "control", True, False, None, state, cmd.steering_wheel_angle_rad,
-                              True, est.mass_kg, est.variance_kg2, "ACTIVE")
-                    rec.flush()
-                    if k % 10 == 0:
-                        rec.record_json("/telemetry", t_ns, payload)
-                mark("record")
+                loop.cycle(self.now)
                 total[k] = time.perf_counter() - t0
+                to_encode[k] = encoded[0] - t0
+                self.now += 0.5 * loop.period
                 if trace_alloc:
                     alloc.append(tracemalloc.get_traced_memory()[1] - base)
-                if capture:
-                    c = tracker.controller
+                if capture and loop.diag is not None:
+                    c, diag = tracker.controller, loop.diag
                     self.qps.append((c.hessian.copy(), c.gradient.copy(), c.h_l.copy(), c.h_u.copy(), c.x_l.copy(),
                                      c.x_u.copy(), c.last_du.copy()))
-                    self.states.append((tracker.controller_state, diag.mass_used, max(state.speed_mps, 1.0),
-                                        err.station_m, diag.front_wheel_angle_limit))
-                rig.advance(cmd.steering_wheel_angle_rad)
+                    self.states.append((tracker.controller_state, diag.mass_used, max(diag.speed, 1.0),
+                                        loop.errors.station_m, diag.front_wheel_angle_limit))
                 if paced:
                     time.sleep(max(0.0, t0 + 0.01 - time.perf_counter()))
         finally:
             gc.callbacks.remove(on_gc)
             self.probe.to = None
+        if loop.modes.mode != ACTIVE:
+            raise RuntimeError(f"bench: the loop left control ({loop.modes.mode}, {loop.modes.reason})")
         return {"times": times, "total": total, "to_encode": to_encode, "alloc": alloc, "gc_pauses": gc_pauses}
 
     def close(self):
         self.loop.can.close()
+        self._vehicle_bus.shutdown()
 
 
 # ---------------------------------------------------------------------- solvers
@@ -437,21 +472,15 @@ def recording_cost(cycles: int) -> dict:
     extra), one run with and one without, so the difference is the recording's: its stage
     (the loop thread's calls) and the whole cycle."""
     import tempfile
-    try:
-        from pathtrackd.daemon.daemon import make_recorder
-        from pathtrackd.drivers.recorder import RecorderUnavailable
-    except ImportError:
-        return {}
+    from pathtrackd.drivers.recorder import RecorderUnavailable
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
         for label in ("without", "with"):
-            bench = CycleBench()
+            try:                                   # telemetry every 10th cycle, as the daemon makes it
+                bench = CycleBench(10, tmp if label == "with" else None)
+            except RecorderUnavailable:
+                return {}
             try:
-                if label == "with":
-                    try:
-                        bench.loop.recorder = make_recorder(bench.cfg, tmp)
-                    except RecorderUnavailable:
-                        return {}
                 bench.run(50, capture=False)
                 res = bench.run(cycles, capture=False, paced=True)
                 out[label] = {"cycle": pct(res["total"]), "decode_to_encode": pct(res["to_encode"]),

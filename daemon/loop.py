@@ -81,8 +81,11 @@ class CycleStats:
 class ControlLoop:
     def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time,
                  state_writer=None, probe=None, recorder=None):
-        """``probe(stage)``, when given, is told as each stage of the tracker's cycle ends;
-        ``recorder`` (drivers/recorder.py), when given, gets what each cycle saw and did."""
+        """``probe(stage)``, when given, is told as each stage of a cycle ends (the bench's
+        timer): ``decode`` (inputs polled), ``errors``, the tracker's stages, ``encode``
+        (command sent), ``status`` (faults derived, CONTROLLER_STATUS when due), ``record``,
+        ``telemetry``; ``recorder`` (drivers/recorder.py), when
+        given, gets what each cycle saw and did."""
         self.cfg = cfg
         self.can = can_link
         self.zenoh = zenoh_link
@@ -90,7 +93,8 @@ class ControlLoop:
         self.clock = clock
         self.wall = wall
         self.period = cfg.control.period_s
-        self.tracker = PathTracker(cfg, probe or no_probe)
+        self._probe = probe or no_probe
+        self.tracker = PathTracker(cfg, self._probe)
         self.modes = ModeMachine(cfg.modes)
         self.stats = CycleStats()
         self._last_send_at: float | None = None
@@ -106,6 +110,7 @@ class ControlLoop:
         self.sw_out = 0.0                 # last steering-wheel angle sent (rad)
         self.request = False
         self.diag = None
+        self.errors = None                # the tracking errors of the last cycle (None: no state or path)
         self.faults: set[str] = set()
         self.mode_log: list[tuple[float, str, str]] = []
         self._status_every = max(1, int(round(cfg.daemon.status_period_s / self.period)))
@@ -128,6 +133,7 @@ class ControlLoop:
         """One cycle at time ``now`` (s, the schedule's clock; inputs are stamped with it)."""
         t_start = self.clock()
         cfg = self.cfg
+        mark = self._probe
         self.can.poll(now)
         item = self.zenoh.take_path() if self.zenoh is not None else None
         if item is not None:
@@ -135,6 +141,7 @@ class ControlLoop:
             self.tracker.set_path(path)
             if self.recorder is not None:
                 self._record_path(self._log_time_ns(), self.path_seq, path)
+        mark("decode")
         stalled = lateness_s > cfg.can.input_timeout_s      # the loop itself was frozen or starved
         if stalled:
             self.stalls += 1
@@ -146,6 +153,8 @@ class ControlLoop:
         err = None
         if state is not None and self.tracker.projector is not None:
             err = self.tracker.measure(state)
+        self.errors = err
+        mark("errors")
         prev = self.modes.mode
         mode = self.modes.update(ModeInputs(
             now=now, inputs_fresh=not stale, seen_all_inputs=self.can.seen_all(), path_age_s=path_age,
@@ -186,6 +195,7 @@ class ControlLoop:
         self.sw_out, self.request = angle, request
         sent_at = self.clock()
         self.can.send_command(angle, request, now)
+        mark("encode")
         if self._last_send_at is not None:
             self.stats.add_send_interval(sent_at - self._last_send_at)
         if self._last_send_at is not None and sent_at - self._last_send_at > self.max_send_gap_s:
@@ -199,12 +209,14 @@ class ControlLoop:
         if self.cycle_index % self._status_every == 0:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
             self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
+        mark("status")
         if self.recorder is not None:                 # after the send: its frame is in the record
             est = self.tracker.estimator
             self.recorder.cycle(self._log_time_ns(), self.cycle_index, now, action, err is not None, engaged,
                                 self.path_seq if item is not None else None, state, angle, request,
                                 est.mass_kg, est.variance_kg2, mode)
             self.recorder.flush()
+        mark("record")
         compute = self.clock() - t_start
         if self.zenoh is not None and self.cycle_index % cfg.zenoh.telemetry_every_n_cycles == 0:
             if compute > 0.5 * self.period:       # late already: drop telemetry, keep control
@@ -217,6 +229,7 @@ class ControlLoop:
                 self.zenoh.publish_telemetry(payload)
                 if self.recorder is not None:             # the same bytes, not encoded twice
                     self.recorder.record_json("/telemetry", self._log_time_ns(), payload)
+        mark("telemetry")
         if self.cycle_index % self._watchdog_every == 0:
             self.notifier.watchdog()
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:

@@ -5,11 +5,13 @@ The closed-loop runner (``runner.py``), the virtual vehicle on the far side of a
 (``virtual_vehicle.py``) and the cycle benchmark (``bench/cycle.py``) all drive a
 :class:`Rig`: each period they read :meth:`Rig.measure` (what the vehicle's CAN frames
 carry), give the steering-wheel command to :meth:`Rig.advance`, and judge the run with
-:meth:`Rig.errors`. The plant's parameters come from its own vehicle file (``plant_cfg``),
+:meth:`Rig.errors` and :func:`tracking_metrics`. The plant's parameters come from its own vehicle file (``plant_cfg``),
 never from the controller's model.
 """
 
 from __future__ import annotations
+
+import numpy as np
 
 from pathtrackd.daemon.core.path import PathProjector
 from pathtrackd.daemon.core.types import ChassisState, TrackingErrors
@@ -70,3 +72,26 @@ class Rig:
         self.plant.step(steering_wheel_cmd_rad, self.torque, self.brake)
         self.steps += 1
         self.t = self.steps * self.period_s
+
+
+def metric_window(scenario: Scenario, stations, from_station_m: float | None = None) -> np.ndarray:
+    """The samples a run is judged on: station (m) within the scenario's metric range
+    (from ``from_station_m`` when given); all samples when none lies in it."""
+    st = np.asarray(stations, dtype=float)
+    lo = scenario.metric_from_m if from_station_m is None else from_station_m
+    win = (st >= lo) & (st <= scenario.metric_to_m)
+    return win if win.any() else np.ones_like(st, dtype=bool)
+
+
+def tracking_metrics(scenario: Scenario, stations, lateral_errors, heading_errors,
+                     from_station_m: float | None = None) -> dict:
+    """The true tracking figures of a run, over :func:`metric_window`: max and rms lateral
+    error (m), max heading error (rad); None for a run with no samples. The closed-loop
+    runner and the virtual vehicle report these, computed here once."""
+    e, h = np.asarray(lateral_errors, dtype=float), np.asarray(heading_errors, dtype=float)
+    if not e.size:
+        return {"max_lateral_error_m": None, "rms_lateral_error_m": None, "max_heading_error_rad": None}
+    win = metric_window(scenario, stations, from_station_m)
+    return {"max_lateral_error_m": float(np.abs(e[win]).max()),
+            "rms_lateral_error_m": float(np.sqrt(np.mean(e[win] ** 2))),
+            "max_heading_error_rad": float(np.abs(h[win]).max())}

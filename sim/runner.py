@@ -16,7 +16,7 @@ from pathtrackd.daemon.config import Config, config_from_dict, load_config
 from pathtrackd.daemon.core.tracker import PathTracker
 
 from .plant import G, ActuatorParams, linear_understeer_gradient
-from .rig import Rig
+from .rig import Rig, metric_window, tracking_metrics
 from .scenarios import Scenario, make_scenario
 
 CONTROLLERS = ("lqr", "mpc", "mffrls-mpc")
@@ -197,9 +197,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
             raise OSError(f"sim --record {opts.record}: {recorder.dropped} records dropped, {recorder.errors} "
                           f"lost to write errors")
 
-    win = (tr["station"] >= sc.metric_from_m) & (tr["station"] <= sc.metric_to_m)
-    if not win.any():
-        win[:] = True
+    win = metric_window(sc, tr["station"])
     rate = np.diff(tr["sw_meas"]) / period
     cmd_rate = np.diff(tr["sw_cmd"]) / period
     true_mass = pp.mass_kg
@@ -212,9 +210,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         "mu": mu,
         "speed_kmh": round(sc.profile.target_mps / (1 / 3.6), 3),
         "delay_ms": opts.delay_ms,
-        "max_lateral_error_m": float(np.abs(tr["e_d"][win]).max()),
-        "rms_lateral_error_m": float(np.sqrt(np.mean(tr["e_d"][win] ** 2))),
-        "max_heading_error_rad": float(np.abs(tr["e_phi"][win]).max()),
+        **tracking_metrics(sc, tr["station"], tr["e_d"], tr["e_phi"]),
         "path_peak_lat_accel_mps2": float(sc.profile.target_mps ** 2 * np.abs(path.curvature).max()),
         "friction_limit_mps2": float(mu * G),
         "max_ltr": float(np.abs(tr["ltr"]).max()),

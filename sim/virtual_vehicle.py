@@ -24,7 +24,7 @@ import numpy as np
 
 from pathtrackd.daemon.config import Config, load_config
 from pathtrackd.sim.plant import ActuatorParams, parse_plant_scale
-from pathtrackd.sim.rig import Rig
+from pathtrackd.sim.rig import Rig, tracking_metrics
 from pathtrackd.sim.scenarios import make_scenario
 
 from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
@@ -211,19 +211,11 @@ class VirtualVehicle:
                 pass
 
     def summary(self, from_station_m: float | None = None) -> dict:
-        e = np.array(self.errors)
-        h = np.array(self.heading_errors)
         st = np.array(self.stations)
-        lo = self.scenario.metric_from_m if from_station_m is None else from_station_m
-        win = (st >= lo) & (st <= self.scenario.metric_to_m)
-        if not win.any():
-            win = np.ones_like(st, dtype=bool)
-        return {"scenario": self.scenario.name, "cycles": len(e), "in_control_cycles": self.in_control_cycles,
+        return {"scenario": self.scenario.name, "cycles": len(self.errors), "in_control_cycles": self.in_control_cycles,
                 "commands_received": self.commands_received,
                 "bus_errors": self.bus_errors,
-                "max_lateral_error_m": float(np.abs(e[win]).max()) if e.size else None,
-                "rms_lateral_error_m": float(np.sqrt(np.mean(e[win] ** 2))) if e.size else None,
-                "max_heading_error_rad": float(np.abs(h[win]).max()) if h.size else None,
+                **tracking_metrics(self.scenario, st, self.errors, self.heading_errors, from_station_m),
                 "final_station_m": float(st[-1]) if st.size else None,
                 "mass_true_kg": self.params.mass_kg, "rejected_commands": dict(self.codec.rejected),
                 "last_steer_request": self.last_command[2],

@@ -175,3 +175,21 @@ def test_cli_sim_json_prints_only_json():
                 "mass_estimate_kg", "mass_error_pct", "mass_converged_s", "compute_time_p99_ms", "wall_time_s"):
         assert key in data
     assert data["controller"] == "lqr" and data["load_kg"] == 500.0 and data["speed_kmh"] == pytest.approx(15.0)
+
+
+def test_tracking_metrics_judge_only_the_metric_window():
+    """Hand-made run: a 1 m spike before the window and after it is not judged; inside it
+    max |e| and rms are the window's own; with no sample in range every sample counts."""
+    from pathtrackd.sim.rig import tracking_metrics
+    sc = dlc_scenario()
+    lo, hi = sc.metric_from_m, sc.metric_to_m
+    stations = [lo - 5.0, lo, lo + 1.0, hi, hi + 5.0]
+    e_d = [1.0, 0.03, -0.04, 0.0, -1.0]
+    e_phi = [0.5, 0.01, -0.02, 0.0, 0.5]
+    m = tracking_metrics(sc, stations, e_d, e_phi)
+    assert m["max_lateral_error_m"] == pytest.approx(0.04)
+    assert m["rms_lateral_error_m"] == pytest.approx(((0.03 ** 2 + 0.04 ** 2 + 0.0) / 3) ** 0.5)
+    assert m["max_heading_error_rad"] == pytest.approx(0.02)
+    assert tracking_metrics(sc, stations, e_d, e_phi, from_station_m=lo - 10.0)["max_lateral_error_m"] == 1.0
+    assert tracking_metrics(sc, [hi + 10.0], [0.2], [0.1])["max_lateral_error_m"] == pytest.approx(0.2)
+    assert tracking_metrics(sc, [], [], [])["max_lateral_error_m"] is None
