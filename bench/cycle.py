@@ -19,14 +19,16 @@ import os
 import platform
 import time
 import tracemalloc
+from dataclasses import replace
 
 import can
 import numpy as np
 import piqp
 
-from pathtrackd.daemon.config import MpcConfig, config_from_dict
+from pathtrackd.daemon.config import config_from_dict, tracker_params
 from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
+from pathtrackd.daemon.core.params import MpcParams
 from pathtrackd.daemon.core.qp import piqp_settings
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.loop import ControlLoop
@@ -234,7 +236,7 @@ def _piqp_step(solver, cls, settings: dict, p, c, g, h_l, h_u, x_l, x_u):
     return solver, solver.solve() == piqp.PIQP_SOLVED
 
 
-def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
+def compare_solvers(qps, mpc_cfg: MpcParams) -> dict:
     """Solve the same captured QPs with the production path (staged, PIQP dense), PIQP on the full QP
     (dense, sparse), OSQP (warm), DAQP, Clarabel; differences are from the production answers."""
     from scipy import sparse
@@ -271,7 +273,7 @@ def compare_solvers(qps, mpc_cfg: MpcConfig) -> dict:
     record("piqp_staged", staged, lambda: MpcController(mpc_cfg))
     try:
         import daqp  # noqa: F401  (present: the production option mpc.solver = "daqp" is timed too)
-        record("daqp_staged", staged, lambda: MpcController(mpc_cfg.model_copy(update={"solver": "daqp"})))
+        record("daqp_staged", staged, lambda: MpcController(replace(mpc_cfg, solver="daqp")))
     except ImportError:
         pass
 
@@ -348,13 +350,13 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
     """Build + solve time vs horizon, PIQP dense vs sparse, on states recorded along the DLC."""
     from scipy import sparse
     cfg = bench.cfg
-    params = LateralParams.from_vehicle(cfg.vehicle)
+    params = LateralParams.from_vehicle(tracker_params(cfg).vehicle)
     path = bench.scenario.path
     picks = bench.states[:: max(1, len(bench.states) // samples)][:samples]
     du_max = cfg.steering.max_steering_wheel_rate_radps / cfg.vehicle.steering_ratio * cfg.control.period_s
     out = {}
     for n in horizons:
-        mcfg = cfg.mpc.model_copy(update={"prediction_horizon": n, "control_horizon": n})
+        mcfg = replace(tracker_params(cfg).mpc, prediction_horizon=n, control_horizon=n)
         ctrl = MpcController(mcfg)
         model = ErrorModel(params, cfg.control.period_s)
         pattern, pr, pc = _triu_pattern(n)
@@ -511,7 +513,7 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
             "gc": {"collections": len(res["gc_pauses"]),
                    "max_pause_us": float(max(res["gc_pauses"]) * 1e6) if res["gc_pauses"] else 0.0},
             "cycles": cycles,
-            "solvers": compare_solvers(bench.qps, bench.cfg.mpc),
+            "solvers": compare_solvers(bench.qps, tracker_params(bench.cfg).mpc),
         }
         out["recording"] = recording_cost(min(cycles, 1000))
         if with_scaling:

@@ -17,10 +17,14 @@ from __future__ import annotations
 
 import os
 import tomllib
+from dataclasses import fields
 from pathlib import Path
 from typing import Annotated, Any, Literal, Mapping
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from pathtrackd.daemon.core import params as core_params
+from pathtrackd.daemon.core.params import TrackerParams
 
 from pathtrackd.drivers.regular_file import NotRegularFile, read_regular_file
 
@@ -429,6 +433,21 @@ def vehicle_keys_left_to_defaults(path: str | Path) -> list[str]:
     data = tomllib.loads(read_regular_file(Path(path), MAX_CONFIG_BYTES).decode("utf-8"))
     given = set(data.get("vehicle", {})) if isinstance(data.get("vehicle", {}), dict) else set()
     return [k for k in VehicleConfig.model_fields if k != "id" and k not in given]
+
+
+def _core_section(cls, section: BaseModel):
+    """A core dataclass from its config section: the dataclass's fields, taken by name."""
+    return cls(**{f.name: getattr(section, f.name) for f in fields(cls)})
+
+
+# the dataclass of each TrackerParams field (its annotation is a string: postponed evaluation)
+_CORE_TYPES = {f.name: getattr(core_params, f.type) for f in fields(TrackerParams)}
+
+
+def tracker_params(cfg: Config) -> TrackerParams:
+    """The core's parameters (plain frozen dataclasses, daemon/core/params.py) from a
+    validated config: what :class:`~pathtrackd.daemon.core.tracker.PathTracker` is built from."""
+    return TrackerParams(**{name: _core_section(cls, getattr(cfg, name)) for name, cls in _CORE_TYPES.items()})
 
 
 def config_json_schema() -> dict:

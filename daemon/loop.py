@@ -16,7 +16,7 @@ from collections import deque
 
 import numpy as np
 
-from .config import Config
+from .config import Config, tracker_params
 from .core.gate import guard_output, ramp_towards
 from .core.tracker import PathTracker
 from .core.types import no_probe
@@ -94,7 +94,7 @@ class ControlLoop:
         self.wall = wall
         self.period = cfg.control.period_s
         self._probe = probe or no_probe
-        self.tracker = PathTracker(cfg, self._probe)
+        self.tracker = PathTracker(tracker_params(cfg), self._probe)
         self.modes = ModeMachine(cfg.modes)
         self.stats = CycleStats()
         self._last_send_at: float | None = None

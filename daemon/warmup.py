@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 
+from pathtrackd.daemon.config import tracker_params
 from pathtrackd.daemon.core.tracker import PathTracker
 from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, FrameSyncing
 from pathtrackd.drivers.chassis_can import ChassisInputs
@@ -33,7 +34,7 @@ def warm_up(loop) -> None:
         inputs.update(*rx.decode(*tx.encode(name, signals[name])), 0.0)   # ... and the frame in sequence
     x = np.arange(0.0, 50.0, 0.5)
     _, path = parse_path(path_to_message(x, np.zeros_like(x), 0, 0.0), loop.cfg.zenoh.path_max_bytes)
-    tracker = PathTracker(loop.cfg)
+    tracker = PathTracker(tracker_params(loop.cfg))
     tracker.set_path(path)
     state = inputs.state()
     tracker.engage(state)

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pathtrackd.daemon.config import Config
+from pathtrackd.daemon.config import Config, tracker_params
 from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.lqr import LqrController
 from pathtrackd.daemon.core.model import NX, NXI, ErrorModel, LateralParams
@@ -106,15 +106,16 @@ class ClosedLoop:
     def __init__(self, cfg: Config, plant: PlantParams, controller: str = "mffrls-mpc",
                  model_params: LateralParams | None = None):
         self.cfg = cfg
+        self.core = tracker_params(cfg)
         self.plant = plant
         self.controller = controller
-        self.params = model_params or LateralParams.from_vehicle(cfg.vehicle)
+        self.params = model_params or LateralParams.from_vehicle(self.core.vehicle)
         self.mass_used = plant.mass_kg if controller == "mffrls-mpc" else cfg.control.nominal_mass_kg
 
     def _filter_map(self, speed: float):
         """(matrix, steady covariance) of the filter's update: in [z_prev (4), a_y_prev, r_prev,
         e_d, e_phi], out z (4), at steady state on a straight road at ``speed``."""
-        f = ErrorStateFilter(self.cfg.error_filter, self.cfg.control.period_s)
+        f = ErrorStateFilter(self.core.error_filter, self.cfg.control.period_s)
         zero = TrackingErrors(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
         for _ in range(3000):
             f.update(zero, speed, 0.0, 0.0)
@@ -132,9 +133,9 @@ class ClosedLoop:
     def _gain(self, model: ErrorModel) -> np.ndarray:
         """du = -k xi of the unconstrained controller (1 x NXI)."""
         if self.controller == "lqr":
-            return LqrController(self.params, self.cfg.mpc, self.cfg.control.period_s).gain(
+            return LqrController(self.params, self.core.mpc, self.cfg.control.period_s).gain(
                 self.mass_used, model.speed_mps).reshape(-1)
-        mpc = MpcController(self.cfg.mpc)
+        mpc = MpcController(self.core.mpc)
         curvature = np.zeros(self.cfg.mpc.prediction_horizon + 1)
         big = Bounds(-1e3, 1e3, 1e3)
 

@@ -26,7 +26,7 @@ import can
 import cantools
 import numpy as np
 
-from pathtrackd.daemon.config import Config, config_from_dict, load_config
+from pathtrackd.daemon.config import Config, config_from_dict, load_config, tracker_params
 from pathtrackd.daemon.core.tracker import PathTracker
 
 from .signal_map import ESTIMATOR_FIELDS, MapError, MapState, SignalMap, j1939_not_available, load_map, \
@@ -147,7 +147,7 @@ def replay(log: str, map_name: str, dbc_path: str | None, config: Config | None 
     smap = load_map(map_name)
     db = load_log_dbc(smap, dbc_path)
     cfg = replay_config(smap, config)
-    tracker = PathTracker(cfg)
+    tracker = PathTracker(tracker_params(cfg))
     res = ReplayResult(log=str(log), map=smap.name, unmapped=smap.unmapped,
                        mass_prior_kg=tracker.estimator.mass_kg)
     ms = MapState(smap)
@@ -259,7 +259,7 @@ def replay_recording(path: str, config: Config | None = None, path_file: str | N
     from pathtrackd.drivers.recorder import read_records, recording_metadata
     meta = recording_metadata(path)
     cfg = config or (load_config_text(meta["config_toml"]) if "config_toml" in meta else Config())
-    tracker = PathTracker(cfg)
+    tracker = PathTracker(tracker_params(cfg))
     given = None
     if path_file:
         try:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pathtrackd.daemon.config import Config, config_from_dict, load_config
+from pathtrackd.daemon.config import Config, config_from_dict, load_config, tracker_params
 from pathtrackd.daemon.core.tracker import PathTracker
 
 from .plant import G, ActuatorParams, linear_understeer_gradient
@@ -158,7 +158,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     rig = rig_for(opts, base, sc)
     pp, load, mu, plant = rig.params, rig.load_kg, rig.mu, rig.plant
     path = sc.path
-    tracker = PathTracker(cfg)
+    tracker = PathTracker(tracker_params(cfg))
     tracker.set_path(path)
 
     n = int(round(sc.duration_s / period))

@@ -117,3 +117,10 @@ def straight_then_arc(radius_m=30.0, straight_m=50.0, arc_m=250.0, spacing_m=0.5
     x = np.where(s < straight_m, s, straight_m + radius_m * np.sin(a))
     y = np.where(s < straight_m, 0.0, sign * radius_m * (1.0 - np.cos(a)))
     return x, y
+
+
+def core(section: str, **overrides):
+    """The core's parameters of one config section (a frozen dataclass of
+    daemon/core/params.py), validated by the config with these overrides."""
+    from pathtrackd.daemon.config import config_from_dict, tracker_params
+    return getattr(tracker_params(config_from_dict({section: overrides} if overrides else {}, environ={})), section)

@@ -11,13 +11,14 @@ import math
 import numpy as np
 import pytest
 
-from pathtrackd.daemon.config import Config, ErrorFilterConfig
+from pathtrackd.daemon.config import Config, tracker_params
 from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.path import PathProjector
 from pathtrackd.daemon.core.tracker import PathTracker
 from pathtrackd.daemon.core.types import TrackingErrors
 from pathtrackd.sim.rig import Rig
 from pathtrackd.sim.scenarios import make_scenario
+from helpers import core
 
 
 def drive(scenario="dlc", seed=0, scale=None, seconds=None):
@@ -26,7 +27,7 @@ def drive(scenario="dlc", seed=0, scale=None, seconds=None):
     sc = make_scenario(scenario)
     rig = Rig(cfg, sc, plant_scale=scale, sensors="field", seed=seed)
     path = sc.path
-    tracker = PathTracker(cfg)
+    tracker = PathTracker(tracker_params(cfg))
     tracker.set_path(path)
     raw = PathProjector(path)
     rows = []
@@ -71,7 +72,7 @@ def _raw(e_d=0.0, e_phi=0.0, kappa=0.0):
 
 
 def test_a_position_jump_is_skipped_and_a_persistent_step_is_taken():
-    cfg = ErrorFilterConfig()
+    cfg = core("error_filter")
     f = ErrorStateFilter(cfg, 0.01)
     for _ in range(300):
         f.update(_raw(0.1), 20.0, 0.0, 0.0)
@@ -87,7 +88,7 @@ def test_a_position_jump_is_skipped_and_a_persistent_step_is_taken():
 
 
 def test_a_new_path_outside_the_gate_is_taken_at_once():
-    f = ErrorStateFilter(ErrorFilterConfig(), 0.01)
+    f = ErrorStateFilter(core("error_filter"), 0.01)
     for _ in range(200):
         f.update(_raw(0.0, 0.0), 10.0, 0.0, 0.0)
     f.path_changed()
@@ -98,7 +99,7 @@ def test_a_new_path_outside_the_gate_is_taken_at_once():
 
 def test_kinematics_predict_the_lateral_velocity_and_the_bias():
     # constant circle without any position information change: a_y = V r + bias
-    cfg = ErrorFilterConfig()
+    cfg = core("error_filter")
     f = ErrorStateFilter(cfg, 0.01)
     v, r, bias = 15.0, 0.1, 0.2
     for _ in range(3000):
@@ -109,12 +110,12 @@ def test_kinematics_predict_the_lateral_velocity_and_the_bias():
 
 def test_tracker_without_filter_keeps_the_steady_state_lateral_velocity():
     from pathtrackd.daemon.config import config_from_dict
-    t = PathTracker(config_from_dict({"error_filter": {"enabled": False}}, environ={}))
+    t = PathTracker(tracker_params(config_from_dict({"error_filter": {"enabled": False}}, environ={})))
     assert t.error_filter is None
 
 
 def test_non_finite_measurements_and_inputs_are_skipped_not_kept():
-    f = ErrorStateFilter(ErrorFilterConfig(), 0.01)
+    f = ErrorStateFilter(core("error_filter"), 0.01)
     for _ in range(100):
         f.update(_raw(0.2, 0.01), 10.0, 0.0, 0.0)
     out = f.update(_raw(0.2, math.nan), 10.0, math.nan, 0.0)
@@ -123,7 +124,7 @@ def test_non_finite_measurements_and_inputs_are_skipped_not_kept():
     assert math.isfinite(out.lateral_error_m) and f.non_finite == 3
     assert np.isfinite(f.x).all() and np.isfinite(f.p).all()
     # through the tracker: the QP gets finite errors and solves
-    t = PathTracker(Config())
+    t = PathTracker(tracker_params(Config()))
     from helpers import chassis, straight_then_arc
     from pathtrackd.daemon.core.path import ReferencePath
     t.set_path(ReferencePath(*straight_then_arc()))

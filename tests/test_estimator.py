@@ -1,18 +1,20 @@
 """Mass estimator (MFFRLS) and the plain-RLS baseline on synthetic longitudinal data."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from pathtrackd.daemon.config import Config, EstimatorConfig
+from pathtrackd.daemon.config import EstimatorConfig, tracker_params
 from pathtrackd.daemon.core.estimator import MassEstimator
-from helpers import chassis, longitudinal_drive
+from helpers import chassis, longitudinal_drive, core
 
-VEH = Config().vehicle
+VEH = core("vehicle")
 PRIOR = 3030.0
 
 
 def run(mass, method="mffrls", **drive):
-    est = MassEstimator(VEH, EstimatorConfig(method=method), PRIOR)
+    est = MassEstimator(VEH, core("estimator", method=method), PRIOR)
     trace = np.array([(est.update(s), est.mass_kg)[1] for s in longitudinal_drive(VEH, mass, **drive)])
     return est, np.abs(trace / mass - 1.0)
 
@@ -26,8 +28,8 @@ def test_converges_within_one_percent_with_gaussian_noise(load):
 
 def test_rotating_inertia_is_not_mistaken_for_mass():
     # an estimator that ignores rotating inertia converges to m + m_rot (2.4 % high)
-    naive_vehicle = VEH.model_copy(update={"wheel_inertia_total_kgm2": 0.0, "motor_inertia_kgm2": 0.0})
-    est = MassEstimator(naive_vehicle, EstimatorConfig(), PRIOR)
+    naive_vehicle = dataclasses.replace(VEH, wheel_inertia_total_kgm2=0.0, motor_inertia_kgm2=0.0)
+    est = MassEstimator(naive_vehicle, core("estimator"), PRIOR)
     for s in longitudinal_drive(VEH, 4030.0, seconds=20.0, accel_noise=0.0, torque_noise_nm=0.0):
         est.update(s)
     assert est.mass_kg / 4030.0 - 1.0 > 0.015
@@ -57,17 +59,17 @@ def test_outliers_mffrls_within_two_percent_rls_not():
     chassis(speed_mps=10.0, long_accel_mps2=2.0, motor_torque_nm=400.0, yaw_rate_radps=0.2),
 ])
 def test_does_not_move_without_valid_excitation(sample):
-    est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
+    est = MassEstimator(VEH, core("estimator"), PRIOR)
     for _ in range(1000):
         assert est.update(sample) is False
     assert est.mass_kg == PRIOR and est.updates == 0
-    assert est.variance_kg2 == pytest.approx(EstimatorConfig().initial_variance_kg2)
+    assert est.variance_kg2 == pytest.approx(core("estimator").initial_variance_kg2)
 
 
 def test_variance_bounded_over_ten_minutes_without_excitation():
     est, _ = run(4030.0, seconds=15.0)
     var_converged = est.variance_kg2
-    assert var_converged < 0.01 * EstimatorConfig().initial_variance_kg2
+    assert var_converged < 0.01 * core("estimator").initial_variance_kg2
     cruise = chassis(speed_mps=15.0, long_accel_mps2=0.0, motor_torque_nm=60.0)   # a_x + g f = 0.1 < 0.3
     for _ in range(60000):                                                      # 10 min at 100 Hz
         est.update(cruise)
@@ -76,40 +78,40 @@ def test_variance_bounded_over_ten_minutes_without_excitation():
     loose = MassEstimator(VEH, EstimatorConfig(min_excitation_mps2=0.0), PRIOR)
     for _ in range(60000):
         loose.update(cruise)
-        assert loose.variance_kg2 <= EstimatorConfig().initial_variance_kg2
+        assert loose.variance_kg2 <= core("estimator").initial_variance_kg2
     assert np.isfinite(loose.mass_kg)
 
 
 def test_clamped_to_physical_range_and_restore():
-    est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
+    est = MassEstimator(VEH, core("estimator"), PRIOR)
     huge = chassis(speed_mps=10.0, long_accel_mps2=0.4, motor_torque_nm=2900.0)   # implies ~14 t
     for _ in range(3000):
         est.update(huge)
     assert est.mass_kg == VEH.mass_max_kg
     est.restore(1.0e6, -5.0)
-    assert est.mass_kg == VEH.mass_max_kg and est.variance_kg2 == EstimatorConfig().restore_variance_kg2
+    assert est.mass_kg == VEH.mass_max_kg and est.variance_kg2 == core("estimator").restore_variance_kg2
     est.restore(3500.0, 1e12)
-    assert est.mass_kg == 3500.0 and est.variance_kg2 == EstimatorConfig().initial_variance_kg2
+    assert est.mass_kg == 3500.0 and est.variance_kg2 == core("estimator").initial_variance_kg2
 
 
 def test_a_lone_spike_at_constant_speed_never_enters():
     """Cruising (not excited) with one accelerometer or torque spike in every 20 samples:
     each spike is excited alone, shorter than min_excited_samples, so nothing moves."""
-    est = MassEstimator(VEH, EstimatorConfig(), PRIOR)
+    est = MassEstimator(VEH, core("estimator"), PRIOR)
     cruise = chassis(speed_mps=15.0, long_accel_mps2=0.0, motor_torque_nm=60.0)
     spike = chassis(speed_mps=15.0, long_accel_mps2=2.5, motor_torque_nm=60.0)
     for k in range(5000):
         est.update(spike if k % 20 == 0 else cruise)
     assert est.updates == 0 and est.mass_kg == PRIOR
     # without the persistence condition the same spikes do move it
-    loose = MassEstimator(VEH, EstimatorConfig(min_excited_samples=1), PRIOR)
+    loose = MassEstimator(VEH, core("estimator", min_excited_samples=1), PRIOR)
     for k in range(5000):
         loose.update(spike if k % 20 == 0 else cruise)
     assert abs(loose.mass_kg - PRIOR) > 0.05 * PRIOR
 
 
 def test_one_sample_moves_the_estimate_by_at_most_max_step():
-    cfg = EstimatorConfig()
+    cfg = core("estimator")
     est = MassEstimator(VEH, cfg, PRIOR)
     before = []
     for s in longitudinal_drive(VEH, 4400.0, seconds=3.0, accel_noise=0.0, torque_noise_nm=0.0):
@@ -123,7 +125,7 @@ def test_one_sample_moves_the_estimate_by_at_most_max_step():
 def test_confidence_and_the_mass_the_tracker_uses():
     from pathtrackd.daemon.config import config_from_dict
     from pathtrackd.daemon.core.tracker import PathTracker
-    t = PathTracker(config_from_dict({}, environ={}))
+    t = PathTracker(tracker_params(config_from_dict({}, environ={})))
     assert not t.estimator.confident and t.mass_used_kg == t.cfg.control.nominal_mass_kg
     for s in longitudinal_drive(VEH, 4030.0, seconds=0.15):
         t.observe(s)
@@ -134,7 +136,7 @@ def test_confidence_and_the_mass_the_tracker_uses():
     assert t.estimator.confident and t.mass_from_estimate
     assert t.mass_used_kg == t.estimator.mass_kg == pytest.approx(4030.0, rel=0.02)
     # the baselines keep the nominal mass whatever the estimate
-    mpc = PathTracker(config_from_dict({"control": {"controller": "mpc"}}, environ={}))
+    mpc = PathTracker(tracker_params(config_from_dict({"control": {"controller": "mpc"}}, environ={})))
     for s in longitudinal_drive(VEH, 4030.0, seconds=3.0):
         mpc.observe(s)
     assert mpc.estimator.confident and mpc.mass_used_kg == mpc.cfg.control.nominal_mass_kg

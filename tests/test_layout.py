@@ -134,7 +134,7 @@ def test_the_rules_catch_what_they_guard():
     assert node_of("numpy") is None
     f = ROOT / "daemon" / "core" / "tracker.py"
     assert ("pathtrackd.daemon.core.mpc", False) in imports_of(f)          # relative, resolved
-    assert ("pathtrackd.daemon.config", False) not in imports_of(f)        # an annotation only
+    assert not [m for m, _ in imports_of(f) if m.startswith("pathtrackd.daemon.config")]   # it takes TrackerParams
 
 
 def test_the_wheel_installs_one_top_level_name(tmp_path):

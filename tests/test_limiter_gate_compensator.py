@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from pathtrackd.daemon.config import Config, GateConfig, SteeringConfig
 from pathtrackd.daemon.core.compensator import SteerCompensator
 from pathtrackd.daemon.core.gate import OutputGate
 from pathtrackd.daemon.core.limiter import RolloverLimiter, load_transfer_ratio, sprung_cg_height
+from helpers import core
 
-VEH = Config().vehicle
+VEH = core("vehicle")
 LIM = RolloverLimiter(VEH, 0.7)
 
 
@@ -42,7 +42,7 @@ def test_ltr_at_the_bound_equals_ltr_max():
 
 
 def make_gate(**gate):
-    return OutputGate(SteeringConfig(), GateConfig(**gate), VEH, 0.01)
+    return OutputGate(core("steering"), core("gate", **gate), VEH, 0.01)
 
 
 def test_gate_counts_each_check():

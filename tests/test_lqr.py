@@ -8,6 +8,7 @@ from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.core.lqr import LqrController, lqr_gain, solve_dare
 from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.types import Bounds
+from helpers import core
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)
@@ -15,13 +16,13 @@ PARAMS = LateralParams.from_vehicle(CFG.vehicle)
 
 @pytest.mark.parametrize("speed", [1.0, 5.56, 13.89, 30.0])
 def test_gain_equals_scipy(speed):
-    ctrl = LqrController(PARAMS, CFG.mpc, 0.01)
+    ctrl = LqrController(PARAMS, core("mpc"), 0.01)
     m = ErrorModel(PARAMS, 0.01).build(3030.0, speed)
     # the weights at this speed, written out: q_wheel_angle x (V / V_q)^2 (R is not scheduled by default)
-    assert CFG.mpc.r_schedule_speed_mps == 0.0
-    q = np.diag([CFG.mpc.q_lateral_error, 0.0, CFG.mpc.q_heading_error, 0.0,
-                 CFG.mpc.q_wheel_angle * (speed / CFG.mpc.q_wheel_angle_speed_mps) ** 2])
-    r = np.array([[CFG.mpc.r_wheel_angle_increment]])
+    assert core("mpc").r_schedule_speed_mps == 0.0
+    q = np.diag([core("mpc").q_lateral_error, 0.0, core("mpc").q_heading_error, 0.0,
+                 core("mpc").q_wheel_angle * (speed / core("mpc").q_wheel_angle_speed_mps) ** 2])
+    r = np.array([[core("mpc").r_wheel_angle_increment]])
     x = solve_discrete_are(m.ak, m.bk[:, None], q, r)
     k_ref = np.linalg.solve(r + m.bk[None, :] @ x @ m.bk[:, None], m.bk[None, :] @ x @ m.ak)
     np.testing.assert_allclose(solve_dare(m.ak, m.bk[:, None], q, r), x, rtol=1e-8)
@@ -31,7 +32,7 @@ def test_gain_equals_scipy(speed):
 
 
 def test_solve_clips_to_rate_and_angle():
-    ctrl = LqrController(PARAMS, CFG.mpc, 0.01)
+    ctrl = LqrController(PARAMS, core("mpc"), 0.01)
     m = ErrorModel(PARAMS, 0.01).build(3030.0, 10.0)
     big = np.array([5.0, 0.0, 0.5, 0.0, 0.0])
     res = ctrl.solve(big, m, np.zeros(41), Bounds(-0.3, 0.3, 0.002))

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy.signal import cont2discrete, dlsim
 
-from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.core.model import (ErrorModel, LateralParams, continuous_error_model, power_sequence,
                                steady_state_cornering, steady_state_lateral_velocity)
+from helpers import core
 
-PARAMS = LateralParams.from_vehicle(Config().vehicle)
+PARAMS = LateralParams.from_vehicle(core("vehicle"))
 
 
 @pytest.mark.parametrize("mass,speed", [(3030.0, 1.0), (3030.0, 13.89), (4030.0, 5.56), (4400.0, 40.0)])

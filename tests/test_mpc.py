@@ -5,10 +5,11 @@ import osqp
 import pytest
 from scipy import sparse
 
-from pathtrackd.daemon.config import Config, MpcConfig
+from pathtrackd.daemon.config import Config
 from pathtrackd.daemon.core.model import NXI, ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController, Prediction
 from pathtrackd.daemon.core.types import Bounds
+from helpers import core
 
 CFG = Config()
 PARAMS = LateralParams.from_vehicle(CFG.vehicle)
@@ -16,7 +17,7 @@ WIDE = Bounds(-10.0, 10.0, 10.0)
 
 
 def make(mass=3030.0, speed=13.89, **mpc):
-    cfg = MpcConfig(**mpc)
+    cfg = core("mpc", **mpc)
     return MpcController(cfg), ErrorModel(PARAMS, 0.01).build(mass, speed), cfg
 
 
@@ -247,7 +248,7 @@ def test_daqp_behind_the_seam_gives_piqps_answers():
     an interior-point and an active-set one) and reaches the same stages."""
     rng = np.random.default_rng(17)
     piqp_ctrl, model, cfg = make()
-    daqp_ctrl = MpcController(MpcConfig(solver="daqp"))
+    daqp_ctrl = MpcController(core("mpc", solver="daqp"))
     stages, worst, first = set(), 0.0, 0.0
     for _ in range(200):
         size = rng.choice([0.01, 1.0])                           # small errors: nothing binds

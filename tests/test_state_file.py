@@ -5,10 +5,11 @@ import os
 
 import pytest
 
-from pathtrackd.daemon.config import Config
 from pathtrackd.drivers.state_file import StateWriter, load_state, state_record, write_atomic
+from pathtrackd.daemon.config import Config
+from helpers import core
 
-VEH = Config().vehicle
+VEH = Config().vehicle                  # the state file is the daemon's: it reads the config's vehicle
 
 
 def test_round_trip_and_atomic_replace(tmp_path):
@@ -118,13 +119,12 @@ def test_state_file_that_is_not_a_regular_file_falls_back_at_once(tmp_path, kind
 
 
 def test_restored_variance_is_floored_so_the_estimator_is_not_frozen():
-    from pathtrackd.daemon.config import EstimatorConfig
     from pathtrackd.daemon.core.estimator import MassEstimator
     import sys
     sys.path.insert(0, os.path.dirname(__file__))
     from helpers import longitudinal_drive
-    cfg = EstimatorConfig()
-    est = MassEstimator(VEH, cfg, 3030.0)
+    cfg = core("estimator")
+    est = MassEstimator(core("vehicle"), cfg, 3030.0)
     est.restore(2700.0, 0.0)                        # a file that claims certainty
     assert est.variance_kg2 == pytest.approx(cfg.restore_variance_kg2) and not est.confident
     within_2pct = None

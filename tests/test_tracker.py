@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from pathtrackd.daemon.config import config_from_dict
+from pathtrackd.daemon.config import config_from_dict, tracker_params
 from pathtrackd.daemon.core.model import LateralParams
 from pathtrackd.daemon.core.path import ReferencePath
 from pathtrackd.daemon.core.tracker import PathTracker
@@ -15,7 +15,7 @@ from helpers import LinearSingleTrack, chassis, straight_then_arc
 def closed_loop(overrides=None, seconds=25.0, speed=8.0, mass=3030.0, y0=0.3, dead_time_steps=0, lag_s=0.0, radius=30.0,
                 steer=True):
     cfg = config_from_dict(overrides or {}, environ={})
-    tracker = PathTracker(cfg)
+    tracker = PathTracker(tracker_params(cfg))
     tracker.set_path(ReferencePath(*straight_then_arc(radius_m=radius, straight_m=50.0, arc_m=300.0)))
     plant = LinearSingleTrack(LateralParams.from_vehicle(cfg.vehicle), mass, speed,
                               dead_time_steps=dead_time_steps, lag_s=lag_s, y=y0)
@@ -75,7 +75,7 @@ def test_mass_source_per_controller():
         # a confident estimate (variance 100 kg^2, below the 2500 bound; the restore floor lowered to allow it)
         cfg = config_from_dict({"control": {"controller": controller, "nominal_mass_kg": 3030.0},
                                 "estimator": {"restore_variance_kg2": 100.0}}, environ={})
-        t = PathTracker(cfg)
+        t = PathTracker(tracker_params(cfg))
         t.estimator.restore(4000.0, 100.0)
         t.set_path(ReferencePath(*straight_then_arc()))
         t.engage(chassis())
@@ -86,7 +86,7 @@ def test_mass_source_per_controller():
 
 def test_engage_without_step_and_output_within_rate():
     cfg = config_from_dict({}, environ={})
-    t = PathTracker(cfg)
+    t = PathTracker(tracker_params(cfg))
     t.set_path(ReferencePath(*straight_then_arc()))
     s = chassis(steering_wheel_angle_rad=1.0, pos_y_m=0.5)
     t.engage(s)
@@ -98,7 +98,7 @@ def test_solver_failure_holds_previous_command_flagged_and_counted():
     # without the error filter a non-finite heading reaches the QP (with it, it is skipped:
     # tests/test_error_filter.py)
     cfg = config_from_dict({"error_filter": {"enabled": False}}, environ={})
-    t = PathTracker(cfg)
+    t = PathTracker(tracker_params(cfg))
     t.set_path(ReferencePath(*straight_then_arc()))
     t.engage(chassis(pos_y_m=0.3))
     prev, _ = t.step(chassis(pos_y_m=0.3))
@@ -113,7 +113,7 @@ def test_solver_failure_holds_previous_command_flagged_and_counted():
 
 def test_rollover_bound_follows_estimated_mass():
     cfg = config_from_dict({"estimator": {"restore_variance_kg2": 100.0}}, environ={})   # confident estimates
-    t = PathTracker(cfg)
+    t = PathTracker(tracker_params(cfg))
     t.set_path(ReferencePath(*straight_then_arc()))
     s = chassis(speed_mps=20.0)
     t.engage(s)
@@ -128,7 +128,7 @@ def test_rollover_bound_follows_estimated_mass():
 @pytest.mark.parametrize("mass", [2700.0, 4400.0])
 def test_pathological_speeds_and_mass_bounds_give_bounded_finite_commands(speed, mass):
     cfg = config_from_dict({"estimator": {"restore_variance_kg2": 100.0}}, environ={})   # the model at that mass
-    t = PathTracker(cfg)
+    t = PathTracker(tracker_params(cfg))
     t.set_path(ReferencePath(*straight_then_arc()))
     t.estimator.restore(mass, 100.0)
     s = chassis(speed_mps=speed, pos_y_m=0.8, heading_rad=0.3)
@@ -145,7 +145,7 @@ def test_pathological_speeds_and_mass_bounds_give_bounded_finite_commands(speed,
 def test_negative_speed_in_the_core_is_floored_not_trusted():
     # the bus cannot carry a negative speed (unsigned), the core must still not break on one
     cfg = config_from_dict({}, environ={})
-    t = PathTracker(cfg)
+    t = PathTracker(tracker_params(cfg))
     t.set_path(ReferencePath(*straight_then_arc()))
     s = chassis(speed_mps=-3.0, pos_y_m=0.2)
     t.engage(s)
@@ -159,7 +159,7 @@ def test_the_probe_hears_every_stage_of_a_cycle_in_order():
     x = np.arange(0.0, 200.0, 0.5)
     for controller, qp in (("mffrls-mpc", True), ("lqr", False)):
         heard = []
-        tr = PathTracker(config_from_dict({"control": {"controller": controller}}, environ={}), heard.append)
+        tr = PathTracker(tracker_params(config_from_dict({"control": {"controller": controller}}, environ={})), heard.append)
         tr.set_path(ReferencePath(x, np.zeros_like(x)))
         st = chassis(pos_x_m=5.0, pos_y_m=0.2)
         tr.engage(st)
@@ -184,7 +184,7 @@ def test_mpc_and_lqr_answer_the_same_controller_interface():
         assert list(inspect.signature(cls.solve).parameters) == list(want.parameters), cls
         assert callable(getattr(cls, "reset"))
     cfg = config_from_dict({}, environ={})
-    tr = PathTracker(cfg)
+    tr = PathTracker(tracker_params(cfg))
     x = np.arange(0.0, 200.0, 0.5)
     tr.set_path(ReferencePath(x, np.zeros_like(x)))
     st = chassis(pos_x_m=5.0, pos_y_m=0.2)
@@ -195,6 +195,6 @@ def test_mpc_and_lqr_answer_the_same_controller_interface():
     model = tr.model
     curvature = np.zeros(cfg.mpc.prediction_horizon + 1)
     answers = [c.solve(xi, model, curvature, Bounds(-0.5, 0.5, 0.01))
-               for c in (MpcController(cfg.mpc), LqrController(tr.params, cfg.mpc, cfg.control.period_s))]
+               for c in (MpcController(tr.cfg.mpc), LqrController(tr.params, tr.cfg.mpc, cfg.control.period_s))]
     assert all(isinstance(a, LateralResult) and a.ok for a in answers)
     assert all(np.sign(a.du) == -1 for a in answers)              # both steer back towards the path (left of it)

@@ -10,18 +10,18 @@ import math
 import numpy as np
 import pytest
 
-from pathtrackd.daemon.config import Config, EstimatorConfig
+from pathtrackd.daemon.config import EstimatorConfig
 from pathtrackd.daemon.core.model import LateralParams
 from pathtrackd.daemon.core.understeer import UndersteerEstimator
-from helpers import chassis
+from helpers import chassis, core
 
-VEH = Config().vehicle
+VEH = core("vehicle")
 L = VEH.wheelbase_m
 RATIO = VEH.steering_ratio
 
 
 def learner(**cfg):
-    return UndersteerEstimator(EstimatorConfig(**cfg), 0.0025, L, RATIO, 0.01)
+    return UndersteerEstimator(core("estimator", **cfg), 0.0025, L, RATIO, 0.01)
 
 
 def corner(k_us, a_y, v=15.0, offset=0.0, noise=0.0, rng=None, sw_rate=0.0):

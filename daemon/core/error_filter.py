@@ -29,6 +29,7 @@ import math
 
 import numpy as np
 
+from .params import ErrorFilterParams
 from .path import wrap_angle
 from .types import TrackingErrors
 
@@ -41,7 +42,7 @@ class ErrorStateFilter:
     The state and its covariance are Python floats (a 4x4 filter costs more in numpy
     calls than in arithmetic); ``x`` and ``p`` give them as arrays."""
 
-    def __init__(self, cfg, period_s: float):
+    def __init__(self, cfg: ErrorFilterParams, period_s: float):
         self.cfg = cfg
         self.period_s = period_s
         self._r = {E_D: cfg.lateral_error_std_m ** 2, E_PHI: cfg.heading_error_std_rad ** 2}

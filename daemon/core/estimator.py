@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 
+from .params import EstimatorParams, VehicleParams
 from .types import ChassisState
 
 GRAVITY_MPS2 = 9.80665
@@ -40,7 +41,7 @@ GRAVITY_MPS2 = 9.80665
 class MassEstimator:
     """Recursive mass estimate; ``update`` once per control cycle with that cycle's inputs."""
 
-    def __init__(self, vehicle, cfg, prior_mass_kg: float):
+    def __init__(self, vehicle: VehicleParams, cfg: EstimatorParams, prior_mass_kg: float):
         self.vehicle = vehicle
         self.cfg = cfg
         self.robust = cfg.method == "mffrls"

@@ -10,12 +10,13 @@ from __future__ import annotations
 import math
 
 from .model import LateralParams
+from .params import GateParams, SteeringParams, VehicleParams
 
 CHECKS = ("non_finite", "angle", "lateral_accel", "rate")
 
 
 class OutputGate:
-    def __init__(self, steering_cfg, gate_cfg, vehicle, period_s: float):
+    def __init__(self, steering_cfg: SteeringParams, gate_cfg: GateParams, vehicle: VehicleParams, period_s: float):
         self.max_angle = steering_cfg.max_steering_wheel_angle_rad
         self.max_step = steering_cfg.max_steering_wheel_rate_radps * period_s
         self.max_lat_accel = gate_cfg.max_lateral_accel_mps2

@@ -15,6 +15,7 @@ import math
 
 from .estimator import GRAVITY_MPS2
 from .model import LateralParams
+from .params import VehicleParams
 
 
 def sprung_cg_height(vehicle, mass_kg: float) -> float:
@@ -38,7 +39,7 @@ def load_transfer_ratio(vehicle, mass_kg: float, lat_accel_mps2: float, roll_rad
 class RolloverLimiter:
     """Front-wheel angle bound (rad, symmetric) from LTR_max at the given mass and speed."""
 
-    def __init__(self, vehicle, ltr_max: float):
+    def __init__(self, vehicle: VehicleParams, ltr_max: float):
         self.vehicle = vehicle
         self.params = LateralParams.from_vehicle(vehicle)
         self.ltr_max = ltr_max

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .model import ErrorModel, LateralParams
+from .params import MpcParams
 from .types import Bounds, LateralResult
 from .weights import r_scale, wheel_angle_weight_scale
 
@@ -49,7 +50,7 @@ def lqr_gain(a, b, q, r) -> np.ndarray:
 class LqrController:
     """du = -K(V) xi, K from the augmented model at the nominal mass."""
 
-    def __init__(self, params: LateralParams, mpc_cfg, period_s: float):
+    def __init__(self, params: LateralParams, mpc_cfg: MpcParams, period_s: float):
         self.cfg = mpc_cfg
         self._model = ErrorModel(params, period_s)
         self.q = np.diag([mpc_cfg.q_lateral_error, mpc_cfg.q_lateral_error_rate, mpc_cfg.q_heading_error,

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .params import VehicleParams
+
 NX = 4          # error states
 NXI = NX + 1    # augmented with the previous wheel angle u(k-1)
 
@@ -26,8 +28,8 @@ class LateralParams:
     car_npr: float   # rear axle, 2 * C_r
 
     @classmethod
-    def from_vehicle(cls, v) -> "LateralParams":
-        """From a :class:`pathtrackd.daemon.config.VehicleConfig`."""
+    def from_vehicle(cls, v: VehicleParams) -> "LateralParams":
+        """From the vehicle's parameters (per-tyre stiffness doubled per axle)."""
         return cls(v.yaw_inertia_kgm2, v.cg_to_front_axle_m, v.cg_to_rear_axle_m,
                    2.0 * v.cornering_stiffness_front_npr, 2.0 * v.cornering_stiffness_rear_npr)
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from .model import NX, NXI, ErrorModel, power_sequence
+from .params import MpcParams
 from .qp import QpSolver, make_qp_solver
 from .types import Bounds, LateralResult, Probe, no_probe
 from .weights import r_scale, wheel_angle_weight_scale
@@ -90,7 +91,7 @@ class MpcController:
 
     STAGES = ("unconstrained", "rate_bounds", "full")
 
-    def __init__(self, cfg, probe: Probe = no_probe):
+    def __init__(self, cfg: MpcParams, probe: Probe = no_probe):
         self.cfg = cfg
         self._probe = probe                 # told when the QP is built and when it is solved
         q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,

@@ -20,6 +20,8 @@ from typing import Protocol
 import numpy as np
 import piqp
 
+from .params import MpcParams
+
 SOLVERS = ("piqp", "daqp")
 
 
@@ -33,7 +35,7 @@ class QpSolver(Protocol):
         """Drop the internal state: the next solve starts afresh."""
 
 
-def piqp_settings(cfg) -> dict:
+def piqp_settings(cfg: MpcParams) -> dict:
     """PIQP settings (attribute name -> value) of an MPC config section."""
     return {"max_iter": cfg.max_iterations, "eps_abs": cfg.eps_abs, "eps_rel": cfg.eps_rel,
             "preconditioner_iter": cfg.preconditioner_iter,
@@ -48,7 +50,7 @@ def _status_name(status) -> str:
 class PiqpDense:
     """``piqp.DenseSolver``: ``setup`` on the first solve, ``update`` + ``solve`` after."""
 
-    def __init__(self, cfg, g: np.ndarray | None):
+    def __init__(self, cfg: MpcParams, g: np.ndarray | None):
         self._settings = piqp_settings(cfg)
         self._g = None if g is None else np.asfortranarray(g)
         self._s: piqp.DenseSolver | None = None
@@ -94,8 +96,8 @@ class DaqpDense:
     """DAQP's dense active-set solver (stateless between cycles; the bounds of x first, then
     the rows of G, as DAQP takes them)."""
 
-    def __init__(self, cfg, g: np.ndarray | None):
-        import daqp                         # the optional extra; checked when the config is loaded
+    def __init__(self, cfg: MpcParams, g: np.ndarray | None):
+        import daqp  # the optional extra; checked when the config is loaded
         self._daqp = daqp
         self._g = np.zeros((0, 0)) if g is None else np.ascontiguousarray(g)
         self._iter_limit = int(cfg.max_iterations) * 25   # active-set steps, not interior-point ones
@@ -118,7 +120,7 @@ class DaqpDense:
         """Nothing held between solves."""
 
 
-def make_qp_solver(cfg, g: np.ndarray | None) -> QpSolver:
+def make_qp_solver(cfg: MpcParams, g: np.ndarray | None) -> QpSolver:
     """The solver ``cfg.solver`` names, for problems with constraint matrix ``g`` (or none)."""
     name = getattr(cfg, "solver", "piqp")
     if name == "piqp":

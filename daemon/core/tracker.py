@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,12 +21,19 @@ from .limiter import RolloverLimiter
 from .lqr import LqrController
 from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velocity
 from .mpc import MpcController
+from .params import TrackerParams
 from .path import PathProjector, ReferencePath
-from .types import Bounds, ChassisState, Diagnostics, LateralController, Probe, SteerCommand, TrackingErrors, no_probe
+from .types import (
+    Bounds,
+    ChassisState,
+    Diagnostics,
+    LateralController,
+    Probe,
+    SteerCommand,
+    TrackingErrors,
+    no_probe,
+)
 from .understeer import UndersteerEstimator
-
-if TYPE_CHECKING:                    # the annotation only: the core never loads the config module
-    from ..config import Config
 
 
 class PathTracker:
@@ -38,8 +44,9 @@ class PathTracker:
     in every mode so its estimate is always reported.
     """
 
-    def __init__(self, cfg: Config, probe: Probe = no_probe):
-        """``probe(stage)`` is called as each stage of a cycle ends (a benchmark's timer)."""
+    def __init__(self, cfg: TrackerParams, probe: Probe = no_probe):
+        """``cfg``: the parameters, built once from the config (``config.tracker_params``);
+        ``probe(stage)`` is called as each stage of a cycle ends (a benchmark's timer)."""
         self.cfg = cfg
         self._probe = probe
         v = cfg.vehicle

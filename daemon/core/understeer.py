@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
+from .params import EstimatorParams
 from .types import ChassisState
 
 MAX_LONG_ACCEL_MPS2 = 1.0        # steady means little longitudinal acceleration too
@@ -33,7 +34,7 @@ MAX_LONG_ACCEL_MPS2 = 1.0        # steady means little longitudinal acceleration
 class UndersteerEstimator:
     """Learned K_us (rad per m/s^2) and its variance; ``update`` once per cycle."""
 
-    def __init__(self, cfg, prior_k_us: float, wheelbase_m: float, steering_ratio: float, period_s: float):
+    def __init__(self, cfg: EstimatorParams, prior_k_us: float, wheelbase_m: float, steering_ratio: float, period_s: float):
         self.cfg = cfg
         self.period_s = period_s
         self._window: deque[float] = deque(maxlen=cfg.understeer_steady_samples + 1)   # steering-wheel angles
