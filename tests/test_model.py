@@ -108,3 +108,17 @@ def test_each_build_makes_new_arrays():
     assert second is not first and not np.shares_memory(first, second)
     np.testing.assert_array_equal(first, kept)
     assert not np.allclose(first, second)
+
+
+def test_steady_state_lever_is_l_plus_kus_v2_floored_at_a_tenth_of_l():
+    """Hand values: L + K_us V^2 for an understeering vehicle; an oversteering one past its
+    critical speed gets 0.1 L, never zero or negative."""
+    p = LateralParams(4000.0, 1.5, 1.5, 100000.0, 100000.0)          # neutral: K_us = 0
+    assert p.steady_state_lever_m(3000.0, 20.0) == pytest.approx(3.0)
+    under = LateralParams(4000.0, 1.2, 1.8, 100000.0, 150000.0)      # l_r / Caf > l_f / Car
+    k = 3000.0 / 3.0 * (1.8 / 100000.0 - 1.2 / 150000.0)
+    assert under.steady_state_lever_m(3000.0, 20.0) == pytest.approx(3.0 + k * 400.0)
+    over = LateralParams(4000.0, 1.8, 1.2, 100000.0, 60000.0)        # K_us < 0
+    assert over.understeer_gradient(3000.0) < 0
+    assert over.steady_state_lever_m(3000.0, 60.0) == pytest.approx(0.3)
+    assert over.steady_state_lever_m(3000.0, 0.0) == pytest.approx(3.0 + over.understeer_gradient(3000.0) * 0.01)

@@ -21,17 +21,15 @@ class OutputGate:
         self.max_step = steering_cfg.max_steering_wheel_rate_radps * period_s
         self.max_lat_accel = gate_cfg.max_lateral_accel_mps2
         self.ratio = vehicle.steering_ratio
-        params = LateralParams.from_vehicle(vehicle)
-        self._wheelbase = params.wheelbase_m
-        # smallest plausible understeer gradient = the strictest (conservative) bound
-        self._k_us = params.understeer_gradient(vehicle.mass_min_kg)
+        self._params = LateralParams.from_vehicle(vehicle)
+        # the lightest plausible vehicle has the smallest understeer gradient: the strictest bound
+        self._mass_kg = vehicle.mass_min_kg
         self.counts = {name: 0 for name in CHECKS}
 
     def lateral_accel_bound(self, speed_mps: float) -> float:
         """|steering-wheel angle| (rad) whose steady-state a_y equals the gate's limit."""
-        v2 = max(speed_mps, 0.1) ** 2
-        lever = max(self._wheelbase + self._k_us * v2, 0.1 * self._wheelbase)
-        return self.ratio * self.max_lat_accel * lever / v2
+        lever = self._params.steady_state_lever_m(self._mass_kg, speed_mps)
+        return self.ratio * self.max_lat_accel * lever / max(speed_mps, 0.1) ** 2
 
     def apply(self, request_rad: float, previous_rad: float, speed_mps: float) -> tuple[float, tuple[str, ...]]:
         """Gated steering-wheel angle (rad) and the names of the checks that acted."""

@@ -51,7 +51,5 @@ class RolloverLimiter:
         return self.ltr_max * mass_kg * GRAVITY_MPS2 * v.track_width_m / (2.0 * m_s * sprung_cg_height(v, mass_kg))
 
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
-        v2 = max(speed_mps, 0.1) ** 2
-        p = self.params
-        lever = max(p.wheelbase_m + p.understeer_gradient(mass_kg) * v2, 0.1 * p.wheelbase_m)
-        return math.atan(self.max_lateral_accel(mass_kg) * lever / v2)
+        lever = self.params.steady_state_lever_m(mass_kg, speed_mps)
+        return math.atan(self.max_lateral_accel(mass_kg) * lever / max(speed_mps, 0.1) ** 2)

@@ -41,6 +41,13 @@ class LateralParams:
         """K_us (rad per m/s^2): delta_ss = (L + K_us V^2) kappa; positive = understeer."""
         return mass_kg / self.wheelbase_m * (self.lr_m / self.caf_npr - self.lf_m / self.car_npr)
 
+    def steady_state_lever_m(self, mass_kg: float, speed_mps: float) -> float:
+        """delta_ss / kappa = L + K_us V^2 (m), at least 0.1 L (an oversteering vehicle near its
+        critical speed must not give a zero or negative lever), with V at least 0.1 m/s.
+        The wheel angle of steady cornering at lateral acceleration a_y is a_y * lever / V^2."""
+        v2 = max(speed_mps, 0.1) ** 2
+        return max(self.wheelbase_m + self.understeer_gradient(mass_kg) * v2, 0.1 * self.wheelbase_m)
+
     def with_understeer(self, k_us: float, mass_kg: float, max_factor: float = 3.0) -> "LateralParams":
         """These parameters with the rear axle stiffness that gives ``k_us`` at ``mass_kg``:
         Car = l_f / (l_r / Caf - K_us L / m), kept within [1/max_factor, max_factor] of its value."""
