@@ -124,6 +124,13 @@ class MpcConfig(_Section):
         "steady_state", description="state reference: 'zero' (paper) or the steady-cornering equilibrium "
                             "(e_phi = -sideslip, wheel angle = feedforward) of the previewed curvature")
     min_speed_mps: float = Field(1.0, gt=0.05, le=10, description="speed floor of the model")
+    model_front_stiffness_factor: float = Field(
+        0.85, gt=0.3, le=2.0, description="the model's front axle cornering stiffness as a share of the vehicle's "
+                                         "(the MPC's and LQR's model only; the limiter and the gate keep the "
+                                         "vehicle's): below 1, a tyre worked in a lane change gives less than its "
+                                         "small-slip stiffness")
+    model_rear_stiffness_factor: float = Field(
+        0.85, gt=0.3, le=2.0, description="the same for the rear axle")
     solver: Literal["piqp", "daqp"] = Field(
         "piqp", description="QP solver: piqp (interior point, the design's choice) or daqp (dual active set, the "
                             "optional daqp extra; the same answers; raw DAQP is 2.2x faster than the staged PIQP, behind the "

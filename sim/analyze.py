@@ -32,6 +32,7 @@ from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.lqr import LqrController
 from pathtrackd.daemon.core.model import NX, NXI, ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
+from pathtrackd.daemon.core.tracker import controller_model_params
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.core.types import TrackingErrors
 
@@ -109,7 +110,7 @@ class ClosedLoop:
         self.core = tracker_params(cfg)
         self.plant = plant
         self.controller = controller
-        self.params = model_params or LateralParams.from_vehicle(self.core.vehicle)
+        self.params = model_params or controller_model_params(self.core)
         self.mass_used = plant.mass_kg if controller == "mffrls-mpc" else cfg.control.nominal_mass_kg
 
     def _filter_map(self, speed: float):

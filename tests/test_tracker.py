@@ -14,7 +14,13 @@ from helpers import LinearSingleTrack, chassis, straight_then_arc
 
 def closed_loop(overrides=None, seconds=25.0, speed=8.0, mass=3030.0, y0=0.3, dead_time_steps=0, lag_s=0.0, radius=30.0,
                 steer=True):
-    cfg = config_from_dict(overrides or {}, environ={})
+    # The plant here is the linear model of the config's vehicle, so the controller's model is
+    # made exact (stiffness factors 1): these tests isolate the reference, the preview and the
+    # delay handling from model error (sim/robustness.py judges the factors on plants apart).
+    exact = {"model_front_stiffness_factor": 1.0, "model_rear_stiffness_factor": 1.0}
+    over = dict(overrides or {})
+    over["mpc"] = {**exact, **over.get("mpc", {})}
+    cfg = config_from_dict(over, environ={})
     tracker = PathTracker(tracker_params(cfg))
     tracker.set_path(ReferencePath(*straight_then_arc(radius_m=radius, straight_m=50.0, arc_m=300.0)))
     plant = LinearSingleTrack(LateralParams.from_vehicle(cfg.vehicle), mass, speed,
@@ -198,3 +204,15 @@ def test_mpc_and_lqr_answer_the_same_controller_interface():
                for c in (MpcController(tr.cfg.mpc), LqrController(tr.params, tr.cfg.mpc, cfg.control.period_s))]
     assert all(isinstance(a, LateralResult) and a.ok for a in answers)
     assert all(np.sign(a.du) == -1 for a in answers)              # both steer back towards the path (left of it)
+
+
+def test_the_models_stiffness_factors_reach_the_controller_and_not_the_limiter_or_the_gate():
+    cfg = config_from_dict({"mpc": {"model_front_stiffness_factor": 0.5, "model_rear_stiffness_factor": 1.5}},
+                           environ={})
+    v = cfg.vehicle
+    tr = PathTracker(tracker_params(cfg))
+    assert tr.params.caf_npr == pytest.approx(0.5 * 2.0 * v.cornering_stiffness_front_npr)
+    assert tr.params.car_npr == pytest.approx(1.5 * 2.0 * v.cornering_stiffness_rear_npr)
+    assert tr.model.params is tr.params
+    physical = LateralParams.from_vehicle(v)
+    assert tr.limiter.params == physical and tr.gate._params == physical

@@ -37,6 +37,13 @@ class LateralParams:
     def wheelbase_m(self) -> float:
         return self.lf_m + self.lr_m
 
+    def with_stiffness_factors(self, front: float, rear: float) -> "LateralParams":
+        """These parameters with each axle's cornering stiffness multiplied (the controller's
+        model of tyres worked beyond their small-slip range)."""
+        if front == 1.0 and rear == 1.0:
+            return self
+        return LateralParams(self.yaw_inertia_kgm2, self.lf_m, self.lr_m, front * self.caf_npr, rear * self.car_npr)
+
     def understeer_gradient(self, mass_kg: float) -> float:
         """K_us (rad per m/s^2): delta_ss = (L + K_us V^2) kappa; positive = understeer."""
         return mass_kg / self.wheelbase_m * (self.lr_m / self.caf_npr - self.lf_m / self.car_npr)

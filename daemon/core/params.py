@@ -74,6 +74,8 @@ class MpcParams:
     r_schedule_speed_mps: float
     reference: Literal["zero", "steady_state"]
     min_speed_mps: float
+    model_front_stiffness_factor: float
+    model_rear_stiffness_factor: float
     solver: Literal["piqp", "daqp"]
     max_iterations: int
     eps_abs: float

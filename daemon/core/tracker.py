@@ -36,6 +36,15 @@ from .types import (
 from .understeer import UndersteerEstimator
 
 
+def controller_model_params(cfg: TrackerParams) -> LateralParams:
+    """The single-track parameters of the MPC's and LQR's model: the vehicle's, each axle's
+    stiffness times ``mpc.model_*_stiffness_factor`` (the rollover limiter and the output
+    gate keep the vehicle's own)."""
+    m = cfg.mpc
+    return LateralParams.from_vehicle(cfg.vehicle).with_stiffness_factors(m.model_front_stiffness_factor,
+                                                                          m.model_rear_stiffness_factor)
+
+
 class PathTracker:
     """Lateral path-tracking controller of the paper (MFFRLS + MPC) and its baselines.
 
@@ -51,7 +60,7 @@ class PathTracker:
         self._probe = probe
         v = cfg.vehicle
         self.period_s = cfg.control.period_s
-        self.params = LateralParams.from_vehicle(v)
+        self.params = controller_model_params(cfg)
         self.model = ErrorModel(self.params, self.period_s)
         self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
         self.controller: LateralController
