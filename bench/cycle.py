@@ -26,7 +26,7 @@ import numpy as np
 import piqp
 
 from pathtrackd.daemon.config import config_from_dict, tracker_params
-from pathtrackd.daemon.core.model import ErrorModel
+from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
 from pathtrackd.daemon.core.tracker import controller_model_params
 from pathtrackd.daemon.core.params import MpcParams
@@ -351,7 +351,8 @@ def horizon_scaling(bench: CycleBench, horizons=(10, 20, 40, 80, 160), samples: 
     """Build + solve time vs horizon, PIQP dense vs sparse, on states recorded along the DLC."""
     from scipy import sparse
     cfg = bench.cfg
-    params = controller_model_params(tracker_params(cfg))
+    core = tracker_params(cfg)
+    params = controller_model_params(core.mpc, LateralParams.from_vehicle(core.vehicle))
     path = bench.scenario.path
     picks = bench.states[:: max(1, len(bench.states) // samples)][:samples]
     du_max = cfg.steering.max_steering_wheel_rate_radps / cfg.vehicle.steering_ratio * cfg.control.period_s

@@ -110,7 +110,7 @@ class ClosedLoop:
         self.core = tracker_params(cfg)
         self.plant = plant
         self.controller = controller
-        self.params = model_params or controller_model_params(self.core)
+        self.params = model_params or controller_model_params(self.core.mpc, LateralParams.from_vehicle(self.core.vehicle))
         self.mass_used = plant.mass_kg if controller == "mffrls-mpc" else cfg.control.nominal_mass_kg
 
     def _filter_map(self, speed: float):

@@ -6,10 +6,11 @@ import pytest
 from pathtrackd.daemon.core.compensator import SteerCompensator
 from pathtrackd.daemon.core.gate import OutputGate
 from pathtrackd.daemon.core.limiter import RolloverLimiter, load_transfer_ratio, sprung_cg_height
+from pathtrackd.daemon.core.model import LateralParams
 from helpers import core
 
 VEH = core("vehicle")
-LIM = RolloverLimiter(VEH, 0.7)
+LIM = RolloverLimiter(VEH, LateralParams.from_vehicle(VEH), 0.7)
 
 
 def test_bound_hand_computed_case():
@@ -42,7 +43,7 @@ def test_ltr_at_the_bound_equals_ltr_max():
 
 
 def make_gate(**gate):
-    return OutputGate(core("steering"), core("gate", **gate), VEH, 0.01)
+    return OutputGate(core("steering"), core("gate", **gate), VEH, LateralParams.from_vehicle(VEH), 0.01)
 
 
 def test_gate_counts_each_check():

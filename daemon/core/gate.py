@@ -16,12 +16,14 @@ CHECKS = ("non_finite", "angle", "lateral_accel", "rate")
 
 
 class OutputGate:
-    def __init__(self, steering_cfg: SteeringParams, gate_cfg: GateParams, vehicle: VehicleParams, period_s: float):
+    def __init__(self, steering_cfg: SteeringParams, gate_cfg: GateParams, vehicle: VehicleParams,
+                 params: LateralParams, period_s: float):
+        """``params``: the vehicle's single-track parameters (its own, not the controller's model)."""
         self.max_angle = steering_cfg.max_steering_wheel_angle_rad
         self.max_step = steering_cfg.max_steering_wheel_rate_radps * period_s
         self.max_lat_accel = gate_cfg.max_lateral_accel_mps2
         self.ratio = vehicle.steering_ratio
-        self._params = LateralParams.from_vehicle(vehicle)
+        self._params = params
         # the lightest plausible vehicle has the smallest understeer gradient: the strictest bound
         self._mass_kg = vehicle.mass_min_kg
         self.counts = {name: 0 for name in CHECKS}

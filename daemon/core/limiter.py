@@ -39,9 +39,10 @@ def load_transfer_ratio(vehicle, mass_kg: float, lat_accel_mps2: float, roll_rad
 class RolloverLimiter:
     """Front-wheel angle bound (rad, symmetric) from LTR_max at the given mass and speed."""
 
-    def __init__(self, vehicle: VehicleParams, ltr_max: float):
+    def __init__(self, vehicle: VehicleParams, params: LateralParams, ltr_max: float):
+        """``params``: the vehicle's single-track parameters (its own, not the controller's model)."""
         self.vehicle = vehicle
-        self.params = LateralParams.from_vehicle(vehicle)
+        self.params = params
         self.ltr_max = ltr_max
 
     def max_lateral_accel(self, mass_kg: float) -> float:

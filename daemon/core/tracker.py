@@ -21,7 +21,7 @@ from .limiter import RolloverLimiter
 from .lqr import LqrController
 from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velocity
 from .mpc import MpcController
-from .params import TrackerParams
+from .params import MpcParams, TrackerParams
 from .path import PathProjector, ReferencePath
 from .types import (
     Bounds,
@@ -36,13 +36,11 @@ from .types import (
 from .understeer import UndersteerEstimator
 
 
-def controller_model_params(cfg: TrackerParams) -> LateralParams:
+def controller_model_params(mpc: MpcParams, vehicle: LateralParams) -> LateralParams:
     """The single-track parameters of the MPC's and LQR's model: the vehicle's, each axle's
     stiffness times ``mpc.model_*_stiffness_factor`` (the rollover limiter and the output
     gate keep the vehicle's own)."""
-    m = cfg.mpc
-    return LateralParams.from_vehicle(cfg.vehicle).with_stiffness_factors(m.model_front_stiffness_factor,
-                                                                          m.model_rear_stiffness_factor)
+    return vehicle.with_stiffness_factors(mpc.model_front_stiffness_factor, mpc.model_rear_stiffness_factor)
 
 
 class PathTracker:
@@ -60,7 +58,8 @@ class PathTracker:
         self._probe = probe
         v = cfg.vehicle
         self.period_s = cfg.control.period_s
-        self.params = controller_model_params(cfg)
+        vehicle_params = LateralParams.from_vehicle(v)          # the vehicle's own (limiter, gate)
+        self.params = controller_model_params(cfg.mpc, vehicle_params)
         self.model = ErrorModel(self.params, self.period_s)
         self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
         self.controller: LateralController
@@ -74,8 +73,8 @@ class PathTracker:
                                               self.params.wheelbase_m, v.steering_ratio, self.period_s)
         st = cfg.steering
         self.compensator = SteerCompensator(st.compensator_kp, st.compensator_kd, st.compensation_max_rad)
-        self.limiter = RolloverLimiter(v, cfg.limiter.ltr_max)
-        self.gate = OutputGate(st, cfg.gate, v, self.period_s)
+        self.limiter = RolloverLimiter(v, vehicle_params, cfg.limiter.ltr_max)
+        self.gate = OutputGate(st, cfg.gate, v, vehicle_params, self.period_s)
         self.ratio = v.steering_ratio
         self.actuator_bound_rad = st.max_steering_wheel_angle_rad / self.ratio
         self.du_max_rad = st.max_steering_wheel_rate_radps / self.ratio * self.period_s
