@@ -30,7 +30,7 @@ from pathtrackd.daemon.core.model import ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
 from pathtrackd.daemon.core.tracker import controller_model_params
 from pathtrackd.daemon.core.params import MpcParams
-from pathtrackd.daemon.core.qp import piqp_settings
+from pathtrackd.daemon.core.qp import DaqpDense, PiqpDense, piqp_settings
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.loop import ControlLoop
 from pathtrackd.daemon.modes import ACTIVE
@@ -237,14 +237,94 @@ def _piqp_step(solver, cls, settings: dict, p, c, g, h_l, h_u, x_l, x_u):
     return solver, solver.solve() == piqp.PIQP_SOLVED
 
 
+class PiqpSparseQp:
+    """The full QP on ``piqp.SparseSolver`` (upper triangle of P in CSC), behind the core's
+    :class:`~pathtrackd.daemon.core.qp.QpSolver` seam: set up once, ``update`` + ``solve``."""
+
+    def __init__(self, cfg: MpcParams, g: np.ndarray):
+        from scipy import sparse
+        self._settings = piqp_settings(cfg)
+        self._pattern, self._rows, self._cols = _triu_pattern(g.shape[0])
+        self._g = sparse.csc_matrix(g)
+        self._s = None
+
+    def solve(self, p, c, h_l, h_u, x_l, x_u):
+        pm = self._pattern.copy()
+        pm.data = p[self._rows, self._cols]
+        self._s, ok = _piqp_step(self._s, piqp.SparseSolver, self._settings, pm, c, self._g, h_l, h_u, x_l, x_u)
+        r = self._s.result
+        return (r.x, "solved", int(r.info.iter)) if ok else (None, str(r.info.status), int(r.info.iter))
+
+    def reset(self) -> None:
+        self._s = None
+
+
+class OsqpWarmQp:
+    """OSQP (ADMM), warm-started across solves as Autoware runs it, behind the QpSolver seam;
+    the bounds of x as extra rows of A (OSQP has no box), tolerances 1e-6."""
+
+    def __init__(self, g: np.ndarray):
+        from scipy import sparse
+        n = g.shape[0]
+        self._pattern, self._rows, self._cols = _triu_pattern(n)
+        self._a = sparse.vstack([sparse.csc_matrix(g), sparse.eye(n)]).tocsc()
+        self._s = None
+
+    def solve(self, p, c, h_l, h_u, x_l, x_u):
+        import osqp
+        lo, hi = np.concatenate([h_l, x_l]), np.concatenate([h_u, x_u])
+        px = p[self._rows, self._cols]
+        if self._s is None:
+            self._s = osqp.OSQP()
+            pm = self._pattern.copy()
+            pm.data = px
+            self._s.setup(pm, c, self._a, lo, hi, eps_abs=1e-6, eps_rel=1e-6, warm_starting=True, polishing=False,
+                          verbose=False, max_iter=10000)
+        else:
+            self._s.update(Px=px, q=c, l=lo, u=hi)
+        out = self._s.solve()
+        ok = out.info.status in ("solved", "solved inaccurate")
+        return (out.x, "solved", int(out.info.iter)) if ok else (None, str(out.info.status), int(out.info.iter))
+
+    def reset(self) -> None:
+        self._s = None
+
+
+class ClarabelQp:
+    """Clarabel (interior point, conic), set up anew each solve (it has no data update for
+    P), behind the QpSolver seam; the two-sided rows as two one-sided cones."""
+
+    def __init__(self, g: np.ndarray):
+        import clarabel
+        from scipy import sparse
+        n = g.shape[0]
+        gc = sparse.csc_matrix(g)
+        self._pattern, self._rows, self._cols = _triu_pattern(n)
+        self._a = sparse.vstack([gc, -gc, sparse.eye(n), -sparse.eye(n)]).tocsc()
+        self._cones = [clarabel.NonnegativeConeT(4 * n)]
+        self._settings = clarabel.DefaultSettings()
+        self._settings.verbose = False
+
+    def solve(self, p, c, h_l, h_u, x_l, x_u):
+        import clarabel
+        pm = self._pattern.copy()
+        pm.data = p[self._rows, self._cols]
+        b = np.concatenate([h_u, -h_l, x_u, -x_l])
+        sol = clarabel.DefaultSolver(pm, c, self._a, b, self._cones, self._settings).solve()
+        ok = str(sol.status) == "Solved"
+        return (np.asarray(sol.x), "solved", int(sol.iterations)) if ok else (None, str(sol.status), int(sol.iterations))
+
+    def reset(self) -> None:
+        """Nothing held between solves."""
+
+
 def compare_solvers(qps, mpc_cfg: MpcParams) -> dict:
-    """Solve the same captured QPs with the production path (staged, PIQP dense), PIQP on the full QP
-    (dense, sparse), OSQP (warm), DAQP, Clarabel; differences are from the production answers."""
-    from scipy import sparse
+    """Solve the same captured QPs with the production path (staged, PIQP dense), then every
+    peer on the full QP through the same :class:`~pathtrackd.daemon.core.qp.QpSolver` seam:
+    PIQP dense (the core's ``PiqpDense``) and sparse, OSQP (warm), DAQP (the core's
+    ``DaqpDense``), Clarabel; differences are from the production answers."""
     n = qps[0][0].shape[0]
     g_dense = np.asfortranarray(np.tril(np.ones((n, n))))
-    pattern, pr, pc = _triu_pattern(n)
-    g_csc = sparse.csc_matrix(g_dense)
     results = {}
     ref = [q[6] for q in qps]
 
@@ -253,7 +333,7 @@ def compare_solvers(qps, mpc_cfg: MpcParams) -> dict:
         ts, diffs, fails = [], [], 0
         for i, q in enumerate(qps):
             t0 = time.perf_counter()
-            x = fn(state, q, i)
+            x = fn(state, q)
             ts.append(time.perf_counter() - t0)
             if x is None:
                 fails += 1
@@ -263,10 +343,8 @@ def compare_solvers(qps, mpc_cfg: MpcParams) -> dict:
         results[name] = {"p50_us": p["p50_us"], "p99_us": p["p99_us"],
                          "max_abs_diff": max(diffs) if diffs else None, "failures": fails}
 
-    settings = piqp_settings(mpc_cfg)          # the production solver's settings
-
     # the production path: MpcController.solve_qp (unconstrained, rate bounds, full; PIQP dense)
-    def staged(ctrl, q, i):
+    def staged(ctrl, q):
         h, g, hl, hu, xl, xu, _ = q
         ctrl.hessian[:], ctrl.gradient[:], ctrl.h_l[:], ctrl.h_u[:], ctrl.x_l[:], ctrl.x_u[:] = h, g, hl, hu, xl, xu
         res = ctrl.solve_qp()
@@ -278,72 +356,22 @@ def compare_solvers(qps, mpc_cfg: MpcParams) -> dict:
     except ImportError:
         pass
 
-    # PIQP dense on the full QP every time (setup once, update + solve)
-    def dense(state, q, i):
+    def full(solver, q):                                  # one QpSolver on the full QP
         h, g, hl, hu, xl, xu, _ = q
-        state[0], ok = _piqp_step(state[0], piqp.DenseSolver, settings, np.asfortranarray(h), g, g_dense,
-                                  hl, hu, xl, xu)
-        return state[0].result.x.copy() if ok else None
-    record("piqp_dense", dense, lambda: [None])
+        x, _, _ = solver.solve(np.asfortranarray(h), g, hl, hu, xl, xu)
+        return None if x is None else np.array(x)
 
-    def sp(state, q, i):
-        h, g, hl, hu, xl, xu, _ = q
-        p = pattern.copy()
-        p.data = h[pr, pc]
-        state[0], ok = _piqp_step(state[0], piqp.SparseSolver, settings, p, g, g_csc, hl, hu, xl, xu)
-        return state[0].result.x.copy() if ok else None
-    record("piqp_sparse", sp, lambda: [None])
-
-    try:
-        import osqp
-        a_osqp = sparse.vstack([g_csc, sparse.eye(n)]).tocsc()
-
-        def osq(state, q, i):
-            h, g, hl, hu, xl, xu, _ = q
-            lo, hi = np.concatenate([hl, xl]), np.concatenate([hu, xu])
-            px = h[pr, pc]
-            if state[0] is None:
-                s = osqp.OSQP()
-                p = pattern.copy()
-                p.data = px
-                s.setup(p, g, a_osqp, lo, hi, eps_abs=1e-6, eps_rel=1e-6, warm_starting=True, polishing=False,
-                        verbose=False, max_iter=10000)
-                state[0] = s
-            else:
-                state[0].update(Px=px, q=g, l=lo, u=hi)
-            out = state[0].solve()
-            return out.x.copy() if out.info.status in ("solved", "solved inaccurate") else None
-        record("osqp_warm", osq, lambda: [None])
-    except ImportError:
-        pass
-    try:
-        import daqp
-
-        def dq(state, q, i):
-            h, g, hl, hu, xl, xu, _ = q
-            x, _, flag, _ = daqp.solve(np.ascontiguousarray(h), g, np.ascontiguousarray(g_dense),
-                                       np.concatenate([xu, hu]), np.concatenate([xl, hl]))
-            return np.asarray(x) if flag >= 1 else None
-        record("daqp", dq)
-    except ImportError:
-        pass
-    try:
-        import clarabel
-        a_cl = sparse.vstack([g_csc, -g_csc, sparse.eye(n), -sparse.eye(n)]).tocsc()
-        settings = clarabel.DefaultSettings()
-        settings.verbose = False
-
-        def cl(state, q, i):
-            h, g, hl, hu, xl, xu, _ = q
-            p = pattern.copy()
-            p.data = h[pr, pc]
-            b = np.concatenate([hu, -hl, xu, -xl])
-            s = clarabel.DefaultSolver(p, g, a_cl, b, [clarabel.NonnegativeConeT(4 * n)], settings)
-            sol = s.solve()
-            return np.asarray(sol.x) if str(sol.status) == "Solved" else None
-        record("clarabel", cl)
-    except ImportError:
-        pass
+    peers = [("piqp_dense", lambda: PiqpDense(mpc_cfg, g_dense)), ("piqp_sparse", lambda: PiqpSparseQp(mpc_cfg, g_dense)),
+             ("osqp_warm", lambda: OsqpWarmQp(g_dense)), ("daqp", lambda: DaqpDense(mpc_cfg, g_dense)),
+             ("clarabel", lambda: ClarabelQp(g_dense))]
+    for name, make in peers:
+        try:
+            solver = make()
+            if name == "osqp_warm":
+                import osqp  # noqa: F401  (the bench extra)
+        except ImportError:                               # a peer of the bench extra is missing
+            continue
+        record(name, full, lambda solver=solver: solver)
     return results
 
 
