@@ -185,7 +185,8 @@ class EstimatorConfig(_Section):
     confident_variance_kg2: float = Field(
         2500.0, gt=0, le=1e8, description="the MPC uses the estimate once its variance is below this (std 50 kg), "
                                           "the nominal mass until then")
-    learn_understeer: bool = Field(True, description="learn the understeer gradient in steady cornering")
+    learn_understeer: bool = Field(True, description="learn the understeer gradient and the yaw response "
+                                                     "(both axles' stiffness) in cornering")
     understeer_forgetting_factor: float = Field(
         0.9995, gt=0.9, le=1.0, description="lambda per accepted sample of the understeer learner (-)")
     understeer_min_speed_mps: float = Field(6.0, gt=0, le=40, description="no understeer sample below this speed")
@@ -194,9 +195,15 @@ class EstimatorConfig(_Section):
                                       "is the regressor and drags K_us towards 0 (a straight road teaches nothing)")
     understeer_max_lat_accel_mps2: float = Field(
         4.0, gt=0, le=15, description="no understeer sample above this |a_y| (tyres no longer linear)")
-    understeer_max_steering_wheel_rate_radps: float = Field(
-        0.3, gt=0, le=10, description="steady cornering: |steering-wheel rate| below this ...")
-    understeer_steady_samples: int = Field(50, ge=1, le=1000, description="... for this many samples in a row")
+    understeer_min_yaw_accel_radps2: float = Field(
+        0.05, ge=0, le=10, description="... or |yaw acceleration| at least this (a transient): one or the other "
+                                       "excites the learner")
+    understeer_settle_samples: int = Field(
+        50, ge=2, le=1000, description="samples in a row within the gates before the first update (the filters "
+                                       "settle)")
+    understeer_filter_hz: float = Field(
+        2.0, gt=0, le=20, description="cut-off of the learner's low-pass on every signal (Hz): 4 Hz lets the "
+                                      "yaw-acceleration noise bias J low (README \"Robustness\")")
     understeer_range_radpmps2: float = Field(
         0.01, gt=0, le=0.1, description="learned K_us clamped to the config's value +- this (rad per m/s^2)")
     understeer_residual_std_rad: float = Field(
@@ -209,6 +216,13 @@ class EstimatorConfig(_Section):
     understeer_restore_std_radpmps2: float = Field(
         0.0003, gt=0, le=0.1, description="a K_us restored from the state file gets at least this std (tyres and "
                                           "load may have changed while the vehicle was off)")
+    steer_per_yaw_accel_initial_std_s2: float = Field(
+        0.005, gt=0, le=1, description="prior std of the learned J = I_z / L (1/C_af + 1/C_ar) (s^2)")
+    steer_per_yaw_accel_confident_std_s2: float = Field(
+        0.002, gt=0, le=1, description="the model uses the learned tyres once J's std is below this too (60 s of "
+                                       "mixed driving leaves it at ~0.0015 s^2 with the forgetting)")
+    steer_per_yaw_accel_restore_std_s2: float = Field(
+        0.001, gt=0, le=1, description="a J restored from the state file gets at least this std")
 
 
 class ErrorFilterConfig(_Section):

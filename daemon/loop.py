@@ -313,7 +313,7 @@ class ControlLoop:
         learned = (est.updates, us.updates)
         if learned != self._saved_updates and self.state_writer is not None:
             self.state_writer.submit(state_record(self.cfg.vehicle.id, est.mass_kg, est.variance_kg2, est.updates,
-                                                  (us.k_us, us.variance)))
+                                                  (us.k_us, us.variance), (us.j_s2, us.variance_j)))
             self._saved_updates = learned
 
     def _collect_in_slack(self) -> None:

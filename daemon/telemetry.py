@@ -39,6 +39,9 @@ class Telemetry(BaseModel):
     understeer_gradient: float = Field(description="learned K_us (rad per m/s^2)")
     understeer_variance: float = Field(description="its variance")
     understeer_source: Literal["learned", "config"]
+    steer_per_yaw_accel: float = Field(description="learned J = I_z / L (1/C_af + 1/C_ar) (s^2): with K_us, both "
+                                                   "axles' stiffness")
+    steer_per_yaw_accel_variance: float = Field(description="its variance (s^4)")
     error_filter_rejected: int = Field(ge=0, description="measurements the error filter's gate refused")
     front_wheel_angle_limit: float = Field(description="the rollover bound this cycle (rad)")
     speed: float = Field(description="measured speed (m/s)")
@@ -87,6 +90,7 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "mass_used": _finite(tracker.mass_used_kg), "mass_source": tracker.mass_source,
         "understeer_gradient": _finite(us.k_us), "understeer_variance": _finite(us.variance),
         "understeer_source": tracker.understeer_source,
+        "steer_per_yaw_accel": _finite(us.j_s2), "steer_per_yaw_accel_variance": _finite(us.variance_j),
         "error_filter_rejected": tracker.error_filter.rejected if tracker.error_filter else 0,
         "front_wheel_angle_limit": _finite(d.front_wheel_angle_limit if d else None),
         "speed": _finite(state.speed_mps if state else None),

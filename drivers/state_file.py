@@ -1,4 +1,4 @@
-"""Persisted learned state (the mass estimate, the learned understeer gradient, their variances),
+"""Persisted learned state (the mass estimate, the learned understeer gradient and yaw term, their variances),
 openpilot-paramsd style.
 
 Written atomically (temp file in the same directory, fsync, rename, fsync of the
@@ -42,6 +42,7 @@ def write_atomic(path: Path, payload: bytes) -> None:
 
 
 MAX_UNDERSTEER_RADPMPS2 = 0.1        # |K_us| beyond this is no vehicle's (rad per m/s^2)
+MAX_STEER_PER_YAW_ACCEL_S2 = 1.0     # J = I_z / L (1/C_af + 1/C_ar) beyond this is no vehicle's (s^2)
 
 
 def remove_stale_temporaries(path: Path) -> int:
@@ -63,13 +64,17 @@ def remove_stale_temporaries(path: Path) -> int:
 
 
 def state_record(vehicle_id: str, mass_kg: float, variance_kg2: float, updates: int,
-                 understeer: tuple[float, float] | None = None) -> dict:
-    """The file's record; ``understeer`` = (K_us rad per m/s^2, its variance), optional
-    (a file without it restores the mass alone, the gradient starts from the config)."""
+                 understeer: tuple[float, float] | None = None,
+                 yaw_term: tuple[float, float] | None = None) -> dict:
+    """The file's record; ``understeer`` = (K_us rad per m/s^2, its variance) and ``yaw_term``
+    = (J s^2, its variance), optional (a file without them restores the mass alone, or the
+    mass and K_us; the rest starts from the config)."""
     rec = {"schema": SCHEMA, "vehicle_id": vehicle_id, "mass_kg": mass_kg, "mass_variance_kg2": variance_kg2,
            "updates": updates, "saved_unix_s": time.time()}
     if understeer is not None:
         rec["understeer_gradient_radpmps2"], rec["understeer_variance"] = understeer
+    if yaw_term is not None:
+        rec["steer_per_yaw_accel_s2"], rec["steer_per_yaw_accel_variance"] = yaw_term
     return rec
 
 
@@ -107,6 +112,12 @@ def load_state(path: str | Path, vehicle) -> tuple[dict | None, str]:
             return None, "non-finite or missing values (understeer)"
         if abs(k_us) > MAX_UNDERSTEER_RADPMPS2 or k_var < 0:
             return None, f"implausible values (understeer gradient {k_us}, variance {k_var})"
+    if "steer_per_yaw_accel_s2" in rec or "steer_per_yaw_accel_variance" in rec:
+        j, j_var = rec.get("steer_per_yaw_accel_s2"), rec.get("steer_per_yaw_accel_variance")
+        if not (_number(j) and _number(j_var)):
+            return None, "non-finite or missing values (yaw term)"
+        if not 0.0 < j <= MAX_STEER_PER_YAW_ACCEL_S2 or j_var < 0:
+            return None, f"implausible values (steer per yaw acceleration {j}, variance {j_var})"
     return rec, "ok"
 
 

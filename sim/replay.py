@@ -5,7 +5,7 @@ Any log python-can reads (candump -l, ASC, BLF, TRC; MF4 with the ``replay`` ext
 asammdf). The log's own DBC decodes it and a signal map (``sim/signal_map.py``,
 shipped ones in ``config/maps/``) turns its signals into our ChassisState. Every 10 ms
 of log time with all mapped fields fresh, the state goes to ``PathTracker.observe``:
-the mass estimator and the understeer learner, with the daemon's gating.
+the mass estimator and the tyre learner (understeer gradient, yaw term), with the daemon's gating.
 
 What a log cannot say is reported, not guessed: a field the map leaves out, the
 reason a frame was dropped, whether the estimate became confident. ``engaged`` is
@@ -59,6 +59,8 @@ class ReplayResult:
     understeer_variance: float = math.nan
     understeer_confident: bool = False
     understeer_updates: int = 0
+    steer_per_yaw_accel_s2: float = math.nan        # the tyre learner's J (s^2), with K_us both axles' stiffness
+    steer_per_yaw_accel_variance: float = math.nan
     engaged: bool = False
     engaged_reason: str = ""
     unmapped: list = field(default_factory=list)
@@ -206,6 +208,7 @@ def replay(log: str, map_name: str, dbc_path: str | None, config: Config | None 
     res.mass_estimate_kg, res.mass_variance_kg2, res.mass_confident = est.mass_kg, est.variance_kg2, est.confident
     res.understeer_gradient, res.understeer_variance = us.k_us, us.variance
     res.understeer_confident, res.understeer_updates = us.confident, us.updates
+    res.steer_per_yaw_accel_s2, res.steer_per_yaw_accel_variance = us.j_s2, us.variance_j
     missing_needed = [f for f in ESTIMATOR_FIELDS if f in smap.unmapped]
     if missing_needed:
         res.notes.append(f"the map gives no {', '.join(missing_needed)}: the mass cannot be estimated")
@@ -402,7 +405,7 @@ def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
     ax[0].set_title(f"{Path(res.log).name} with map {res.map}: {res.estimator_updates} updates, "
                     f"{'confident' if res.mass_confident else 'not confident'}")
     ax[1].set_ylabel("K_us (mrad per m/s^2)")
-    ax[1].set_title("understeer gradient" + ("" if res.understeer_updates else " (no steady cornering in the log)"))
+    ax[1].set_title("understeer gradient" + ("" if res.understeer_updates else " (no cornering in the log)"))
     ax[1].set_xlabel("log time (s)")
     reasons = dict(res.rejected)
     if reasons:

@@ -9,14 +9,18 @@ Cases: straight road at 20, 29 and 32 m/s with +1000 kg (sustained oscillation, 
 lateral error, steering-wheel rate rms), the ISO 3888-1 lane change at 50 km/h on mu 0.5
 and the 20 km/h roundabout at every load; for the estimators: the mass run (final error,
 time to 2 %), the roundabout at constant speed (mass drift while unexcited) and 60 s of
-mixed driving (the learned understeer gradient against the plant's linear value).
+mixed driving at every load (the learned understeer gradient against the plant's linear value).
+
+The lane change runs twice: cold (the tyre learner at the config's prior, the vehicle's
+first drive) and warm (the learner restored from the end of the mixed drive on the same
+plant and load, as the daemon restores its state file: a vehicle that has driven before).
 """
 
 from __future__ import annotations
 
 import math
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -38,6 +42,8 @@ TARGETS = {
     "straight_steering_rate_rms_box": 1.5,
     "dlc_max_lateral_error_m_nominal": 0.035,
     "dlc_max_lateral_error_m_box": 0.07,
+    "dlc_warm_max_lateral_error_m_nominal": 0.035,
+    "dlc_warm_max_lateral_error_m_box": 0.07,
     "roundabout_max_lateral_error_m_box": 0.10,
     "mass_drift_pct_unexcited": 1.0,
     "mass_final_error_pct": 0.5,
@@ -57,6 +63,8 @@ class Case:
     load_kg: float
     seed: int = 0
     speed_mps: float | None = None
+    warm: bool = False           # dlc: the tyre learner restored from the mixed drive on this plant and load
+    learned_tyres: tuple | None = None   # filled in by run_matrix from that drive
 
     @property
     def nominal(self) -> bool:
@@ -68,7 +76,8 @@ class Case:
                           speed_kmh=None if self.speed_mps is None else self.speed_mps * 3.6,
                           plant_scale={"front_stiffness": self.front, "rear_stiffness": self.rear},
                           sensors=SENSORS, constant_speed=self.kind == "drift",
-                          outlier_probability=0.05 if self.kind == "drift" else 0.01)
+                          outlier_probability=0.05 if self.kind == "drift" else 0.01,
+                          learned_tyres=self.learned_tyres)
 
 
 def cases(controllers=CONTROLLERS, plants=PLANTS, loads=LOADS_KG, speeds=STRAIGHT_SPEEDS_MPS,
@@ -82,11 +91,13 @@ def cases(controllers=CONTROLLERS, plants=PLANTS, loads=LOADS_KG, speeds=STRAIGH
                 out += [Case("straight", c, f, r, 1000.0, seed, v) for v in speeds]
                 for load in loads:
                     out += [Case("dlc", c, f, r, load, seed), Case("roundabout", c, f, r, load, seed)]
+                    if estimators:
+                        out.append(Case("dlc", c, f, r, load, seed, warm=True))
     if estimators:
         for f, r in plants:
-            out.append(Case("understeer", "mffrls-mpc", f, r, 0.0))
             for load in loads:
-                out += [Case("mass", "mffrls-mpc", f, r, load), Case("drift", "mffrls-mpc", f, r, load)]
+                out += [Case("mass", "mffrls-mpc", f, r, load), Case("drift", "mffrls-mpc", f, r, load),
+                        Case("understeer", "mffrls-mpc", f, r, load)]
     return out
 
 
@@ -95,7 +106,7 @@ def run_case(case: Case) -> dict:
     res = run(case.options())
     m, tr = res.metrics, res.traces
     row = {"kind": case.kind, "controller": case.controller, "front": case.front, "rear": case.rear,
-           "load_kg": case.load_kg, "seed": case.seed, "speed_mps": case.speed_mps,
+           "load_kg": case.load_kg, "seed": case.seed, "speed_mps": case.speed_mps, "warm": case.warm,
            "max_lateral_error_m": m["max_lateral_error_m"], "rms_lateral_error_m": m["rms_lateral_error_m"],
            "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
            "oscillation": bool(m["oscillation"]), "mass_error_pct": m["mass_error_pct"],
@@ -108,6 +119,7 @@ def run_case(case: Case) -> dict:
         row["understeer_plant"] = m["plant_understeer_gradient"]
         row["understeer_error_mradpmps2"] = 1e3 * abs(m["understeer_gradient"] - m["plant_understeer_gradient"])
         row["understeer_confident"] = bool(tr["k_us_learned"][-1])
+        row["learned_tyres"] = list(res.learned_tyres)
     return row
 
 
@@ -120,6 +132,25 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
             bar = tqdm(total=len(case_list), unit="run", desc="robustness")
         except ImportError:            # the [sim] extra brings tqdm; without it, no bar
             bar = None
+    # first everything that needs no earlier drive, then the warm lane changes with the tyre
+    # learner's state from the mixed drive on their plant and load (run for them if not listed)
+    first = [c for c in case_list if not c.warm]
+    keys = {(c.front, c.rear, c.load_kg) for c in case_list if c.warm}
+    listed = {(c.front, c.rear, c.load_kg) for c in first if c.kind == "understeer"}
+    extra = [Case("understeer", "mffrls-mpc", f, r, load) for f, r, load in sorted(keys - listed)]
+    if bar and extra:
+        bar.total += len(extra)
+    rows = _run_all(first + extra, workers, bar)
+    learned = {(r["front"], r["rear"], r["load_kg"]): tuple(r["learned_tyres"]) for r in rows if r["kind"] == "understeer"}
+    rows = rows[:len(first)]
+    warm = [replace(c, learned_tyres=learned[(c.front, c.rear, c.load_kg)]) for c in case_list if c.warm]
+    rows += _run_all(warm, workers, bar)
+    if bar:
+        bar.close()
+    return rows
+
+
+def _run_all(case_list: list[Case], workers: int, bar) -> list[dict]:
     rows = []
     if workers <= 1:
         for c in case_list:
@@ -132,8 +163,6 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
                 rows.append(row)
                 if bar:
                     bar.update()
-    if bar:
-        bar.close()
     return rows
 
 
@@ -155,8 +184,11 @@ def summarize(rows: list[dict]) -> dict:
             "straight_steering_rate_rms_nominal": _worst(nom, "steering_rate_rms", kind="straight"),
             "straight_steering_rate_rms_box": _worst(mine, "steering_rate_rms", kind="straight"),
             "straight_steering_cmd_rate_rms_nominal": _worst(nom, "steering_cmd_rate_rms", kind="straight"),
-            "dlc_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="dlc", load_kg=1000.0),
-            "dlc_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="dlc"),
+            "dlc_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="dlc", load_kg=1000.0, warm=False),
+            "dlc_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="dlc", warm=False),
+            "dlc_warm_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="dlc", load_kg=1000.0,
+                                                           warm=True),
+            "dlc_warm_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="dlc", warm=True),
             "roundabout_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="roundabout"),
             "roundabout_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="roundabout"),
             "solver_fallbacks": sum(r["solver_fallbacks"] for r in mine),
@@ -180,6 +212,7 @@ def _targets_met(summary: dict) -> dict:
     for c, s in summary["controllers"].items():
         for key in ("straight_oscillations", "straight_max_lateral_error_m", "straight_steering_rate_rms_nominal",
                     "straight_steering_rate_rms_box", "dlc_max_lateral_error_m_nominal", "dlc_max_lateral_error_m_box",
+                    "dlc_warm_max_lateral_error_m_nominal", "dlc_warm_max_lateral_error_m_box",
                     "roundabout_max_lateral_error_m_box"):
             if s.get(key) is not None:
                 met[f"{c}:{key}"] = s[key] <= TARGETS[key]
@@ -187,9 +220,10 @@ def _targets_met(summary: dict) -> dict:
     for key in ("mass_drift_pct_unexcited", "mass_final_error_pct", "mass_converged_s", "understeer_error_mradpmps2"):
         if key in est:
             met[key] = est[key] is not None and est[key] <= TARGETS[key]
-    nom = {c: s.get("dlc_max_lateral_error_m_nominal") for c, s in summary["controllers"].items()}
-    if all(nom.get(c) is not None for c in CONTROLLERS):
-        met["dlc_order_mffrls-mpc<=mpc<=lqr"] = nom["mffrls-mpc"] <= nom["mpc"] <= nom["lqr"]
+    for which in ("dlc", "dlc_warm"):
+        nom = {c: s.get(f"{which}_max_lateral_error_m_nominal") for c, s in summary["controllers"].items()}
+        if all(nom.get(c) is not None for c in CONTROLLERS):
+            met[f"{which}_order_mffrls-mpc<=mpc<=lqr"] = nom["mffrls-mpc"] <= nom["mpc"] <= nom["lqr"]
     return met
 
 
@@ -214,8 +248,10 @@ def markdown_table(summary: dict) -> str:
         ("straight_steering_rate_rms_nominal", "straight: steering-wheel rate rms, rad/s (nominal)"),
         ("straight_steering_rate_rms_box", "straight: steering-wheel rate rms, rad/s (box)"),
         ("straight_steering_cmd_rate_rms_nominal", "straight: command rate rms, rad/s (nominal)"),
-        ("dlc_max_lateral_error_m_nominal", "lane change 50 km/h, mu 0.5, +1000 kg: max error, m (nominal)"),
-        ("dlc_max_lateral_error_m_box", "lane change: max error, m (box, 0/500/1000 kg)"),
+        ("dlc_max_lateral_error_m_nominal", "lane change 50 km/h, mu 0.5, +1000 kg, cold: max error, m (nominal)"),
+        ("dlc_max_lateral_error_m_box", "lane change, cold: max error, m (box, 0/500/1000 kg)"),
+        ("dlc_warm_max_lateral_error_m_nominal", "lane change, warm (tyres learned before): max error, m (nominal)"),
+        ("dlc_warm_max_lateral_error_m_box", "lane change, warm: max error, m (box, 0/500/1000 kg)"),
         ("roundabout_max_lateral_error_m_nominal", "roundabout 20 km/h: max error, m (nominal)"),
         ("roundabout_max_lateral_error_m_box", "roundabout: max error, m (box)"),
         ("solver_fallbacks", "solver fallbacks"),
@@ -231,7 +267,7 @@ def markdown_table(summary: dict) -> str:
         for key, label in (("mass_drift_pct_unexcited", "mass drift while unexcited (roundabout at constant speed, 5 % outliers), %"),
                            ("mass_final_error_pct", "mass run: final error, %"),
                            ("mass_converged_s", "mass run: within 2 % after, s of excitation"),
-                           ("understeer_error_mradpmps2", "learned K_us after 60 s mixed driving: error, mrad/(m/s^2)"),
+                           ("understeer_error_mradpmps2", "learned K_us after 60 s mixed driving (every load): error, mrad/(m/s^2)"),
                            ("understeer_unconfident", "learner not confident after 60 s (plants)")):
             if key in est:
                 lines.append(f"| {label} | {'<= ' + str(TARGETS[key]) if key in TARGETS else '0'} | {_fmt(est[key])} |")

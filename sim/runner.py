@@ -42,6 +42,8 @@ class RunOptions:
     sensors: str = "rtk"               # sensor profile, see sim.sensors.SENSOR_PROFILES
     constant_speed: bool = False       # start at the target speed (no acceleration phase)
     record: str | None = None          # FILE.mcap: the run in the recorder's layout, truth included
+    learned_tyres: tuple | None = None  # (K_us, its variance, J, its variance) restored before the run, as the
+    #                                    daemon restores its state file (RunResult.learned_tyres of an earlier drive)
 
 
 @dataclass
@@ -49,6 +51,7 @@ class RunResult:
     metrics: dict
     traces: dict
     scenario: Scenario
+    learned_tyres: tuple = ()          # the tyre learner at the end: (K_us, its variance, J, its variance)
 
 
 def _config(base: Config, opts: RunOptions) -> Config:
@@ -160,6 +163,11 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     path = sc.path
     tracker = PathTracker(tracker_params(cfg))
     tracker.set_path(path)
+    if opts.learned_tyres:
+        k_us, var, j, var_j = opts.learned_tyres
+        est = cfg.estimator
+        tracker.understeer.restore(k_us, var, est.understeer_restore_std_radpmps2 ** 2, j, var_j,
+                                   est.steer_per_yaw_accel_restore_std_s2 ** 2)
 
     n = int(round(sc.duration_s / period))
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
@@ -234,4 +242,5 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     }
     if not math.isfinite(metrics["max_lateral_error_m"]):
         raise ArithmeticError("simulation produced a non-finite lateral error")
-    return RunResult(metrics, tr, sc)
+    us = tracker.understeer
+    return RunResult(metrics, tr, sc, (us.k_us, us.variance, us.j_s2, us.variance_j))

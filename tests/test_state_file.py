@@ -107,6 +107,18 @@ def test_understeer_gradient_round_trips_and_is_checked(tmp_path):
     assert why == "ok" and "understeer_gradient_radpmps2" not in rec
 
 
+def test_yaw_term_round_trips_and_is_checked(tmp_path):
+    f = tmp_path / "state.json"
+    f.write_text(json.dumps(state_record("ev18", 4000.0, 10.0, 5, (0.0021, 1e-8), (0.0104, 2e-6))))
+    rec, why = load_state(f, VEH)
+    assert why == "ok" and rec["steer_per_yaw_accel_s2"] == 0.0104 and rec["steer_per_yaw_accel_variance"] == 2e-6
+    for j, var, reason in ((float("nan"), 1e-6, "non-finite"), (0.0, 1e-6, "implausible"), (-0.01, 1e-6, "implausible"),
+                           (5.0, 1e-6, "implausible"), (0.01, -1.0, "implausible"), (0.01, None, "non-finite")):
+        f.write_text(json.dumps(state_record("ev18", 4000.0, 10.0, 5, (0.0021, 1e-8), (j, var))))
+        rec, why = load_state(f, VEH)
+        assert rec is None and why.startswith(reason), (j, var, why)
+
+
 @pytest.mark.parametrize("kind", ["fifo", "device"])
 def test_state_file_that_is_not_a_regular_file_falls_back_at_once(tmp_path, kind):
     if kind == "fifo":

@@ -216,3 +216,32 @@ def test_the_models_stiffness_factors_reach_the_controller_and_not_the_limiter_o
     assert tr.model.params is tr.params
     physical = LateralParams.from_vehicle(v)
     assert tr.limiter.params == physical and tr.gate._params == physical
+
+
+def test_the_mpcs_model_takes_the_learned_tyres_and_lqr_keeps_the_config():
+    k_us, j = 0.006, 0.0105                       # a soft front axle, learned
+    models = {}
+    for controller in ("mffrls-mpc", "mpc", "lqr"):
+        cfg = config_from_dict({"control": {"controller": controller, "nominal_mass_kg": 3030.0},
+                                "estimator": {"restore_variance_kg2": 100.0}}, environ={})
+        t = PathTracker(tracker_params(cfg))
+        t.estimator.restore(4030.0, 100.0)
+        assert t.understeer_source == "config" and t.model_params(t.mass_used_kg) is t.params
+        t.understeer.restore(k_us, 1e-10, 1e-10, j, 1e-8, 1e-8)
+        p = t.model_params(t.mass_used_kg)
+        if controller == "lqr":                   # the paper's fixed baseline
+            assert t.understeer_source == "config" and p is t.params
+            continue
+        assert t.understeer_source == "learned"
+        f = cfg.mpc.model_front_stiffness_factor
+        assert f == cfg.mpc.model_rear_stiffness_factor
+        # the model's tyres are the learned ones times the model factor: K_us and J both / f
+        assert p.understeer_gradient(t.mass_used_kg) == pytest.approx(k_us / f, rel=1e-9)
+        assert p.steer_per_yaw_accel_s2() == pytest.approx(j / f, rel=1e-9)
+        models[controller] = (p, t.mass_used_kg)
+    # MFFRLS+MPC at the estimate (4030 kg) and MPC at the nominal mass: the same C/m and C/I_z
+    (p1, m1), (p2, m2) = models["mffrls-mpc"], models["mpc"]
+    assert (m1, m2) == (4030.0, 3030.0)
+    for a, b in ((p1.caf_npr / m1, p2.caf_npr / m2), (p1.car_npr / m1, p2.car_npr / m2),
+                 (p1.caf_npr / p1.yaw_inertia_kgm2, p2.caf_npr / p2.yaw_inertia_kgm2)):
+        assert a == pytest.approx(b, rel=1e-9)

@@ -55,14 +55,31 @@ class LateralParams:
         v2 = max(speed_mps, 0.1) ** 2
         return max(self.wheelbase_m + self.understeer_gradient(mass_kg) * v2, 0.1 * self.wheelbase_m)
 
-    def with_understeer(self, k_us: float, mass_kg: float, max_factor: float = 3.0) -> "LateralParams":
-        """These parameters with the rear axle stiffness that gives ``k_us`` at ``mass_kg``:
-        Car = l_f / (l_r / Caf - K_us L / m), kept within [1/max_factor, max_factor] of its value."""
-        lo, hi = self.car_npr / max_factor, self.car_npr * max_factor
-        denom = self.lr_m / self.caf_npr - k_us * self.wheelbase_m / mass_kg
-        car = self.lf_m / denom if denom > self.lf_m / hi else hi
-        return LateralParams(self.yaw_inertia_kgm2, self.lf_m, self.lr_m, self.caf_npr, min(max(car, lo), hi))
+    def with_yaw_inertia_for_mass(self, mass_ratio: float) -> "LateralParams":
+        """These parameters with the yaw inertia times ``mass_ratio`` (mass in use over the
+        nominal): a payload spread like the vehicle's own mass keeps m / I_z."""
+        if mass_ratio == 1.0:
+            return self
+        return LateralParams(self.yaw_inertia_kgm2 * mass_ratio, self.lf_m, self.lr_m, self.caf_npr, self.car_npr)
 
+    def steer_per_yaw_accel_s2(self) -> float:
+        """J = I_z / L (1 / C_af + 1 / C_ar) (s^2): the steer angle per yaw acceleration of the
+        single-track model (delta - L r / V = K_us a_y + J r', daemon/core/understeer.py)."""
+        return self.yaw_inertia_kgm2 / self.wheelbase_m * (1.0 / self.caf_npr + 1.0 / self.car_npr)
+
+    def with_learned_tyres(self, k_us: float, j_s2: float, mass_kg: float, max_factor: float = 3.0) -> "LateralParams":
+        """These parameters with the axle stiffnesses that give ``k_us`` (rad per m/s^2) at
+        ``mass_kg`` and ``j_s2`` (s^2) at this yaw inertia:
+        1/C_af = (D + l_f S) / L, 1/C_ar = (l_r S - D) / L with D = K_us L / m, S = J L / I_z;
+        each within [1/max_factor, max_factor] of its value here."""
+        L = self.wheelbase_m
+        d, s = k_us * L / mass_kg, j_s2 * L / self.yaw_inertia_kgm2
+
+        def axle(inverse: float, base: float) -> float:
+            lo, hi = base / max_factor, base * max_factor
+            return hi if inverse <= 1.0 / hi else max(1.0 / inverse, lo)
+        return LateralParams(self.yaw_inertia_kgm2, self.lf_m, self.lr_m,
+                             axle((d + self.lf_m * s) / L, self.caf_npr), axle((self.lr_m * s - d) / L, self.car_npr))
 
 def steady_state_lateral_velocity(p: LateralParams, mass_kg: float, speed_mps: float,
                                   yaw_rate_radps: float) -> float:

@@ -109,13 +109,17 @@ class EstimatorParams:
     understeer_min_speed_mps: float
     understeer_min_lat_accel_mps2: float
     understeer_max_lat_accel_mps2: float
-    understeer_max_steering_wheel_rate_radps: float
-    understeer_steady_samples: int
+    understeer_min_yaw_accel_radps2: float
+    understeer_settle_samples: int
+    understeer_filter_hz: float
     understeer_range_radpmps2: float
     understeer_residual_std_rad: float
     understeer_initial_std_radpmps2: float
     understeer_confident_std_radpmps2: float
     understeer_restore_std_radpmps2: float
+    steer_per_yaw_accel_initial_std_s2: float
+    steer_per_yaw_accel_confident_std_s2: float
+    steer_per_yaw_accel_restore_std_s2: float
 
 
 @dataclass(frozen=True, slots=True)

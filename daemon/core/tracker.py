@@ -59,6 +59,7 @@ class PathTracker:
         v = cfg.vehicle
         self.period_s = cfg.control.period_s
         vehicle_params = LateralParams.from_vehicle(v)          # the vehicle's own (limiter, gate)
+        self.vehicle_params = vehicle_params
         self.params = controller_model_params(cfg.mpc, vehicle_params)
         self.model = ErrorModel(self.params, self.period_s)
         self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
@@ -68,9 +69,13 @@ class PathTracker:
         else:
             self.controller = MpcController(cfg.mpc, probe)
         self.uses_estimate = cfg.control.controller == "mffrls-mpc"
+        # the learned tyres go to the MPCs; LQR, the paper's fixed baseline, keeps the config's (its gain on
+        # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, README "Robustness")
+        self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller != "lqr"
         self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
-        self.understeer = UndersteerEstimator(cfg.estimator, self.params.understeer_gradient(cfg.control.nominal_mass_kg),
-                                              self.params.wheelbase_m, v.steering_ratio, self.period_s)
+        self.understeer = UndersteerEstimator(cfg.estimator, vehicle_params.understeer_gradient(cfg.control.nominal_mass_kg),
+                                              vehicle_params.steer_per_yaw_accel_s2(), vehicle_params.wheelbase_m,
+                                              v.steering_ratio, self.period_s)
         st = cfg.steering
         self.compensator = SteerCompensator(st.compensator_kp, st.compensator_kd, st.compensation_max_rad)
         self.limiter = RolloverLimiter(v, vehicle_params, cfg.limiter.ltr_max)
@@ -112,7 +117,7 @@ class PathTracker:
         self.controller.reset()
 
     def observe(self, state: ChassisState) -> bool:
-        """Feed the mass estimator and the understeer learner (every cycle, in control or not).
+        """Feed the mass estimator and the tyre learner (every cycle, in control or not).
         True if the mass estimate updated."""
         if self.cfg.estimator.learn_understeer:
             self.understeer.update(state)
@@ -129,8 +134,8 @@ class PathTracker:
 
     @property
     def understeer_learned(self) -> bool:
-        """True when the model is built with the learned understeer gradient."""
-        return self.cfg.estimator.learn_understeer and self.understeer.confident
+        """True when the model is built with the learned tyres (an MPC, K_us and J confident)."""
+        return self.uses_learned_tyres and self.understeer.confident
 
     @property
     def mass_source(self) -> str:
@@ -139,13 +144,16 @@ class PathTracker:
 
     @property
     def understeer_source(self) -> str:
-        """Which understeer gradient the model uses: ``learned`` or ``config``."""
+        """Which tyres the model uses: ``learned`` (K_us and J) or ``config``."""
         return "learned" if self.understeer_learned else "config"
 
     def model_params(self, mass_kg: float) -> LateralParams:
-        """The lateral parameters of this cycle's model: the config's, or with the learned K_us."""
+        """The lateral parameters of this cycle's model: the config's tyres, or the learned ones
+        (both axles' stiffness from K_us and J at this mass), times the model's stiffness factors."""
         if self.understeer_learned:
-            return self.params.with_understeer(self.understeer.k_us, mass_kg)
+            us = self.understeer
+            base = self.vehicle_params.with_yaw_inertia_for_mass(mass_kg / self.cfg.control.nominal_mass_kg)
+            return controller_model_params(self.cfg.mpc, base.with_learned_tyres(us.k_us, us.j_s2, mass_kg))
         return self.params
 
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:

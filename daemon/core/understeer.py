@@ -1,57 +1,124 @@
-"""Online understeer gradient from steady cornering (beyond the paper; openpilot's paramsd learns
-a stiffness factor, the steer ratio and an angle offset the same way).
+"""Online tyre learner: the understeer gradient and the yaw response, from cornering and its
+transients (beyond the paper; openpilot's paramsd learns a stiffness factor, the steer ratio
+and an angle offset the same way).
 
-In steady cornering the single-track model gives (docs/design.md §7)
+The single-track model with linear tyres gives, eliminating the unmeasured v_y from the
+two axles' slip angles (docs/design.md §6):
 
-    delta - L r / V = K_us a_y + delta_0
+    delta - L r / V = K_us a_y + J r' + delta_0
 
-delta the measured front-wheel angle (steering-wheel angle / i_s), r the yaw rate, V the
-speed, a_y the lateral acceleration, delta_0 an angle offset (sensor zero, alignment).
-Recursive least squares on theta = [K_us (rad per m/s^2), delta_0 (rad)] with forgetting,
-fed only with steady samples: speed at least ``understeer_min_speed_mps``, |a_y| within
-``understeer_min_lat_accel_mps2`` (below it the accelerometer's noise is the regressor: a
-straight road would drag K_us to 0 and look confident) .. ``understeer_max_lat_accel_mps2``
-(linear tyres); the offset is told apart from K_us by left and right turns and by
-different a_y, |a_x| at most 1 m/s^2, all of it for
-``understeer_steady_samples`` samples in a row, over which the steering wheel has moved
-at a mean rate below ``understeer_max_steering_wheel_rate_radps`` (the mean over the
-window, not the sample's rate: an actuator's jitter is not a transient). P is bounded by its prior (no wind-up),
-K_us is clamped to the config's value +- ``understeer_range_radpmps2``, a non-finite
-state resets to the prior. Variance = residual_std^2 * P[0, 0].
+delta the measured front-wheel angle (steering-wheel angle / i_s), r the yaw rate, r' its
+derivative, V the speed, a_y the lateral acceleration, delta_0 an angle offset (sensor
+zero, alignment, the accelerometer's bias times K_us), and
+
+    K_us = m / L (l_r / C_af - l_f / C_ar)      (rad per m/s^2; understeer positive)
+    J    = I_z / L (1 / C_af + 1 / C_ar)        (s^2; steer angle per yaw acceleration)
+
+K_us alone (steady cornering) cannot tell a soft front from a stiff rear; with J both
+axles' stiffness follow (:meth:`LateralParams.with_learned_tyres`). Transients are data
+now, not a disturbance, so no steadiness window is needed.
+
+Each signal (delta - L r / V, a_y, r) runs through the same second-order Butterworth
+low-pass at ``understeer_filter_hz`` (noise; the same filter keeps the linear relation),
+r' is the central difference of the filtered r. Recursive least squares on
+theta = [K_us, J, delta_0] with forgetting, fed with samples at speed at least
+``understeer_min_speed_mps``, |a_y| at most ``understeer_max_lat_accel_mps2`` (linear
+tyres), |a_x| at most 1 m/s^2, after ``understeer_settle_samples`` such samples in a row
+(the filters settle), and excited: |a_y| at least ``understeer_min_lat_accel_mps2`` or
+|r'| at least ``understeer_min_yaw_accel_radps2`` (below both the sensors' noise is the
+regressor: a straight road would drag theta towards 0 and look confident). P is bounded
+by its prior (no wind-up); what the model gets is clamped (K_us to the prior +-
+``understeer_range_radpmps2``, J to [1/3, 3] x its prior), not the RLS state (a clamped
+state would push its error into the other parameters); a non-finite state resets to the prior.
+Variances = residual_std^2 * P[i, i].
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 
 from .params import EstimatorParams
 from .types import ChassisState
 
-MAX_LONG_ACCEL_MPS2 = 1.0        # steady means little longitudinal acceleration too
+MAX_LONG_ACCEL_MPS2 = 1.0        # little longitudinal acceleration (no load transfer, no drive slip)
+J_RANGE = 3.0                    # J within [prior / J_RANGE, prior * J_RANGE]
+OFFSET_PRIOR_STD_RAD = 0.02
+
+
+def butterworth2(cutoff_hz: float, period_s: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of the second-order Butterworth low-pass, bilinear transform with
+    the cut-off pre-warped (what ``scipy.signal.butter(2, f / (fs / 2))`` gives)."""
+    k = math.tan(math.pi * cutoff_hz * period_s)
+    norm = 1.0 / (1.0 + math.sqrt(2.0) * k + k * k)
+    b0 = k * k * norm
+    return b0, 2.0 * b0, b0, 2.0 * (k * k - 1.0) * norm, (1.0 - math.sqrt(2.0) * k + k * k) * norm
+
+
+class _LowPass:
+    """The biquad of :func:`butterworth2`, started at rest on its first input."""
+
+    __slots__ = ("c", "x1", "x2", "y1", "y2")
+
+    def __init__(self, coefficients):
+        self.c = coefficients
+        self.x1 = self.x2 = self.y1 = self.y2 = None
+
+    def __call__(self, x: float) -> float:
+        if self.x1 is None:
+            self.x1 = self.x2 = self.y1 = self.y2 = x
+        b0, b1, b2, a1, a2 = self.c
+        y = b0 * x + b1 * self.x1 + b2 * self.x2 - a1 * self.y1 - a2 * self.y2
+        self.x2, self.x1, self.y2, self.y1 = self.x1, x, self.y1, y
+        return y
 
 
 class UndersteerEstimator:
-    """Learned K_us (rad per m/s^2) and its variance; ``update`` once per cycle."""
+    """Learned K_us (rad per m/s^2) and J (s^2) with their variances; ``update`` once per cycle."""
 
-    def __init__(self, cfg: EstimatorParams, prior_k_us: float, wheelbase_m: float, steering_ratio: float, period_s: float):
+    def __init__(self, cfg: EstimatorParams, prior_k_us: float, prior_j_s2: float, wheelbase_m: float,
+                 steering_ratio: float, period_s: float):
         self.cfg = cfg
         self.period_s = period_s
-        self._window: deque[float] = deque(maxlen=cfg.understeer_steady_samples + 1)   # steering-wheel angles
         self.prior = float(prior_k_us)
+        self.prior_j = float(prior_j_s2)
         self.wheelbase_m = wheelbase_m
         self.ratio = steering_ratio
+        self._coefficients = butterworth2(cfg.understeer_filter_hz, period_s)
         self._noise_var = cfg.understeer_residual_std_rad ** 2
-        self._p0 = cfg.understeer_initial_std_radpmps2 ** 2 / self._noise_var
-        self._p0_offset = (0.02) ** 2 / self._noise_var          # prior std of the angle offset: 0.02 rad
+        self._p0 = (cfg.understeer_initial_std_radpmps2 ** 2 / self._noise_var,
+                    cfg.steer_per_yaw_accel_initial_std_s2 ** 2 / self._noise_var,
+                    OFFSET_PRIOR_STD_RAD ** 2 / self._noise_var)
         self._confident_var = cfg.understeer_confident_std_radpmps2 ** 2
+        self._confident_var_j = cfg.steer_per_yaw_accel_confident_std_s2 ** 2
         self.updates = 0
         self.reset()
+        self._restart_filters()
 
     def reset(self) -> None:
-        self.k_us = self.prior
-        self.offset_rad = 0.0
-        self.p = [[self._p0, 0.0], [0.0, self._p0_offset]]
+        """Back to the prior (the filters keep running)."""
+        self._theta = [self.prior, self.prior_j, 0.0]          # K_us, J, delta_0: the RLS state, unclamped
+        self.p = [[self._p0[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
+
+    def _restart_filters(self) -> None:
+        self._filters = [_LowPass(self._coefficients) for _ in range(3)]   # y, a_y, r
+        self._run = 0                       # samples in a row within the gates
+        self._history: list[tuple[float, float, float]] = []   # the last two filtered (y, a_y, r)
+
+    @property
+    def k_us(self) -> float:
+        """Learned K_us (rad per m/s^2), within the prior +- ``understeer_range_radpmps2``."""
+        lim = self.cfg.understeer_range_radpmps2
+        return min(max(self._theta[0], self.prior - lim), self.prior + lim)
+
+    @property
+    def j_s2(self) -> float:
+        """Learned J (s^2), within [1/3, 3] x its prior."""
+        return min(max(self._theta[1], self.prior_j / J_RANGE), self.prior_j * J_RANGE)
+
+    @property
+    def offset_rad(self) -> float:
+        """Learned angle offset delta_0 (rad)."""
+        return self._theta[2]
 
     @property
     def variance(self) -> float:
@@ -59,59 +126,72 @@ class UndersteerEstimator:
         return self._noise_var * self.p[0][0]
 
     @property
-    def confident(self) -> bool:
-        return self.variance <= self._confident_var
+    def variance_j(self) -> float:
+        """Variance of J, s^4."""
+        return self._noise_var * self.p[1][1]
 
-    def restore(self, k_us: float, variance: float, floor: float) -> None:
-        """Start from a persisted value (clamped to the range, variance within [floor, prior])."""
+    @property
+    def confident(self) -> bool:
+        """Both K_us and J are known well enough for the model."""
+        return self.variance <= self._confident_var and self.variance_j <= self._confident_var_j
+
+    def restore(self, k_us: float, variance: float, floor: float, j_s2: float | None = None,
+                variance_j: float | None = None, floor_j: float = 0.0) -> None:
+        """Start from persisted values (clamped to the ranges, variances within [floor, prior]);
+        without J (an older state file) J keeps its prior."""
         lim = self.cfg.understeer_range_radpmps2
-        self.k_us = min(max(float(k_us), self.prior - lim), self.prior + lim)
-        var = min(max(float(variance), floor), self._p0 * self._noise_var)
-        self.p = [[var / self._noise_var, 0.0], [0.0, self._p0_offset]]
+        var = min(max(float(variance), floor), self._p0[0] * self._noise_var)
+        self.p = [[var / self._noise_var, 0.0, 0.0], [0.0, self._p0[1], 0.0], [0.0, 0.0, self._p0[2]]]
+        self._theta = [min(max(float(k_us), self.prior - lim), self.prior + lim), self.prior_j, 0.0]
+        if j_s2 is not None and variance_j is not None:
+            self._theta[1] = min(max(float(j_s2), self.prior_j / J_RANGE), self.prior_j * J_RANGE)
+            self.p[1][1] = min(max(float(variance_j), floor_j), self._p0[1] * self._noise_var) / self._noise_var
 
     def update(self, s: ChassisState) -> bool:
         """Feed one cycle; True when an RLS update was made."""
         c = self.cfg
-        values = (s.speed_mps, s.yaw_rate_radps, s.lat_accel_mps2, s.steering_wheel_angle_rad,
-                  s.steering_wheel_rate_radps, s.long_accel_mps2)
+        values = (s.speed_mps, s.yaw_rate_radps, s.lat_accel_mps2, s.steering_wheel_angle_rad, s.long_accel_mps2)
         if not all(math.isfinite(v) for v in values) or (
                 s.speed_mps < c.understeer_min_speed_mps
-                or not c.understeer_min_lat_accel_mps2 <= abs(s.lat_accel_mps2) <= c.understeer_max_lat_accel_mps2
+                or abs(s.lat_accel_mps2) > c.understeer_max_lat_accel_mps2
                 or abs(s.long_accel_mps2) > MAX_LONG_ACCEL_MPS2):
-            self._window.clear()
+            if self._run:
+                self._restart_filters()
             return False
-        window = self._window
-        window.append(s.steering_wheel_angle_rad)
-        if len(window) < window.maxlen:
+        fy, fa, fr = self._filters
+        y = fy(s.steering_wheel_angle_rad / self.ratio - self.wheelbase_m * s.yaw_rate_radps / s.speed_mps)
+        sample = (y, fa(s.lat_accel_mps2), fr(s.yaw_rate_radps))
+        self._run += 1
+        history = self._history
+        history.append(sample)
+        if len(history) < 3:
             return False
-        mean_rate = (window[-1] - window[0]) / ((window.maxlen - 1) * self.period_s)
-        if abs(mean_rate) > c.understeer_max_steering_wheel_rate_radps:
+        older, mid, _ = history
+        del history[0]
+        if self._run <= c.understeer_settle_samples:
             return False
-        y = s.steering_wheel_angle_rad / self.ratio - self.wheelbase_m * s.yaw_rate_radps / s.speed_mps
-        self._rls(y, s.lat_accel_mps2)
+        yaw_accel = (sample[2] - older[2]) / (2.0 * self.period_s)     # at the middle sample
+        if abs(mid[1]) < c.understeer_min_lat_accel_mps2 and abs(yaw_accel) < c.understeer_min_yaw_accel_radps2:
+            return False
+        self._rls(mid[0], (mid[1], yaw_accel, 1.0))
         return True
 
-    def _rls(self, y: float, a_y: float) -> None:
+    def _rls(self, y: float, phi: tuple[float, float, float]) -> None:
         lam = self.cfg.understeer_forgetting_factor
-        (p00, p01), (p10, p11) = self.p
-        pf0, pf1 = p00 * a_y + p01, p10 * a_y + p11                 # P phi, phi = [a_y, 1]
-        denom = lam + a_y * pf0 + pf1
-        k0, k1 = pf0 / denom, pf1 / denom
-        residual = y - (self.k_us * a_y + self.offset_rad)
-        k_us = self.k_us + k0 * residual
-        offset = self.offset_rad + k1 * residual
-        # P = (P - K phi' P) / lambda, phi' P = [pf0, pf1] (P symmetric)
-        n00, n01 = (p00 - k0 * pf0) / lam, (p01 - k0 * pf1) / lam
-        n11 = (p11 - k1 * pf1) / lam
-        if not all(math.isfinite(v) for v in (k_us, offset, n00, n01, n11)):
+        p = self.p
+        pf = [p[i][0] * phi[0] + p[i][1] * phi[1] + p[i][2] * phi[2] for i in range(3)]     # P phi
+        denom = lam + phi[0] * pf[0] + phi[1] * pf[1] + phi[2] * pf[2]
+        k = [v / denom for v in pf]
+        theta = self._theta
+        residual = y - (theta[0] * phi[0] + theta[1] * phi[1] + theta[2] * phi[2])
+        new = [theta[i] + k[i] * residual for i in range(3)]
+        # P = (P - K phi' P) / lambda, phi' P = pf' (P symmetric)
+        n = [[(p[i][j] - k[i] * pf[j]) / lam for j in range(3)] for i in range(3)]
+        if not all(math.isfinite(v) for v in new) or not all(math.isfinite(v) for row in n for v in row):
             self.reset()
             return
-        lim = self.cfg.understeer_range_radpmps2
-        self.k_us = min(max(k_us, self.prior - lim), self.prior + lim)
-        self.offset_rad = offset
-        # bounded by the prior (no wind-up while forgetting), kept positive semi-definite
-        s0, s1 = min(max(n00, 0.0), self._p0) / max(n00, 1e-300), min(max(n11, 0.0), self._p0_offset) / max(n11, 1e-300)
-        n00, n11 = n00 * s0, n11 * s1
-        n01 *= math.sqrt(s0 * s1)
-        self.p = [[n00, n01], [n01, n11]]
+        self._theta = new
+        # bounded by the prior (no wind-up while forgetting), kept symmetric positive semi-definite
+        scale = [math.sqrt(min(max(n[i][i], 0.0), self._p0[i]) / max(n[i][i], 1e-300)) for i in range(3)]
+        self.p = [[0.5 * (n[i][j] + n[j][i]) * scale[i] * scale[j] for j in range(3)] for i in range(3)]
         self.updates += 1
