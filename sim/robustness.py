@@ -33,6 +33,7 @@ STRAIGHT_SPEEDS_MPS = (20.0, 29.0, 32.0)
 NOMINAL = (1.0, 1.0)
 NOMINAL_SEEDS = 5
 SENSORS = "field"
+ORDER_TOLERANCE_M = 1e-6       # the ordering of the nominal lane change holds to a micrometre
 
 # targets of the matrix (issue 14); "box" = every plant and load, "nominal" = the config's plant
 TARGETS = {
@@ -223,7 +224,10 @@ def _targets_met(summary: dict) -> dict:
     for which in ("dlc", "dlc_warm"):
         nom = {c: s.get(f"{which}_max_lateral_error_m_nominal") for c, s in summary["controllers"].items()}
         if all(nom.get(c) is not None for c in CONTROLLERS):
-            met[f"{which}_order_mffrls-mpc<=mpc<=lqr"] = nom["mffrls-mpc"] <= nom["mpc"] <= nom["lqr"]
+            # within ORDER_TOLERANCE_M: with learned tyres the two MPCs build the same lateral model
+            # (C/m and C/I_z measured), so their figures agree but for the floating-point order
+            tol = ORDER_TOLERANCE_M
+            met[f"{which}_order_mffrls-mpc<=mpc<=lqr"] = nom["mffrls-mpc"] <= nom["mpc"] + tol <= nom["lqr"] + 2 * tol
     return met
 
 

@@ -73,3 +73,27 @@ def test_oscillation_detector_on_hand_made_signals():
     for k in range(1, t.size):
         wander[k] = 0.995 * wander[k - 1] + 0.1 * 0.03 * rng.standard_normal()
     assert np.abs(wander[-500:]).max() > 0.02 and not oscillation(t, wander + 0.01 * rng.standard_normal(t.size))
+
+
+def test_the_learned_tyres_are_the_plants_and_make_the_lane_change_warm():
+    """60 s of mixed driving on a soft-front plant (front x0.6, rear x1.0): the learned K_us and J,
+    turned into axle stiffnesses with the plant's own mass, inertia and geometry, give back the
+    plant's axle stiffnesses; and the nominal MPC's lane change with that state restored (warm)
+    beats the cold one and meets the box target."""
+    from pathtrackd.daemon.config import Config
+    from pathtrackd.daemon.core.model import LateralParams
+    from pathtrackd.sim.plant import axle_stiffness, plant_params
+    warm_up = rb.Case("understeer", "mffrls-mpc", 0.6, 1.0, 0.0)
+    [row] = rb.run_matrix([warm_up], workers=1)
+    k_us, _, j, _ = row["learned_tyres"]
+    pp = plant_params(Config().vehicle, warm_up.load_kg, 1.0, scale={"front_stiffness": 0.6, "rear_stiffness": 1.0})
+    true_front, true_rear = axle_stiffness(pp)
+    plant_geometry = LateralParams(pp.yaw_inertia_kgm2, pp.lf_m, pp.lr_m, true_front, true_rear)
+    learned = plant_geometry.with_learned_tyres(k_us, j, pp.mass_kg)
+    assert learned.caf_npr == pytest.approx(true_front, rel=0.08)
+    assert learned.car_npr == pytest.approx(true_rear, rel=0.08)
+    rows = rb.run_matrix([rb.Case("dlc", "mpc", 0.6, 1.0, 1000.0), rb.Case("dlc", "mpc", 0.6, 1.0, 1000.0, warm=True)],
+                         workers=2)
+    e_cold, e_warm = (next(r["max_lateral_error_m"] for r in rows if r["warm"] == w) for w in (False, True))
+    assert e_warm < 0.8 * e_cold
+    assert e_warm <= rb.TARGETS["dlc_warm_max_lateral_error_m_box"]

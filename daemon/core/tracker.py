@@ -72,6 +72,8 @@ class PathTracker:
         # the learned tyres go to the MPCs; LQR, the paper's fixed baseline, keeps the config's (its gain on
         # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, README "Robustness")
         self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller != "lqr"
+        self._learned_key: tuple | None = None          # (K_us, J, mass) of the cached learned model
+        self._learned_params = self.params
         self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
         self.understeer = UndersteerEstimator(cfg.estimator, vehicle_params.understeer_gradient(cfg.control.nominal_mass_kg),
                                               vehicle_params.steer_per_yaw_accel_s2(), vehicle_params.wheelbase_m,
@@ -152,8 +154,12 @@ class PathTracker:
         (both axles' stiffness from K_us and J at this mass), times the model's stiffness factors."""
         if self.understeer_learned:
             us = self.understeer
-            base = self.vehicle_params.with_yaw_inertia_for_mass(mass_kg / self.cfg.control.nominal_mass_kg)
-            return controller_model_params(self.cfg.mpc, base.with_learned_tyres(us.k_us, us.j_s2, mass_kg))
+            key = (us.k_us, us.j_s2, mass_kg)
+            if key != self._learned_key:           # rebuilt only when the learner or the mass moved
+                base = self.vehicle_params.with_yaw_inertia_for_mass(mass_kg / self.cfg.control.nominal_mass_kg)
+                self._learned_params = controller_model_params(self.cfg.mpc, base.with_learned_tyres(*key))
+                self._learned_key = key
+            return self._learned_params
         return self.params
 
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:

@@ -177,21 +177,31 @@ class UndersteerEstimator:
         return True
 
     def _rls(self, y: float, phi: tuple[float, float, float]) -> None:
+        # written out in scalars: a 3x3 RLS in nested Python lists costs ~20 us a sample
         lam = self.cfg.understeer_forgetting_factor
-        p = self.p
-        pf = [p[i][0] * phi[0] + p[i][1] * phi[1] + p[i][2] * phi[2] for i in range(3)]     # P phi
-        denom = lam + phi[0] * pf[0] + phi[1] * pf[1] + phi[2] * pf[2]
-        k = [v / denom for v in pf]
-        theta = self._theta
-        residual = y - (theta[0] * phi[0] + theta[1] * phi[1] + theta[2] * phi[2])
-        new = [theta[i] + k[i] * residual for i in range(3)]
-        # P = (P - K phi' P) / lambda, phi' P = pf' (P symmetric)
-        n = [[(p[i][j] - k[i] * pf[j]) / lam for j in range(3)] for i in range(3)]
-        if not all(math.isfinite(v) for v in new) or not all(math.isfinite(v) for row in n for v in row):
+        f0, f1, f2 = phi
+        (p00, p01, p02), (_, p11, p12), (_, _, p22) = self.p
+        g0 = p00 * f0 + p01 * f1 + p02 * f2                 # P phi
+        g1 = p01 * f0 + p11 * f1 + p12 * f2
+        g2 = p02 * f0 + p12 * f1 + p22 * f2
+        inv = 1.0 / (lam + f0 * g0 + f1 * g1 + f2 * g2)
+        k0, k1, k2 = g0 * inv, g1 * inv, g2 * inv
+        t0, t1, t2 = self._theta
+        residual = y - (t0 * f0 + t1 * f1 + t2 * f2)
+        new = [t0 + k0 * residual, t1 + k1 * residual, t2 + k2 * residual]
+        # P = (P - K phi' P) / lambda, phi' P = (P phi)' (P symmetric)
+        il = 1.0 / lam
+        n00, n01, n02 = (p00 - k0 * g0) * il, (p01 - k0 * g1) * il, (p02 - k0 * g2) * il
+        n11, n12, n22 = (p11 - k1 * g1) * il, (p12 - k1 * g2) * il, (p22 - k2 * g2) * il
+        if not all(math.isfinite(v) for v in (new[0], new[1], new[2], n00, n01, n02, n11, n12, n22)):
             self.reset()
             return
         self._theta = new
-        # bounded by the prior (no wind-up while forgetting), kept symmetric positive semi-definite
-        scale = [math.sqrt(min(max(n[i][i], 0.0), self._p0[i]) / max(n[i][i], 1e-300)) for i in range(3)]
-        self.p = [[0.5 * (n[i][j] + n[j][i]) * scale[i] * scale[j] for j in range(3)] for i in range(3)]
+        # bounded by the prior (no wind-up while forgetting), kept positive semi-definite
+        q0, q1, q2 = self._p0
+        s0 = math.sqrt(min(max(n00, 0.0), q0) / n00) if n00 > 0.0 else 0.0
+        s1 = math.sqrt(min(max(n11, 0.0), q1) / n11) if n11 > 0.0 else 0.0
+        s2 = math.sqrt(min(max(n22, 0.0), q2) / n22) if n22 > 0.0 else 0.0
+        n01, n02, n12 = n01 * s0 * s1, n02 * s0 * s2, n12 * s1 * s2
+        self.p = [[n00 * s0 * s0, n01, n02], [n01, n11 * s1 * s1, n12], [n02, n12, n22 * s2 * s2]]
         self.updates += 1
