@@ -207,8 +207,9 @@ class EstimatorConfig(_Section):
     understeer_range_radpmps2: float = Field(
         0.01, gt=0, le=0.1, description="learned K_us clamped to the config's value +- this (rad per m/s^2)")
     understeer_residual_std_rad: float = Field(
-        0.005, gt=0, le=0.1, description="assumed std of delta - L r / V about K_us a_y + offset (rad); above the "
-                                         "per-sample noise (~1.5 mrad) because 100 Hz samples are correlated")
+        0.005, gt=0, le=0.1, description="assumed std of delta - L r / V about K_us a_y + J r' + offset (rad); "
+                                         "above the per-sample noise (~1.5 mrad) because 100 Hz samples are "
+                                         "correlated")
     understeer_initial_std_radpmps2: float = Field(
         0.003, gt=0, le=0.1, description="prior std of the learned K_us (rad per m/s^2)")
     understeer_confident_std_radpmps2: float = Field(
