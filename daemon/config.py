@@ -188,7 +188,7 @@ class EstimatorConfig(_Section):
     learn_understeer: bool = Field(True, description="learn the understeer gradient and the yaw response "
                                                      "(both axles' stiffness) in cornering")
     understeer_forgetting_factor: float = Field(
-        0.9995, gt=0.9, le=1.0, description="lambda per accepted sample of the understeer learner (-)")
+        0.9995, gt=0.9, le=1.0, description="lambda per accepted sample of the tyre learner (-)")
     understeer_min_speed_mps: float = Field(6.0, gt=0, le=40, description="no understeer sample below this speed")
     understeer_min_lat_accel_mps2: float = Field(
         0.8, ge=0, le=15, description="no understeer sample below this |a_y|: near zero the accelerometer's noise "

@@ -133,7 +133,7 @@ def straight_scenario(speed_kmh: float | None = None) -> Scenario:
 
 
 def winding_scenario(speed_kmh: float | None = None) -> Scenario:
-    """Mixed driving for the understeer learner: about 60 s at 15 m/s (or ``speed_kmh``) on a
+    """Mixed driving for the tyre learner: about 60 s at 15 m/s (or ``speed_kmh``) on a
     road of left and right curves (R 60..150 m, lateral acceleration 1.5..3.8 m/s^2),
     joined by 20 m clothoids and short straights."""
     v = (speed_kmh or 54.0) * KMH

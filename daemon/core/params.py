@@ -86,7 +86,7 @@ class MpcParams:
 
 @dataclass(frozen=True, slots=True)
 class EstimatorParams:
-    """The mass estimator's RLS and gating, and the understeer learner's."""
+    """The mass estimator's RLS and gating, and the tyre learner's."""
 
     method: Literal["mffrls", "rls"]
     forgetting_factor: float
