@@ -107,13 +107,19 @@ class UndersteerEstimator:
     @property
     def k_us(self) -> float:
         """Learned K_us (rad per m/s^2), within the prior +- ``understeer_range_radpmps2``."""
-        lim = self.cfg.understeer_range_radpmps2
-        return min(max(self._theta[0], self.prior - lim), self.prior + lim)
+        return self._clamp_k_us(self._theta[0])
 
     @property
     def j_s2(self) -> float:
         """Learned J (s^2), within [1/3, 3] x its prior."""
-        return min(max(self._theta[1], self.prior_j / J_RANGE), self.prior_j * J_RANGE)
+        return self._clamp_j(self._theta[1])
+
+    def _clamp_k_us(self, k_us: float) -> float:
+        lim = self.cfg.understeer_range_radpmps2
+        return min(max(k_us, self.prior - lim), self.prior + lim)
+
+    def _clamp_j(self, j_s2: float) -> float:
+        return min(max(j_s2, self.prior_j / J_RANGE), self.prior_j * J_RANGE)
 
     @property
     def offset_rad(self) -> float:
@@ -139,12 +145,11 @@ class UndersteerEstimator:
                 variance_j: float | None = None, floor_j: float = 0.0) -> None:
         """Start from persisted values (clamped to the ranges, variances within [floor, prior]);
         without J (an older state file) J keeps its prior."""
-        lim = self.cfg.understeer_range_radpmps2
         var = min(max(float(variance), floor), self._p0[0] * self._noise_var)
         self.p = [[var / self._noise_var, 0.0, 0.0], [0.0, self._p0[1], 0.0], [0.0, 0.0, self._p0[2]]]
-        self._theta = [min(max(float(k_us), self.prior - lim), self.prior + lim), self.prior_j, 0.0]
+        self._theta = [self._clamp_k_us(float(k_us)), self.prior_j, 0.0]
         if j_s2 is not None and variance_j is not None:
-            self._theta[1] = min(max(float(j_s2), self.prior_j / J_RANGE), self.prior_j * J_RANGE)
+            self._theta[1] = self._clamp_j(float(j_s2))
             self.p[1][1] = min(max(float(variance_j), floor_j), self._p0[1] * self._noise_var) / self._noise_var
 
     def update(self, s: ChassisState) -> bool:
