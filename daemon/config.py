@@ -213,15 +213,17 @@ class EstimatorConfig(_Section):
     understeer_initial_std_radpmps2: float = Field(
         0.003, gt=0, le=0.1, description="prior std of the learned K_us (rad per m/s^2)")
     understeer_confident_std_radpmps2: float = Field(
-        0.0004, gt=0, le=0.1, description="the model uses the learned K_us once its std is below this")
+        0.0004, gt=0, le=0.1, description="the model is on the learned K_us once its std is below this (on its way "
+                                        "there in proportion as the variance falls from the prior's)")
     understeer_restore_std_radpmps2: float = Field(
         0.0003, gt=0, le=0.1, description="a K_us restored from the state file gets at least this std (tyres and "
                                           "load may have changed while the vehicle was off)")
     steer_per_yaw_accel_initial_std_s2: float = Field(
         0.005, gt=0, le=1, description="prior std of the learned J = I_z / L (1/C_af + 1/C_ar) (s^2)")
     steer_per_yaw_accel_confident_std_s2: float = Field(
-        0.002, gt=0, le=1, description="the model uses the learned tyres once J's std is below this too (60 s of "
-                                       "mixed driving leaves it at ~0.0015 s^2 with the forgetting)")
+        0.002, gt=0, le=1, description="the model is on the learned J once its std is below this (on its way "
+                                       "there as for K_us; 60 s of mixed driving leaves it at ~0.0015 s^2 with "
+                                       "the forgetting)")
     steer_per_yaw_accel_restore_std_s2: float = Field(
         0.001, gt=0, le=1, description="a J restored from the state file gets at least this std")
 

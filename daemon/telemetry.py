@@ -38,7 +38,7 @@ class Telemetry(BaseModel):
     mass_source: Literal["estimate", "nominal"]
     understeer_gradient: float = Field(description="learned K_us (rad per m/s^2)")
     understeer_variance: float = Field(description="its variance")
-    understeer_source: Literal["learned", "config"]
+    understeer_source: Literal["learned", "learning", "config"]
     steer_per_yaw_accel: float = Field(description="learned J = I_z / L (1/C_af + 1/C_ar) (s^2): with K_us, both "
                                                    "axles' stiffness")
     steer_per_yaw_accel_variance: float = Field(description="its variance (s^4)")

@@ -32,7 +32,7 @@ from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.lqr import LqrController
 from pathtrackd.daemon.core.model import NX, NXI, ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
-from pathtrackd.daemon.core.tracker import controller_model_params
+from pathtrackd.daemon.core.tracker import PathTracker
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.core.types import TrackingErrors
 
@@ -110,8 +110,9 @@ class ClosedLoop:
         self.core = tracker_params(cfg)
         self.plant = plant
         self.controller = controller
-        self.params = model_params or controller_model_params(self.core.mpc, LateralParams.from_vehicle(self.core.vehicle))
         self.mass_used = plant.mass_kg if controller == "mffrls-mpc" else cfg.control.nominal_mass_kg
+        # the tracker's own model at that mass (the tyre learner at its prior: the yaw inertia scaled)
+        self.params = model_params or PathTracker(self.core).model_params(self.mass_used)
 
     def _filter_map(self, speed: float):
         """(matrix, steady covariance) of the filter's update: in [z_prev (4), a_y_prev, r_prev,

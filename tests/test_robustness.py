@@ -79,7 +79,10 @@ def test_the_learned_tyres_are_the_plants_and_make_the_lane_change_warm():
     """60 s of mixed driving on a soft-front plant (front x0.6, rear x1.0): the learned K_us and J,
     turned into axle stiffnesses with the plant's own mass, inertia and geometry, give back the
     plant's axle stiffnesses; and the nominal MPC's lane change with that state restored (warm)
-    beats the cold one and meets the box target."""
+    beats the cold one (which learns within the manoeuvre: 0.039 against 0.033 m here), and
+    both meet the box target, as does the cold lane change on the box's worst plant for it
+    (front and rear x0.6, +1000 kg: 0.072 m while the model waited for the learner's
+    confidence, 0.046 m moving with its weights)."""
     from pathtrackd.daemon.config import Config
     from pathtrackd.daemon.core.model import LateralParams
     from pathtrackd.sim.plant import axle_stiffness, plant_params
@@ -92,8 +95,12 @@ def test_the_learned_tyres_are_the_plants_and_make_the_lane_change_warm():
     learned = plant_geometry.with_learned_tyres(k_us, j, pp.mass_kg)
     assert learned.caf_npr == pytest.approx(true_front, rel=0.08)
     assert learned.car_npr == pytest.approx(true_rear, rel=0.08)
-    rows = rb.run_matrix([rb.Case("dlc", "mpc", 0.6, 1.0, 1000.0), rb.Case("dlc", "mpc", 0.6, 1.0, 1000.0, warm=True)],
-                         workers=2)
-    e_cold, e_warm = (next(r["max_lateral_error_m"] for r in rows if r["warm"] == w) for w in (False, True))
-    assert e_warm < 0.8 * e_cold
+    rows = rb.run_matrix([rb.Case("dlc", "mpc", 0.6, 1.0, 1000.0), rb.Case("dlc", "mpc", 0.6, 1.0, 1000.0, warm=True),
+                          rb.Case("dlc", "mpc", 0.6, 0.6, 1000.0)], workers=2)
+    soft = [r for r in rows if r["rear"] == 1.0]
+    e_cold, e_warm = (next(r["max_lateral_error_m"] for r in soft if r["warm"] == w) for w in (False, True))
+    [e_worst] = [r["max_lateral_error_m"] for r in rows if r["rear"] == 0.6]
+    assert e_worst <= rb.TARGETS["dlc_max_lateral_error_m_box"]
+    assert e_warm < 0.9 * e_cold
     assert e_warm <= rb.TARGETS["dlc_warm_max_lateral_error_m_box"]
+    assert e_cold <= rb.TARGETS["dlc_max_lateral_error_m_box"]

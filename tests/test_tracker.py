@@ -17,9 +17,14 @@ def closed_loop(overrides=None, seconds=25.0, speed=8.0, mass=3030.0, y0=0.3, de
     # The plant here is the linear model of the config's vehicle, so the controller's model is
     # made exact (stiffness factors 1): these tests isolate the reference, the preview and the
     # delay handling from model error (sim/robustness.py judges the factors on plants apart).
+    # The tyre learner is off for the same reason: this plant holds the wheel angle through each
+    # 10 ms period and integrates with Euler, which reads as J 13-20 % low (the learner is judged
+    # on hand-made samples in tests/test_understeer.py and on the nonlinear plant in
+    # tests/test_robustness.py).
     exact = {"model_front_stiffness_factor": 1.0, "model_rear_stiffness_factor": 1.0}
     over = dict(overrides or {})
     over["mpc"] = {**exact, **over.get("mpc", {})}
+    over["estimator"] = {"learn_understeer": False, **over.get("estimator", {})}
     cfg = config_from_dict(over, environ={})
     tracker = PathTracker(tracker_params(cfg))
     tracker.set_path(ReferencePath(*straight_then_arc(radius_m=radius, straight_m=50.0, arc_m=300.0)))
@@ -218,6 +223,36 @@ def test_the_models_stiffness_factors_reach_the_controller_and_not_the_limiter_o
     assert tr.limiter.params == physical and tr.gate._params == physical
 
 
+def test_the_model_moves_from_the_configs_tyres_to_the_learned_ones_with_the_learners_weights():
+    cfg = config_from_dict({"control": {"controller": "mffrls-mpc", "nominal_mass_kg": 3030.0},
+                            "estimator": {"restore_variance_kg2": 100.0}}, environ={})
+    t = PathTracker(tracker_params(cfg))
+    t.estimator.restore(4030.0, 100.0)
+    m, f = t.mass_used_kg, cfg.mpc.model_front_stiffness_factor
+    assert m == 4030.0 and f == cfg.mpc.model_rear_stiffness_factor
+    own = t.model_params(m)                        # the config's tyres at this mass, / f in the model
+    k_own, j_own = own.understeer_gradient(m) * f, own.steer_per_yaw_accel_s2() * f
+    e = cfg.estimator
+    v0, vc = e.understeer_initial_std_radpmps2 ** 2, e.understeer_confident_std_radpmps2 ** 2
+    w0, wc = e.steer_per_yaw_accel_initial_std_s2 ** 2, e.steer_per_yaw_accel_confident_std_s2 ** 2
+    k_us, j = 0.006, 0.0105
+    steps = []
+    for share in (1e-9, 0.5, 1.0):
+        if share == 1.0:                           # at the bounds (v0 - (v0 - vc) may round above vc)
+            t.understeer.restore(k_us, vc, 0.0, j, wc, 0.0)
+        else:
+            t.understeer.restore(k_us, v0 - share * (v0 - vc), 0.0, j, w0 - share * (w0 - wc), 0.0)
+        p = t.model_params(m)
+        assert t.understeer_source == ("learned" if share == 1.0 else "learning")
+        assert p.understeer_gradient(m) * f == pytest.approx(k_own + share * (k_us - k_own), rel=1e-6)
+        assert p.steer_per_yaw_accel_s2() * f == pytest.approx(j_own + share * (j - j_own), rel=1e-6)
+        steps.append(p)
+    # no step at the first sample: a share of 1e-9 is the config's model to 1e-6
+    assert steps[0].caf_npr == pytest.approx(own.caf_npr, rel=1e-6)
+    assert steps[0].car_npr == pytest.approx(own.car_npr, rel=1e-6)
+    assert steps[0].yaw_inertia_kgm2 == own.yaw_inertia_kgm2
+
+
 def test_the_mpcs_model_takes_the_learned_tyres_and_lqr_keeps_the_config():
     k_us, j = 0.006, 0.0105                       # a soft front axle, learned
     models = {}
@@ -226,7 +261,13 @@ def test_the_mpcs_model_takes_the_learned_tyres_and_lqr_keeps_the_config():
                                 "estimator": {"restore_variance_kg2": 100.0}}, environ={})
         t = PathTracker(tracker_params(cfg))
         t.estimator.restore(4030.0, 100.0)
-        assert t.understeer_source == "config" and t.model_params(t.mass_used_kg) is t.params
+        before = t.model_params(t.mass_used_kg)
+        assert t.understeer_source == "config"
+        if controller == "mffrls-mpc":            # the config's tyres, the yaw inertia scaled with the mass
+            assert (before.caf_npr, before.car_npr) == (t.params.caf_npr, t.params.car_npr)
+            assert before.yaw_inertia_kgm2 == pytest.approx(t.params.yaw_inertia_kgm2 * 4030.0 / 3030.0, rel=1e-12)
+        else:
+            assert before is t.params
         t.understeer.restore(k_us, 1e-10, 1e-10, j, 1e-8, 1e-8)
         p = t.model_params(t.mass_used_kg)
         if controller == "lqr":                   # the paper's fixed baseline

@@ -141,3 +141,25 @@ def test_yaw_inertia_for_mass_keeps_mass_over_inertia():
     q = p.with_yaw_inertia_for_mass(4030.0 / 3030.0)
     assert q.yaw_inertia_kgm2 / 4030.0 == pytest.approx(p.yaw_inertia_kgm2 / 3030.0)
     assert (q.caf_npr, q.car_npr, q.lf_m, q.lr_m) == (p.caf_npr, p.car_npr, p.lf_m, p.lr_m)
+
+
+def test_model_weights_go_from_0_at_the_prior_to_1_at_the_confidence_bound():
+    est = learner()
+    c = EstimatorConfig()
+    v0, vc = c.understeer_initial_std_radpmps2 ** 2, c.understeer_confident_std_radpmps2 ** 2
+    w0, wc = c.steer_per_yaw_accel_initial_std_s2 ** 2, c.steer_per_yaw_accel_confident_std_s2 ** 2
+    assert est.model_weights == (0.0, 0.0) and not est.confident
+    # a quarter of the way down in K_us, three quarters in J (variances linear in between)
+    est.restore(PRIOR_K, v0 - 0.25 * (v0 - vc), 0.0, PRIOR_J, w0 - 0.75 * (w0 - wc), 0.0)
+    assert est.model_weights == pytest.approx((0.25, 0.75), abs=1e-12) and not est.confident
+    est.restore(PRIOR_K, vc, 0.0, PRIOR_J, 0.5 * wc, 0.0)
+    assert est.model_weights == (1.0, 1.0) and est.confident
+    # learning from data: the weights rise as the variances fall, and reach 1 with confidence
+    est = learner()
+    weights = []
+    for s in manoeuvres(0.004, 0.011, 40.0):
+        est.update(s)
+        weights.append(est.model_weights)
+    k_w = [w[0] for w in weights]
+    assert all(b >= a - 1e-3 for a, b in zip(k_w, k_w[1:]))    # the forgetting may give back a little
+    assert 0.0 < k_w[len(k_w) // 20] < 1.0 and weights[-1] == (1.0, 1.0) and est.confident

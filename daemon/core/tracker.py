@@ -72,8 +72,8 @@ class PathTracker:
         # the learned tyres go to the MPCs; LQR, the paper's fixed baseline, keeps the config's (its gain on
         # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, README "Robustness")
         self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller != "lqr"
-        self._learned_key: tuple | None = None          # (K_us, J, mass) of the cached learned model
-        self._learned_params = self.params
+        self._model_key: tuple | None = None            # (mass, weights, K_us, J) of the cached model
+        self._model_params = self.params
         self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
         self.understeer = UndersteerEstimator(cfg.estimator, vehicle_params.understeer_gradient(cfg.control.nominal_mass_kg),
                                               vehicle_params.steer_per_yaw_accel_s2(), vehicle_params.wheelbase_m,
@@ -136,7 +136,7 @@ class PathTracker:
 
     @property
     def understeer_learned(self) -> bool:
-        """True when the model is built with the learned tyres (an MPC, K_us and J confident)."""
+        """True when the model is built with the learned tyres alone (an MPC, K_us and J confident)."""
         return self.uses_learned_tyres and self.understeer.confident
 
     @property
@@ -146,21 +146,36 @@ class PathTracker:
 
     @property
     def understeer_source(self) -> str:
-        """Which tyres the model uses: ``learned`` (K_us and J) or ``config``."""
-        return "learned" if self.understeer_learned else "config"
+        """Which tyres the model uses: ``learned`` (K_us and J, confident), ``learning`` (on the way
+        from the config's towards the learned ones, :attr:`UndersteerEstimator.model_weights`) or
+        ``config``."""
+        if not self.uses_learned_tyres:
+            return "config"
+        if self.understeer.confident:
+            return "learned"
+        return "learning" if any(self.understeer.model_weights) else "config"
 
     def model_params(self, mass_kg: float) -> LateralParams:
-        """The lateral parameters of this cycle's model: the config's tyres, or the learned ones
-        (both axles' stiffness from K_us and J at this mass), times the model's stiffness factors."""
-        if self.understeer_learned:
-            us = self.understeer
-            key = (us.k_us, us.j_s2, mass_kg)
-            if key != self._learned_key:           # rebuilt only when the learner or the mass moved
-                base = self.vehicle_params.with_yaw_inertia_for_mass(mass_kg / self.cfg.control.nominal_mass_kg)
-                self._learned_params = controller_model_params(self.cfg.mpc, base.with_learned_tyres(*key))
-                self._learned_key = key
-            return self._learned_params
-        return self.params
+        """The lateral parameters of this cycle's model, times the model's stiffness factors: the
+        vehicle's, with the yaw inertia scaled by ``mass_kg`` / nominal (a payload spread like the
+        vehicle's own mass keeps m / I_z), and (the MPCs) its K_us and J moved towards the
+        learner's by the learner's :attr:`~UndersteerEstimator.model_weights`: both axles'
+        stiffness then follow from that K_us and J at this mass. Rebuilt only when the mass or
+        the learner moved."""
+        ratio = mass_kg / self.cfg.control.nominal_mass_kg
+        us = self.understeer
+        wk, wj = us.model_weights if self.uses_learned_tyres else (0.0, 0.0)
+        if ratio == 1.0 and wk == 0.0 and wj == 0.0:
+            return self.params
+        key = (mass_kg, wk, wj, us.k_us, us.j_s2) if wk or wj else (mass_kg,)
+        if key != self._model_key:
+            base = self.vehicle_params.with_yaw_inertia_for_mass(ratio)
+            if wk or wj:
+                k_us, j_s2 = base.understeer_gradient(mass_kg), base.steer_per_yaw_accel_s2()
+                base = base.with_learned_tyres(k_us + wk * (us.k_us - k_us), j_s2 + wj * (us.j_s2 - j_s2), mass_kg)
+            self._model_params = controller_model_params(self.cfg.mpc, base)
+            self._model_key = key
+        return self._model_params
 
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
         """The tighter of the actuator's and (if enabled) the rollover bound, rad."""

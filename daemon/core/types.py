@@ -115,7 +115,7 @@ class Diagnostics:
     mass_source: str = "nominal"          # "estimate" once its variance is below the bound, else "nominal"
     understeer_gradient: float = 0.0      # rad/(m/s^2), the K_us the model was built with
     understeer_variance: float = 0.0      # (rad/(m/s^2))^2 of the learned K_us
-    understeer_source: str = "config"     # "learned" once confident, else "config"
+    understeer_source: str = "config"     # "learned" once confident, "learning" on the way, else "config"
     front_wheel_angle_limit: float = 0.0  # rad, the tighter of actuator and rollover bound
     speed: float = 0.0                    # m/s
     qp_status: str = "none"

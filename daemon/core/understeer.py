@@ -31,6 +31,13 @@ by its prior (no wind-up); what the model gets is clamped (K_us to the prior +-
 ``understeer_range_radpmps2``, J to [1/3, 3] x its prior), not the RLS state (a clamped
 state would push its error into the other parameters); a non-finite state resets to the prior.
 Variances = residual_std^2 * P[i, i].
+
+The model does not wait for confidence to move: :attr:`UndersteerEstimator.model_weights`
+says how far each of K_us and J has come, by its variance, from the prior towards the
+confidence bound (0 at the prior, 1 once below the bound), and the tracker moves its model
+from its own tyres towards the learned ones by that much. No step in the model when the
+learner turns confident, and a soft front is in the model by the middle of the first
+transition, not at its end (README "Robustness").
 """
 
 from __future__ import annotations
@@ -70,6 +77,13 @@ class _LowPass:
         y = b0 * x + b1 * self.x1 + b2 * self.x2 - a1 * self.y1 - a2 * self.y2
         self.x2, self.x1, self.y2, self.y1 = self.x1, x, self.y1, y
         return y
+
+
+def _share(prior_var: float, var: float, confident_var: float) -> float:
+    """(prior - var) / (prior - confident), within [0, 1]; 1 when the bound is at or above the prior."""
+    if var <= confident_var or prior_var <= confident_var:
+        return 1.0
+    return max(0.0, (prior_var - var) / (prior_var - confident_var))
 
 
 class UndersteerEstimator:
@@ -135,6 +149,14 @@ class UndersteerEstimator:
     def variance_j(self) -> float:
         """Variance of J, s^4."""
         return self._noise_var * self.p[1][1]
+
+    @property
+    def model_weights(self) -> tuple[float, float]:
+        """How far the model goes towards the learned K_us and the learned J, each in [0, 1]: the
+        share of the way its variance has come down from the prior to the confidence bound
+        (1 at or below the bound, so (1, 1) when :attr:`confident`)."""
+        return (_share(self._p0[0] * self._noise_var, self.variance, self._confident_var),
+                _share(self._p0[1] * self._noise_var, self.variance_j, self._confident_var_j))
 
     @property
     def confident(self) -> bool:
