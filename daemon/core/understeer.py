@@ -112,6 +112,7 @@ class UndersteerEstimator:
         """Back to the prior (the filters keep running)."""
         self._theta = [self.prior, self.prior_j, 0.0]          # K_us, J, delta_0: the RLS state, unclamped
         self.p = [[self._p0[i] if i == j else 0.0 for j in range(3)] for i in range(3)]
+        self._weigh()
 
     def _restart_filters(self) -> None:
         self._filters = [_LowPass(self._coefficients) for _ in range(3)]   # y, a_y, r
@@ -154,9 +155,13 @@ class UndersteerEstimator:
     def model_weights(self) -> tuple[float, float]:
         """How far the model goes towards the learned K_us and the learned J, each in [0, 1]: the
         share of the way its variance has come down from the prior to the confidence bound
-        (1 at or below the bound, so (1, 1) when :attr:`confident`)."""
-        return (_share(self._p0[0] * self._noise_var, self.variance, self._confident_var),
-                _share(self._p0[1] * self._noise_var, self.variance_j, self._confident_var_j))
+        (1 at or below the bound, so (1, 1) when :attr:`confident`). Kept from the last change of
+        P (read every cycle)."""
+        return self._weights
+
+    def _weigh(self) -> None:
+        self._weights = (_share(self._p0[0] * self._noise_var, self.variance, self._confident_var),
+                         _share(self._p0[1] * self._noise_var, self.variance_j, self._confident_var_j))
 
     @property
     def confident(self) -> bool:
@@ -173,6 +178,7 @@ class UndersteerEstimator:
         if j_s2 is not None and variance_j is not None:
             self._theta[1] = self._clamp_j(float(j_s2))
             self.p[1][1] = min(max(float(variance_j), floor_j), self._p0[1] * self._noise_var) / self._noise_var
+        self._weigh()
 
     def update(self, s: ChassisState) -> bool:
         """Feed one cycle; True when an RLS update was made."""
@@ -231,4 +237,5 @@ class UndersteerEstimator:
         s2 = math.sqrt(min(max(n22, 0.0), q2) / n22) if n22 > 0.0 else 0.0
         n01, n02, n12 = n01 * s0 * s1, n02 * s0 * s2, n12 * s1 * s2
         self.p = [[n00 * s0 * s0, n01, n02], [n01, n11 * s1 * s1, n12], [n02, n12, n22 * s2 * s2]]
+        self._weigh()
         self.updates += 1
