@@ -28,7 +28,7 @@ from pathtrackd.drivers.zenoh_link import ZenohLink, zenoh_config
 
 from pathtrackd.daemon.config import config_from_dict
 from pathtrackd.daemon.loop import ControlLoop
-from pathtrackd.daemon.realtime import Notifier, share_gil_finely
+from pathtrackd.daemon.realtime import Notifier, apply_realtime
 from pathtrackd.daemon.warmup import warm_up
 
 EPISODES = ("dlc", "roundabout")
@@ -105,7 +105,6 @@ def _progress(loop: ControlLoop, vt: VehicleThread, quiet: bool) -> None:
 def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record_dir: str | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
     cfg = demo_config()
-    share_gil_finely()
     db = load_dbc()
     daemon_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
     vehicle_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
@@ -125,6 +124,10 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     publisher = PathPublisher(planner_session, cfg.namespace, sc.path.x, sc.path.y, 10.0, sc.profile.target_mps)
     pub_thread = threading.Thread(target=publisher.run, name="path-publisher", daemon=True)
     vt = VehicleThread(vehicle, publisher)
+    # as the daemon does at start (daemon/daemon.py): the GIL handed over within 0.5 ms, and
+    # gc frozen after start-up and collected in the loop's slack (unfrozen, the loop's full
+    # collection every 10 s scanned all of the demo's start-up, ~50 ms: 20 deadline misses)
+    apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
     print(f"pathtrackd demo: virtual CAN '{cfg.can.channel}', Zenoh {cfg.zenoh.listen[0]}, "
           f"namespace {cfg.namespace}; episodes: {', '.join(EPISODES)}", flush=True)
     print(f"watch it live (the view extra): pathtrackd view --connect {cfg.zenoh.listen[0]} "
