@@ -149,11 +149,9 @@ class PathTracker:
         """Which tyres the model uses: ``learned`` (K_us and J, confident), ``learning`` (on the way
         from the config's towards the learned ones, :attr:`UndersteerEstimator.model_weights`) or
         ``config``."""
-        if not self.uses_learned_tyres:
-            return "config"
-        if self.understeer.confident:
+        if self.understeer_learned:
             return "learned"
-        return "learning" if any(self.understeer.model_weights) else "config"
+        return "learning" if self.uses_learned_tyres and any(self.understeer.model_weights) else "config"
 
     def model_params(self, mass_kg: float) -> LateralParams:
         """The lateral parameters of this cycle's model, times the model's stiffness factors: the
