@@ -111,8 +111,7 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None)
             if "understeer_gradient_radpmps2" in rec:
                 us = loop.tracker.understeer
                 us.restore(rec["understeer_gradient_radpmps2"], rec["understeer_variance"],
-                           cfg.estimator.understeer_restore_std_radpmps2 ** 2, rec.get("steer_per_yaw_accel_s2"),
-                           rec.get("steer_per_yaw_accel_variance"), cfg.estimator.steer_per_yaw_accel_restore_std_s2 ** 2)
+                           j_s2=rec.get("steer_per_yaw_accel_s2"), variance_j=rec.get("steer_per_yaw_accel_variance"))
                 log.info("state file %s: restored understeer gradient %.5f rad/(m/s^2) (std %.5f), steer per yaw "
                          "acceleration %.5f s^2 (std %.5f)", cfg.daemon.state_file, us.k_us, us.variance ** 0.5,
                          us.j_s2, us.variance_j ** 0.5)

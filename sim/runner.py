@@ -165,9 +165,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     tracker.set_path(path)
     if opts.learned_tyres:
         k_us, var, j, var_j = opts.learned_tyres
-        est = cfg.estimator
-        tracker.understeer.restore(k_us, var, est.understeer_restore_std_radpmps2 ** 2, j, var_j,
-                                   est.steer_per_yaw_accel_restore_std_s2 ** 2)
+        tracker.understeer.restore(k_us, var, j_s2=j, variance_j=var_j)      # the state file's floors
 
     n = int(round(sc.duration_s / period))
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",

@@ -111,6 +111,9 @@ def test_restore_is_clamped_and_floored():
     assert est.variance == pytest.approx(EstimatorConfig().understeer_initial_std_radpmps2 ** 2)
     assert est.j_s2 == PRIOR_J
     assert est.variance_j == pytest.approx(EstimatorConfig().steer_per_yaw_accel_initial_std_s2 ** 2)
+    est.restore(PRIOR_K, 0.0, j_s2=PRIOR_J, variance_j=0.0)  # without floors: the config's restore floors
+    assert est.variance == pytest.approx(EstimatorConfig().understeer_restore_std_radpmps2 ** 2)
+    assert est.variance_j == pytest.approx(EstimatorConfig().steer_per_yaw_accel_restore_std_s2 ** 2)
 
 
 def test_steer_per_yaw_accel_hand_derived():

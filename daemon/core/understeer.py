@@ -168,10 +168,16 @@ class UndersteerEstimator:
         """Both K_us and J are known well enough for the model."""
         return self.variance <= self._confident_var and self.variance_j <= self._confident_var_j
 
-    def restore(self, k_us: float, variance: float, floor: float, j_s2: float | None = None,
-                variance_j: float | None = None, floor_j: float = 0.0) -> None:
-        """Start from persisted values (clamped to the ranges, variances within [floor, prior]);
-        without J (an older state file) J keeps its prior."""
+    def restore(self, k_us: float, variance: float, floor: float | None = None, j_s2: float | None = None,
+                variance_j: float | None = None, floor_j: float | None = None) -> None:
+        """Start from persisted values (clamped to the ranges, variances within [floor, prior];
+        the floors default to the config's ``understeer_restore_std_radpmps2`` and
+        ``steer_per_yaw_accel_restore_std_s2`` squared); without J (an older state file) J keeps
+        its prior."""
+        if floor is None:
+            floor = self.cfg.understeer_restore_std_radpmps2 ** 2
+        if floor_j is None:
+            floor_j = self.cfg.steer_per_yaw_accel_restore_std_s2 ** 2
         var = min(max(float(variance), floor), self._p0[0] * self._noise_var)
         self.p = [[var / self._noise_var, 0.0, 0.0], [0.0, self._p0[1], 0.0], [0.0, 0.0, self._p0[2]]]
         self._theta = [self._clamp_k_us(float(k_us)), self.prior_j, 0.0]
