@@ -144,6 +144,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.scenario == "robustness":
         args.sensors = args.sensors or "field"
         return _robustness(args, base)
+    if args.scenario == "road":
+        return _road(args)
     if args.scenario == "all":
         from pathtrackd.sim.report import markdown_table, run_all
         results = run_all(args.plot, seed=args.seed, progress=not args.json)
@@ -159,7 +161,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     opts = RunOptions(args.scenario, controller=args.controller, estimator=args.estimator, load_kg=args.load,
                       mu=args.mu, speed_kmh=args.speed, delay_ms=args.delay_ms, seed=args.seed, shape=args.shape,
                       outlier_probability=args.outliers, plant_file=args.plant, plant_scale=scale,
-                      sensors=args.sensors, record=args.record)
+                      sensors=args.sensors, record=args.record, plant_model=args.plant_model,
+                      geometry=args.geometry or "points", constant_speed=args.scenario in ("step", "step0.5", "highway"))
     try:
         result = run(opts, base)
     except FileExistsError as err:
@@ -183,16 +186,37 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def _road(args: argparse.Namespace) -> int:
+    """``sim road``: the cases of the robustness issue on our plant and the multi-body one (the
+    field sensors, the planner's exact curvature), the MPCs against LQR and Stanley."""
+    from pathtrackd.sim.road import markdown, road_cases, run_road
+    if args.vehicle or args.plant or args.plant_scale:
+        raise ConfigError("sim road runs the built-in vehicle on both plants; --vehicle, --plant and --plant-scale "
+                          "do not apply")
+    cases = road_cases(seeds=1 if args.quick else 5, geometry=args.geometry or "exact")
+    rows = run_road(cases, workers=args.workers)
+    if args.json:
+        json.dump({"runs": rows}, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(markdown(rows))
+    return 0
+
+
 def _robustness(args: argparse.Namespace, base: Config) -> int:
     from pathtrackd.sim import robustness as rb
     if args.vehicle or args.plant or args.plant_scale or args.sensors != "field":
         raise ConfigError("sim robustness: the matrix runs the built-in config against its own plant box with "
                           "the field sensors; --vehicle, --plant, --plant-scale and --sensors do not apply")
     quick = args.quick
-    case_list = rb.cases(plants=(rb.NOMINAL, (1.4, 0.6), (0.6, 1.4), (1.2, 0.7)) if quick else rb.PLANTS,
-                         loads=(1000.0,) if quick else rb.LOADS_KG,
+    mb = args.plant_model == "mb"
+    if mb:
+        plants = (rb.NOMINAL, (0.6, 0.6)) if quick else rb.MB_PLANTS
+    else:
+        plants = (rb.NOMINAL, (1.4, 0.6), (0.6, 1.4), (1.2, 0.7)) if quick else rb.PLANTS
+    case_list = rb.cases(plants=plants, loads=(1000.0,) if quick else rb.LOADS_KG,
                          speeds=(29.0,) if quick else rb.STRAIGHT_SPEEDS_MPS,
-                         nominal_seeds=1 if quick else rb.NOMINAL_SEEDS)
+                         nominal_seeds=1 if quick else rb.NOMINAL_SEEDS, plant_model=args.plant_model)
     rows = rb.run_matrix(case_list, workers=args.workers, progress=not args.json)
     summary = rb.summarize(rows)
     if args.plot:
@@ -361,8 +385,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments; 'robustness' runs the matrix "
                                    "of plants that are not the config")
-    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "straight", "winding", "all", "robustness"],
-                   help="one experiment; all: the paper's table; robustness: the matrix")
+    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "straight", "winding", "highway", "step",
+                                        "step0.5", "all", "robustness", "road"],
+                   help="one experiment (step, step0.5: the planned path steps 1.0 / 0.5 m sideways and back; "
+                        "highway: a 3.5 m lane change at 80 km/h); all: the paper's table; robustness: the matrix; "
+                        "road: the robustness issue's cases on both plants against the geometric baseline")
     p.add_argument("--vehicle", metavar="FILE", help="controller's vehicle TOML (default: built-in EV18)")
     p.add_argument("--plant", metavar="FILE", help="the plant's vehicle TOML (default: the controller's)")
     p.add_argument("--plant-scale", metavar="NAME=FACTOR,...",
@@ -374,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="robustness: a fast subset (4 plants, +1000 kg, one seed)")
     p.add_argument("--workers", type=_number(int, 1, 64), default=2, metavar="N",
                    help="robustness: parallel runs (default 2)")
-    p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc"], default="mffrls-mpc",
+    p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc", "stanley"], default="mffrls-mpc",
                    help="mffrls-mpc: the paper's (MPC on the estimated mass, default); mpc: nominal mass; lqr")
     p.add_argument("--estimator", choices=["mffrls", "rls"], default="mffrls",
                    help="mass estimator: mffrls (forgetting + Huber, default) or plain rls (the paper's baseline)")
@@ -388,6 +415,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plant actuator dead time (default 60); the controller keeps steering.delay_propagation_s "
                         "of the vehicle file")
     p.add_argument("--shape", choices=["iso", "falcone"], default="iso", help="dlc reference path")
+    p.add_argument("--plant-model", choices=["own", "mb"], default="own",
+                   help="the plant: own (sim/plant.py, default) or mb (the CommonRoad multi-body model, the sim extra)")
+    p.add_argument("--geometry", choices=["points", "exact"], default=None,
+                   help="the path's heading and curvature: derived from its points (default; road: exact) or "
+                        "published exactly per point, as a planner does")
     p.add_argument("--outliers", type=_number(float, 0.0, 1.0), default=0.01, metavar="P",
                    help="probability of a gross outlier per sample on accel and torque (default 0.01)")
     p.add_argument("--seed", type=_number(int, 0), default=0, help="random seed of sensors and outliers (default 0)")

@@ -103,15 +103,19 @@ class MpcConfig(_Section):
     """Lateral MPC on the incremental error model (paper 3.2). Weights act on SI errors."""
 
     prediction_horizon: int = Field(
-        40, ge=1, le=100, description="N_p, steps of control_period_s; at most 100: the dense QP's cost grows "
+        40, ge=1, le=100, description="N_p, steps of prediction_step_s; at most 100: the dense QP's cost grows "
                                       "with N^3 (N = 160: 2.4 ms to solve, 400: cycles of 30-400 ms)")
     control_horizon: int = Field(40, ge=1, le=100, description="N_c <= N_p; du = 0 beyond it")
-    q_lateral_error: float = Field(20.0, ge=0, le=1e6, description="weight on e_d (1/m^2); the paper's 3 was "
+    prediction_step_s: float = Field(
+        0.05, ge=0, le=0.5, description="the prediction's step (s; 0 = the control period): the horizon covers "
+                                       "prediction_horizon times it, the wheel angle ramping over each step; "
+                                       "the weights stay per control period")
+    q_lateral_error: float = Field(40.0, ge=0, le=1e6, description="weight on e_d (1/m^2); the paper's 3 was "
                                                                     "chosen on the nominal plant only")
     q_lateral_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_d ((s/m)^2)")
     q_heading_error: float = Field(40.0, ge=0, le=1e6, description="weight on e_phi (1/rad^2)")
     q_heading_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_phi ((s/rad)^2)")
-    q_wheel_angle: float = Field(30.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2), "
+    q_wheel_angle: float = Field(10.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2), "
                                                                  "at q_wheel_angle_speed_mps")
     q_wheel_angle_speed_mps: float = Field(
         14.0, ge=0, le=60, description="q_wheel_angle holds at this speed and scales with (V / it)^2 (0 = constant): "
@@ -125,12 +129,12 @@ class MpcConfig(_Section):
                             "(e_phi = -sideslip, wheel angle = feedforward) of the previewed curvature")
     min_speed_mps: float = Field(1.0, gt=0.05, le=10, description="speed floor of the model")
     model_front_stiffness_factor: float = Field(
-        0.85, gt=0.3, le=2.0, description="the model's front axle cornering stiffness as a share of the vehicle's "
+        0.92, gt=0.3, le=2.0, description="the model's front axle cornering stiffness as a share of the vehicle's "
                                          "(the MPC's and LQR's model only; the limiter and the gate keep the "
                                          "vehicle's): below 1, a tyre worked in a lane change gives less than its "
                                          "small-slip stiffness")
     model_rear_stiffness_factor: float = Field(
-        0.85, gt=0.3, le=2.0, description="the same for the rear axle")
+        0.92, gt=0.3, le=2.0, description="the same for the rear axle")
     solver: Literal["piqp", "daqp"] = Field(
         "piqp", description="QP solver: piqp (interior point, the design's choice) or daqp (dual active set, the "
                             "optional daqp extra; the same answers; raw DAQP is 2.2x faster than the staged PIQP, behind the "
@@ -150,6 +154,8 @@ class MpcConfig(_Section):
     def _horizons(self) -> "MpcConfig":
         if self.control_horizon > self.prediction_horizon:
             raise ValueError("control_horizon must not exceed prediction_horizon")
+        if 0.0 < self.prediction_step_s < 0.001:
+            raise ValueError("prediction_step_s must be 0 (the control period) or at least 0.001 s")
         if self.solver == "daqp":
             import importlib.util
             if importlib.util.find_spec("daqp") is None:
@@ -262,9 +268,33 @@ class ControlConfig(_Section):
     """Which controller runs, and its period."""
 
     period_s: float = Field(0.01, gt=0.001, le=0.1, description="control period T_s")
-    controller: Literal["mffrls-mpc", "mpc", "lqr"] = Field(
-        "mffrls-mpc", description="'mffrls-mpc' (estimated mass), 'mpc' or 'lqr' (nominal mass)")
+    controller: Literal["mffrls-mpc", "mpc", "lqr", "stanley"] = Field(
+        "mffrls-mpc", description="'mffrls-mpc' (estimated mass), 'mpc' or 'lqr' (nominal mass), 'stanley' (the "
+                                  "geometric baseline, [geometric])")
     nominal_mass_kg: float = Field(3030.0, gt=0, le=40000, description="fixed mass of the baselines")
+
+
+class LqrConfig(_Section):
+    """The LQR baseline's own weights (control.controller = 'lqr'); its other weights and their
+    speed schedules are [mpc]'s. The LQR acts every 10 ms with no horizon: the MPC's weights of
+    the 2 s horizon (q_lateral_error 40, q_wheel_angle 10) made it diverge in the lane change
+    (11 m) and chatter on the straight (2.9 rad/s), so it keeps the weights it was tuned with."""
+
+    q_lateral_error: float = Field(20.0, ge=0, le=1e6, description="weight on e_d (1/m^2)")
+    q_heading_error: float = Field(40.0, ge=0, le=1e6, description="weight on e_phi (1/rad^2)")
+    q_wheel_angle: float = Field(30.0, ge=0, le=1e6, description="weight on the front-wheel angle (1/rad^2), "
+                                                                 "at mpc.q_wheel_angle_speed_mps")
+
+
+class GeometricConfig(_Section):
+    """The geometric baseline, Stanley's law with curvature feedforward (control.controller = 'stanley')."""
+
+    gain: float = Field(2.0, gt=0, le=50, description="k of atan(k e_front / (V + v_soft)) (1/s)")
+    softening_speed_mps: float = Field(1.0, gt=0, le=20, description="v_soft: keeps the gain finite at low speed")
+    yaw_rate_damping_s: float = Field(0.1, ge=0, le=2, description="wheel angle per yaw-rate error r - V kappa "
+                                                                     "(rad per rad/s)")
+    preview_s: float = Field(0.14, ge=0, le=2, description="the feedforward's curvature this far ahead in time "
+                                                            "(the actuator's delay)")
 
 
 class PathConfig(_Section):
@@ -343,6 +373,8 @@ class Config(_Section):
     gate: GateConfig = GateConfig()
     control: ControlConfig = ControlConfig()
     path: PathConfig = PathConfig()
+    geometric: GeometricConfig = GeometricConfig()
+    lqr: LqrConfig = LqrConfig()
     can: CanConfig = CanConfig()
     zenoh: ZenohConfig = ZenohConfig()
     modes: ModesConfig = ModesConfig()

@@ -111,6 +111,7 @@ class ControlLoop:
         self.request = False
         self.diag = None
         self.errors = None                # the tracking errors of the last cycle (None: no state or path)
+        self.ins_age_s = 0.0              # the INS position frame's age when the last cycle computed (s)
         self.faults: set[str] = set()
         self.mode_log: list[tuple[float, str, str]] = []
         self._status_every = max(1, int(round(cfg.daemon.status_period_s / self.period)))
@@ -150,6 +151,7 @@ class ControlLoop:
         stale = self.can.stale(now) or (list(INPUT_FRAMES) if stalled else [])
         state = self.can.state()
         path_age = None if self.path_arrival is None else now - self.path_arrival
+        self.ins_age_s = self.can.input_age(now, "INS_POSITION")
         err = None
         if state is not None and self.tracker.projector is not None:
             err = self.tracker.measure(state)
@@ -278,7 +280,8 @@ class ControlLoop:
             compute_s=compute_s, rejected_frames=self.can.rejected_counts(),
             rejected_paths=self.zenoh.rejected_counts() if self.zenoh is not None else {},
             lost_frames=self.can.lost_frames, deadline_misses=self.deadline_misses, path_seq=self.path_seq,
-            telemetry_skipped=self.telemetry_skipped, steering_ratio=self.cfg.vehicle.steering_ratio)
+            telemetry_skipped=self.telemetry_skipped, steering_ratio=self.cfg.vehicle.steering_ratio,
+            ins_age_s=self.ins_age_s)
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> None:

@@ -49,6 +49,8 @@ class Telemetry(BaseModel):
     pose_y: float = Field(description="INS position of the CG, map frame north (m)")
     pose_heading: float = Field(description="INS yaw in the map frame (rad, counter-clockwise from east)")
     compute_time: float = Field(description="this cycle's compute time (s)")
+    ins_age: float = Field(ge=0, description="age of the INS position frame in use when the cycle computed (s, its "
+                                             "bus receive time to the cycle's start; 0 before one arrived)")
     qp_status: str
     qp_iterations: int = Field(ge=0)
     qp_stage: str
@@ -75,7 +77,7 @@ def _finite(v) -> float:
 def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err, state, steering_wheel_cmd: float,
                      steer_request: bool, faults, compute_s: float, rejected_frames: dict, rejected_paths: dict,
                      lost_frames: int, deadline_misses: int, path_seq, telemetry_skipped: int,
-                     steering_ratio: float) -> dict:
+                     steering_ratio: float, ins_age_s: float = 0.0) -> dict:
     """One record as a dict of JSON types (``diag``, ``err``, ``state`` may be None)."""
     d, est, us = diag, tracker.estimator, tracker.understeer
     return {
@@ -96,7 +98,7 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "speed": _finite(state.speed_mps if state else None),
         "pose_x": _finite(state.pos_x_m if state else None), "pose_y": _finite(state.pos_y_m if state else None),
         "pose_heading": _finite(state.heading_rad if state else None),
-        "compute_time": compute_s,
+        "compute_time": compute_s, "ins_age": max(_finite(ins_age_s), 0.0),
         "qp_status": d.qp_status if d else "idle", "qp_iterations": d.qp_iterations if d else 0,
         "qp_stage": d.qp_stage if d else "",
         "faults": sorted(faults), "rejected_frames": rejected_frames, "rejected_paths": rejected_paths,

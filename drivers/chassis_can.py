@@ -190,6 +190,11 @@ class ChassisCan:
     def seen_all(self) -> bool:
         return self.inputs.seen_all()
 
+    def input_age(self, now: float, name: str) -> float:
+        """How old input ``name``'s last good frame is at ``now`` (s, by its bus receive time; 0 before one)."""
+        arrived = self.inputs.arrival.get(name)
+        return max(now - arrived, 0.0) if arrived is not None else 0.0
+
     def rejected_counts(self) -> dict[str, int]:
         """Frames dropped since start, by reason (docs/interfaces.md §1)."""
         return dict(self.codec.rejected)

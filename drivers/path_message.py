@@ -110,10 +110,16 @@ def parse_path(payload: bytes, max_bytes: int, curvature_smoothing_m: float = 1.
     return msg.seq, path
 
 
-def points_json(path_x, path_y, speed: float | None = None) -> bytes:
-    """The ``points`` array of a ``pathtrack.path/1`` message, serialised (4 decimals)."""
-    pts = [{"x": round(float(x), 4), "y": round(float(y), 4)} | ({"speed": speed} if speed is not None else {})
-           for x, y in zip(path_x, path_y)]
+def points_json(path_x, path_y, speed: float | None = None, heading=None, curvature=None) -> bytes:
+    """The ``points`` array of a ``pathtrack.path/1`` message, serialised (4 decimals; heading and
+    curvature, when given, per point with 6)."""
+    extra = {} if speed is None else {"speed": speed}
+    if heading is None or curvature is None:
+        pts = [{"x": round(float(x), 4), "y": round(float(y), 4)} | extra for x, y in zip(path_x, path_y)]
+    else:
+        pts = [{"x": round(float(x), 4), "y": round(float(y), 4), "heading": round(float(h), 6),
+                "curvature": round(float(k), 6)} | extra
+               for x, y, h, k in zip(path_x, path_y, heading, curvature)]
     return json.dumps(pts, allow_nan=False).encode()
 
 

@@ -32,7 +32,7 @@ from pathtrackd.daemon.core.error_filter import ErrorStateFilter
 from pathtrackd.daemon.core.lqr import LqrController
 from pathtrackd.daemon.core.model import NX, NXI, ErrorModel, LateralParams
 from pathtrackd.daemon.core.mpc import MpcController
-from pathtrackd.daemon.core.tracker import PathTracker
+from pathtrackd.daemon.core.tracker import PathTracker, lqr_weights
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.core.types import TrackingErrors
 
@@ -135,7 +135,7 @@ class ClosedLoop:
     def _gain(self, model: ErrorModel) -> np.ndarray:
         """du = -k xi of the unconstrained controller (1 x NXI)."""
         if self.controller == "lqr":
-            return LqrController(self.params, self.core.mpc, self.cfg.control.period_s).gain(
+            return LqrController(self.params, lqr_weights(self.core), self.cfg.control.period_s).gain(
                 self.mass_used, model.speed_mps).reshape(-1)
         mpc = MpcController(self.core.mpc)
         curvature = np.zeros(self.cfg.mpc.prediction_horizon + 1)
@@ -157,7 +157,7 @@ class ClosedLoop:
         d = int(round(st.delay_propagation_s / t))
         n_hist = max(d, 1)
         rho = cfg.vehicle.steering_ratio / pp.steering_ratio     # controller's front angle -> plant's
-        model = ErrorModel(self.params, t).build(self.mass_used, max(speed, cfg.mpc.min_speed_mps))
+        model = ErrorModel(self.params, t, cfg.mpc.prediction_step_s).build(self.mass_used, max(speed, cfg.mpc.min_speed_mps))
         k = self._gain(model)
         filt = self._filter_map(speed) if cfg.error_filter.enabled else None
         prop = _probe(lambda v: model.propagate(v[:NX], v[NX:], np.zeros(d)), NX + d) if d else None

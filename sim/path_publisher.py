@@ -23,16 +23,19 @@ class PathPublisher:
     """Publishes one path repeatedly with increasing ``seq`` until stopped (the points are
     serialised once per path, not per message: in the demo it shares the loop's interpreter)."""
 
-    def __init__(self, session, namespace: str, path_x, path_y, rate_hz: float = 10.0, speed: float | None = None):
+    def __init__(self, session, namespace: str, path_x, path_y, rate_hz: float = 10.0, speed: float | None = None,
+                 heading=None, curvature=None):
         self._pub = session.declare_publisher(f"{namespace}/plan/path")
-        self.set_path(path_x, path_y, speed)
+        self.set_path(path_x, path_y, speed, heading, curvature)
         self.period = 1.0 / rate_hz
         self.seq = 0
         self.stop = threading.Event()
 
-    def set_path(self, path_x, path_y, speed=None) -> None:
+    def set_path(self, path_x, path_y, speed=None, heading=None, curvature=None) -> None:
+        """The path to publish from now on; with ``heading`` and ``curvature`` (per point) published
+        as a planner does, else left for the controller to derive."""
         self.x, self.y, self.speed = path_x, path_y, speed
-        self._points = points_json(path_x, path_y, speed)
+        self._points = points_json(path_x, path_y, speed, heading, curvature)
 
     def publish_once(self) -> None:
         self._pub.put(message_with_points(self._points, self.seq, time.time()))
@@ -58,13 +61,18 @@ def main(argv=None) -> int:
     ap.add_argument("--connect", action="append", default=[])
     ap.add_argument("--listen", action="append", default=[])
     ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--geometry", choices=["points", "exact"], default="points",
+                    help="points: x, y only (the controller derives heading and curvature); exact: each point's "
+                         "heading and curvature of the scenario's geometry, as a planner publishes them")
     ap.add_argument("--zenoh-config", default="", metavar="FILE",
                     help="Zenoh JSON5 file, e.g. the planner's credentials (transport/auth/usrpwd)")
     args = ap.parse_args(argv)
-    sc = make_scenario(args.scenario)
+    sc = make_scenario(args.scenario, geometry=args.geometry)
     session = zenoh.open(zenoh_config("peer", args.connect, args.listen, not (args.connect or args.listen),
                                       args.zenoh_config))
-    pub = PathPublisher(session, args.namespace, sc.path.x, sc.path.y, args.rate, sc.profile.target_mps)
+    exact = args.geometry == "exact"
+    pub = PathPublisher(session, args.namespace, sc.path.x, sc.path.y, args.rate, sc.profile.target_mps,
+                        sc.path.heading if exact else None, sc.path.curvature if exact else None)
     signal.signal(signal.SIGTERM, lambda *_: pub.stop.set())
     try:
         pub.run()

@@ -135,6 +135,7 @@ PLANT_SCALES = {
     # name: what the factor multiplies (the plant's truth; the controller keeps its config)
     "front_stiffness": "cornering stiffness of each front tyre",
     "rear_stiffness": "cornering stiffness of each rear tyre",
+    "tyre_stiffness": "cornering stiffness of every tyre (on top of the front and rear factors)",
     "yaw_inertia": "yaw inertia of the unladen vehicle",
     "cg_position": "CG to front axle distance l_f (l_r = wheelbase - l_f)",
     "steering_ratio": "steering-wheel to road-wheel ratio",
@@ -209,8 +210,8 @@ def plant_params(vehicle, load_kg: float, mu: float, actuator: ActuatorParams | 
         lf_m=lf, lr_m=wheelbase - lf, track_m=v.track_width_m,
         cg_height_m=cg_h, sprung_cg_height_m=h_s_big, roll_arm_m=v.roll_arm_m,
         roll_inertia_kgm2=i_roll, roll_stiffness_nmprad=k_roll, roll_damping_nmsprad=c_roll,
-        ca_front_npr=v.cornering_stiffness_front_npr * f["front_stiffness"],
-        ca_rear_npr=v.cornering_stiffness_rear_npr * f["rear_stiffness"],
+        ca_front_npr=v.cornering_stiffness_front_npr * f["front_stiffness"] * f["tyre_stiffness"],
+        ca_rear_npr=v.cornering_stiffness_rear_npr * f["rear_stiffness"] * f["tyre_stiffness"],
         mu=mu, wheel_radius_m=v.wheel_radius_m, drive_ratio=drive_ratio, efficiency=v.driveline_efficiency,
         rot_mass_kg=rot, drag_area_m2=v.drag_coefficient * v.frontal_area_m2, air_density=v.air_density_kgpm3,
         rolling_resistance=v.rolling_resistance, grade_rad=grade_rad, steering_ratio=v.steering_ratio * f["steering_ratio"],

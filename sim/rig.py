@@ -11,13 +11,17 @@ never from the controller's model.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from pathtrackd.daemon.core.path import PathProjector
 from pathtrackd.daemon.core.types import ChassisState, TrackingErrors
 
 from .driver import SpeedDriver
-from .plant import ActuatorParams, PlantState, VehiclePlant, plant_params
+from .plant import ActuatorParams, PlantState, VehiclePlant, linear_understeer_gradient, plant_params
+
+PLANT_MODELS = ("own", "mb")        # our plant (plant.py), the CommonRoad multi-body model (plant_mb.py)
 from .scenarios import Scenario
 from .sensors import Sensors, sensor_params
 
@@ -31,29 +35,46 @@ class Rig:
     parameter factors (:data:`pathtrackd.sim.plant.PLANT_SCALES`); ``sensors``: the sensor
     profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`), drawn from ``seed``, with
     ``outlier_probability`` over the profile's (None: the profile's own); ``truth_window_m``:
-    the true projection's search window behind and ahead (m; default the projector's).
+    the true projection's search window behind and ahead (m; default the projector's);
+    ``plant_model``: :data:`PLANT_MODELS` (``mb`` needs the ``[sim]`` extra).
     """
 
     def __init__(self, plant_cfg, scenario: Scenario, load_kg: float | None = None, mu: float | None = None,
                  actuator: ActuatorParams | None = None, plant_scale: dict | None = None, sensors: str = "rtk",
-                 seed: int = 0, outlier_probability: float | None = None, truth_window_m: tuple[float, float] | None = None):
+                 seed: int = 0, outlier_probability: float | None = None, truth_window_m: tuple[float, float] | None = None,
+                 plant_model: str = "own"):
         self.scenario = scenario
         self.load_kg = scenario.default_load_kg if load_kg is None else load_kg
         self.mu = scenario.default_mu if mu is None else mu
         self.period_s = plant_cfg.control.period_s
-        self.params = plant_params(plant_cfg.vehicle, self.load_kg, self.mu, actuator or ActuatorParams(),
-                                   scale=dict(plant_scale or {}))
         p = scenario.path
-        self.plant = VehiclePlant(self.params, self.period_s,
-                                  state=PlantState(x=float(p.x[0]), y=float(p.y[0]), psi=float(p.heading[0]),
-                                                   vx=scenario.profile.start_mps))
+        start = PlantState(x=float(p.x[0]), y=float(p.y[0]), psi=float(p.heading[0]), vx=scenario.profile.start_mps)
+        if plant_model == "mb":
+            from .plant_mb import multibody_plant
+            self.params, self.plant = multibody_plant(plant_cfg.vehicle, self.load_kg, self.mu,
+                                                      actuator or ActuatorParams(), dict(plant_scale or {}),
+                                                      self.period_s, start)
+        elif plant_model == "own":
+            self.params = plant_params(plant_cfg.vehicle, self.load_kg, self.mu, actuator or ActuatorParams(),
+                                       scale=dict(plant_scale or {}))
+            self.plant = VehiclePlant(self.params, self.period_s, state=start)
+        else:
+            raise ValueError(f"unknown plant model {plant_model!r} ({', '.join(PLANT_MODELS)})")
+        self.plant_model = plant_model
         extra = {} if outlier_probability is None else {"outlier_probability": outlier_probability}
         self.sensors = Sensors(sensor_params(sensors, **extra), seed, self.period_s)
         self.driver = SpeedDriver(self.params, scenario.profile)
+        self._truth_window = truth_window_m
         self.truth = PathProjector(p, *truth_window_m) if truth_window_m else PathProjector(p)
         self.steps = 0
         self.t = 0.0                      # s since the start: steps * period (no accumulated rounding)
         self.torque, self.brake, self.braking = 0.0, 0.0, False
+
+    def linear_understeer_gradient(self) -> float:
+        """The plant's linear understeer gradient (rad per m/s^2) at its static loads."""
+        if self.plant_model == "mb":
+            return self.plant.linear_understeer_gradient()
+        return linear_understeer_gradient(self.params)
 
     def measure(self) -> ChassisState:
         """What the vehicle's sensors report now (with this period's noise and outliers)."""
@@ -64,6 +85,11 @@ class Rig:
         s = self.plant.s
         return self.truth.errors(s.x, s.y, s.psi, s.vx, s.r, s.vy)
 
+    def replan(self, path) -> None:
+        """The planner's path changed (the road did not): judge the truth against ``path`` from now on."""
+        w = self._truth_window
+        self.truth = PathProjector(path, *w) if w else PathProjector(path)
+
     def advance(self, steering_wheel_cmd_rad: float) -> None:
         """One period: the driver sets torque and brake for the speed profile, the plant steps
         with this steering-wheel command (rad, at the actuator's input)."""
@@ -72,6 +98,57 @@ class Rig:
         self.plant.step(steering_wheel_cmd_rad, self.torque, self.brake)
         self.steps += 1
         self.t = self.steps * self.period_s
+
+
+REVERSAL_HYSTERESIS_RAD = 0.05      # steering-wheel angle (rad): a turning point counts past this
+
+
+def turning_points(values, hysteresis: float = REVERSAL_HYSTERESIS_RAD) -> int:
+    """How often ``values`` reverses direction by more than ``hysteresis`` (the first peak included)."""
+    count, direction = 0, 0
+    lo = hi = float(values[0])
+    for v in map(float, values):
+        if direction >= 0:
+            if v > hi:
+                hi = v
+            elif v < hi - hysteresis:
+                count += direction > 0
+                direction, lo = -1, v
+                continue
+        if direction <= 0:
+            if v < lo:
+                lo = v
+            elif v > lo + hysteresis:
+                count += direction < 0
+                direction, hi = 1, v
+    return count
+
+
+def step_metrics(scenario: Scenario, t, lateral_errors, steering_wheel) -> dict:
+    """The path-step figures of a run with ``scenario.path_updates`` (the worst over its steps):
+    ``step_overshoot_m``, how far the vehicle passes beyond the new path; ``step_settle_error_m``,
+    the largest |e_d| from :data:`~pathtrackd.sim.scenarios.STEP_SETTLE_S` after a step to the next;
+    ``step_reversals``, reversals of the steering wheel's direction after its first peak
+    (turning points that it moves back from by more than :data:`REVERSAL_HYSTERESIS_RAD` or a tenth
+    of the step's steering swing peak to peak, whichever is more: sensor noise and the small
+    corrections after the manoeuvre do not count, an oscillation does)."""
+    from .scenarios import STEP_SETTLE_S
+    t, e, sw = (np.asarray(a, dtype=float) for a in (t, lateral_errors, steering_wheel))
+    times = [u for u, _ in scenario.path_updates] + [float(t[-1]) + 1.0]
+    over, settle, reversals = 0.0, 0.0, 0
+    for t0, t1 in zip(times[:-1], times[1:]):
+        win = (t >= t0) & (t < t1)
+        if win.sum() < 3:
+            continue
+        ew = e[win]
+        side = -math.copysign(1.0, ew[0])                 # the new path lies on this side of the vehicle
+        over = max(over, float((ew * side).max()))
+        late = win & (t >= t0 + STEP_SETTLE_S)
+        if late.any():
+            settle = max(settle, float(np.abs(e[late]).max()))
+        swing = float(sw[win].max() - sw[win].min())           # peak to peak
+        reversals = max(reversals, max(turning_points(sw[win], max(REVERSAL_HYSTERESIS_RAD, 0.1 * swing)) - 1, 0))
+    return {"step_overshoot_m": max(over, 0.0), "step_settle_error_m": settle, "step_reversals": reversals}
 
 
 def metric_window(scenario: Scenario, stations, from_station_m: float | None = None) -> np.ndarray:

@@ -28,6 +28,7 @@ from .runner import CONTROLLERS, RunOptions, run
 
 STIFFNESS_FACTORS = (0.6, 1.0, 1.4)
 PLANTS = tuple((f, r) for f in STIFFNESS_FACTORS for r in STIFFNESS_FACTORS) + ((1.2, 0.7),)
+MB_PLANTS = tuple((f, f) for f in STIFFNESS_FACTORS)      # the multi-body model has one tyre for all four wheels
 LOADS_KG = (0.0, 500.0, 1000.0)
 STRAIGHT_SPEEDS_MPS = (20.0, 29.0, 32.0)
 NOMINAL = (1.0, 1.0)
@@ -41,10 +42,10 @@ TARGETS = {
     "straight_max_lateral_error_m": 0.05,
     "straight_steering_rate_rms_nominal": 0.6,
     "straight_steering_rate_rms_box": 1.5,
-    "dlc_max_lateral_error_m_nominal": 0.035,
-    "dlc_max_lateral_error_m_box": 0.07,
-    "dlc_warm_max_lateral_error_m_nominal": 0.035,
-    "dlc_warm_max_lateral_error_m_box": 0.07,
+    "dlc_max_lateral_error_m_nominal": 0.030,          # issue 20: 0.030 nominal, 0.06 over the box
+    "dlc_max_lateral_error_m_box": 0.06,
+    "dlc_warm_max_lateral_error_m_nominal": 0.030,
+    "dlc_warm_max_lateral_error_m_box": 0.06,
     "roundabout_max_lateral_error_m_box": 0.10,
     "mass_drift_pct_unexcited": 1.0,
     "mass_final_error_pct": 0.5,
@@ -66,6 +67,7 @@ class Case:
     speed_mps: float | None = None
     warm: bool = False           # dlc: the tyre learner restored from the mixed drive on this plant and load
     learned_tyres: tuple | None = None   # filled in by run_matrix from that drive
+    plant_model: str = "own"     # sim.rig.PLANT_MODELS
 
     @property
     def nominal(self) -> bool:
@@ -73,17 +75,25 @@ class Case:
 
     def options(self) -> RunOptions:
         scenario = {"drift": "roundabout", "understeer": "winding"}.get(self.kind, self.kind)
+        scale = ({"tyre_stiffness": self.front} if self.plant_model == "mb"
+                 else {"front_stiffness": self.front, "rear_stiffness": self.rear})
         return RunOptions(scenario, controller=self.controller, load_kg=self.load_kg, seed=self.seed,
                           speed_kmh=None if self.speed_mps is None else self.speed_mps * 3.6,
-                          plant_scale={"front_stiffness": self.front, "rear_stiffness": self.rear},
+                          plant_scale=scale, plant_model=self.plant_model,
                           sensors=SENSORS, constant_speed=self.kind == "drift",
                           outlier_probability=0.05 if self.kind == "drift" else 0.01,
                           learned_tyres=self.learned_tyres)
 
 
 def cases(controllers=CONTROLLERS, plants=PLANTS, loads=LOADS_KG, speeds=STRAIGHT_SPEEDS_MPS,
-          nominal_seeds: int = NOMINAL_SEEDS, estimators: bool = True) -> list[Case]:
-    """Every simulation of the matrix (a subset with smaller arguments)."""
+          nominal_seeds: int = NOMINAL_SEEDS, estimators: bool = True, plant_model: str = "own") -> list[Case]:
+    """Every simulation of the matrix (a subset with smaller arguments), on ``plant_model``
+    (``mb``: the multi-body model, its box the tyre factors of :data:`MB_PLANTS`)."""
+    return [replace(c, plant_model=plant_model) for c in _cases(controllers, plants, loads, speeds, nominal_seeds,
+                                                                 estimators)]
+
+
+def _cases(controllers, plants, loads, speeds, nominal_seeds, estimators) -> list[Case]:
     out: list[Case] = []
     for c in controllers:
         for f, r in plants:
@@ -107,6 +117,7 @@ def run_case(case: Case) -> dict:
     res = run(case.options())
     m, tr = res.metrics, res.traces
     row = {"kind": case.kind, "controller": case.controller, "front": case.front, "rear": case.rear,
+           "plant_model": case.plant_model,
            "load_kg": case.load_kg, "seed": case.seed, "speed_mps": case.speed_mps, "warm": case.warm,
            "max_lateral_error_m": m["max_lateral_error_m"], "rms_lateral_error_m": m["rms_lateral_error_m"],
            "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
@@ -138,7 +149,8 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
     first = [c for c in case_list if not c.warm]
     keys = {(c.front, c.rear, c.load_kg) for c in case_list if c.warm}
     listed = {(c.front, c.rear, c.load_kg) for c in first if c.kind == "understeer"}
-    extra = [Case("understeer", "mffrls-mpc", f, r, load) for f, r, load in sorted(keys - listed)]
+    model = case_list[0].plant_model if case_list else "own"
+    extra = [Case("understeer", "mffrls-mpc", f, r, load, plant_model=model) for f, r, load in sorted(keys - listed)]
     if bar and extra:
         bar.total += len(extra)
     rows = _run_all(first + extra, workers, bar)
@@ -204,7 +216,29 @@ def summarize(rows: list[dict]) -> dict:
         est["mass_converged_s"] = None if any(v is None for v in conv) else max(conv)
     est["understeer_error_mradpmps2"] = _worst(rows, "understeer_error_mradpmps2", kind="understeer")
     est["understeer_unconfident"] = sum(1 for r in rows if r["kind"] == "understeer" and not r["understeer_confident"])
+    if any(r["controller"] == "stanley" for r in rows):
+        out["baseline_losses"] = baseline_losses(rows)
     out["met"] = _targets_met(out)
+    return out
+
+
+def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: str = "stanley") -> list[str]:
+    """The cases (kind, plant, load, seed, speed, warm) where ``controller`` is not better than
+    the geometric ``baseline`` on max or on rms lateral error."""
+    def key(r):
+        return (r["kind"], r["front"], r["rear"], r["load_kg"], r["seed"], r["speed_mps"], r["warm"])
+    base = {key(r): r for r in rows if r["controller"] == baseline}
+    out = []
+    for r in rows:
+        b = base.get(key(r)) if r["controller"] == controller else None
+        if b is None or r["kind"] not in ("straight", "dlc", "roundabout"):
+            continue
+        if r["max_lateral_error_m"] >= b["max_lateral_error_m"] or r["rms_lateral_error_m"] >= b["rms_lateral_error_m"]:
+            k = key(r)
+            out.append(f"{k[0]} front {k[1]:g} rear {k[2]:g} +{k[3]:.0f} kg seed {k[4]}"
+                       + (f" {k[5]:g} m/s" if k[5] else "") + (" warm" if k[6] else "")
+                       + f": {r['max_lateral_error_m']:.3f}/{r['rms_lateral_error_m']:.3f} vs "
+                         f"{b['max_lateral_error_m']:.3f}/{b['rms_lateral_error_m']:.3f} m")
     return out
 
 
@@ -221,6 +255,8 @@ def _targets_met(summary: dict) -> dict:
     for key in ("mass_drift_pct_unexcited", "mass_final_error_pct", "mass_converged_s", "understeer_error_mradpmps2"):
         if key in est:
             met[key] = est[key] is not None and est[key] <= TARGETS[key]
+    if "baseline_losses" in summary:
+        met["mffrls-mpc_beats_stanley"] = not summary["baseline_losses"]
     for which in ("dlc", "dlc_warm"):
         nom = {c: s.get(f"{which}_max_lateral_error_m_nominal") for c, s in summary["controllers"].items()}
         if all(nom.get(c) is not None for c in CONTROLLERS):
@@ -275,6 +311,10 @@ def markdown_table(summary: dict) -> str:
                            ("understeer_unconfident", "learner not confident after 60 s (plants)")):
             if key in est:
                 lines.append(f"| {label} | {'<= ' + str(TARGETS[key]) if key in TARGETS else '0'} | {_fmt(est[key])} |")
+    losses = summary.get("baseline_losses")
+    if losses is not None:
+        lines += ["", f"MFFRLS+MPC against the geometric baseline (Stanley): better on max and rms lateral error in "
+                      f"every case but {len(losses)}" + (": " + "; ".join(losses) if losses else "")]
     missed = [k for k, ok in summary["met"].items() if not ok]
     lines += ["", "targets met: " + ("all" if not missed else f"all but {', '.join(missed)}"), ""]
     return "\n".join(lines)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,10 +17,10 @@ from pathtrackd.daemon.config import Config, config_from_dict, load_config, trac
 from pathtrackd.daemon.core.tracker import PathTracker
 
 from .plant import G, ActuatorParams, linear_understeer_gradient
-from .rig import Rig, metric_window, tracking_metrics
+from .rig import Rig, metric_window, step_metrics, tracking_metrics
 from .scenarios import Scenario, make_scenario
 
-CONTROLLERS = ("lqr", "mpc", "mffrls-mpc")
+CONTROLLERS = ("lqr", "mpc", "mffrls-mpc", "stanley")
 MASS_TOLERANCE = 0.02          # mass_converged_s: first time after which the error stays within 2 %
 
 
@@ -39,8 +40,11 @@ class RunOptions:
     overrides: dict = field(default_factory=dict)   # config overrides, TOML-shaped
     plant_file: str | None = None      # vehicle file of the plant (default: the controller's)
     plant_scale: dict = field(default_factory=dict)  # plant parameter factors, see sim.plant.PLANT_SCALES
+    plant_model: str = "own"           # sim.rig.PLANT_MODELS: our plant or the CommonRoad multi-body model
     sensors: str = "rtk"               # sensor profile, see sim.sensors.SENSOR_PROFILES
     constant_speed: bool = False       # start at the target speed (no acceleration phase)
+    geometry: str = "points"           # sim.scenarios.PATH_GEOMETRY: path heading/curvature derived, or published exactly
+    input_age_ticks: int = 0           # the controller sees the sensors this many periods late (the bus's phase)
     record: str | None = None          # FILE.mcap: the run in the recorder's layout, truth included
     learned_tyres: tuple | None = None  # (K_us, its variance, J, its variance) restored before the run, as the
     #                                    daemon restores its state file (RunResult.learned_tyres of an earlier drive)
@@ -112,7 +116,8 @@ def rig_for(opts: RunOptions, base: Config, sc: Scenario) -> Rig:
                          max_rate_radps=st.max_steering_wheel_rate_radps, max_angle_rad=st.max_steering_wheel_angle_rad)
     pc = base.path
     return Rig(plant_cfg, sc, opts.load_kg, opts.mu, act, opts.plant_scale, opts.sensors, opts.seed,
-               opts.outlier_probability, truth_window_m=(pc.search_behind_m, pc.search_ahead_m))
+               opts.outlier_probability, truth_window_m=(pc.search_behind_m, pc.search_ahead_m),
+               plant_model=opts.plant_model)
 
 
 TRUTH_SCHEMA = {"type": "object", "description": "the plant's true state after the cycle's measurement (SI "
@@ -121,7 +126,7 @@ TRUTH_SCHEMA = {"type": "object", "description": "the plant's true state after t
                                                                "e_phi", "ltr", "mass_kg")}}
 
 
-def _recorder(opts: RunOptions, cfg: Config, pp, sc):
+def _recorder(opts: RunOptions, cfg: Config, rig: Rig, sc):
     """An MCAP recorder writing exactly ``opts.record`` (the daemon's layout, plus /truth)."""
     from pathlib import Path
 
@@ -130,8 +135,8 @@ def _recorder(opts: RunOptions, cfg: Config, pp, sc):
     if target.exists():
         raise FileExistsError(f"sim --record {target}: the file exists")
     meta = {"source": "sim", "scenario": sc.name, "controller": opts.controller, "sensors": opts.sensors,
-            "seed": str(opts.seed), "plant_mass_kg": repr(pp.mass_kg), "plant_scale": repr(opts.plant_scale),
-            "plant_understeer_gradient": repr(linear_understeer_gradient(pp))}
+            "seed": str(opts.seed), "plant_mass_kg": repr(rig.params.mass_kg), "plant_scale": repr(opts.plant_scale),
+            "plant_understeer_gradient": repr(rig.linear_understeer_gradient()), "plant_model": opts.plant_model}
     return make_recorder(cfg, str(target.parent), first_name=target.name, extra_schemas={"/truth": TRUTH_SCHEMA},
                          metadata=meta)
 
@@ -154,7 +159,7 @@ def _record_step(recorder, k: int, t: float, meas, command: float, tracker, path
 def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     base = base or Config()
     cfg = _config(base, opts)
-    sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape)
+    sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape, geometry=opts.geometry)
     if opts.constant_speed:
         sc.profile.start_mps = sc.profile.target_mps
     period = cfg.control.period_s
@@ -171,12 +176,21 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
                                    "ltr", "speed", "compute_s", "compensation", "limit", "mass_used",
                                    "e_d_seen", "e_phi_seen", "k_us", "v_y", "k_us_learner", "k_us_learned")}
-    recorder = _recorder(opts, cfg, pp, sc) if opts.record else None
+    recorder = _recorder(opts, cfg, rig, sc) if opts.record else None
     wall0 = time.perf_counter()
     fallbacks = 0
+    updates = list(sc.path_updates)
+    late = deque(maxlen=opts.input_age_ticks + 1)
     for k in range(n):
         t = k * period
+        while updates and t >= updates[0][0] - 1e-9:       # the planner re-plans: the road stays
+            _, new_path = updates.pop(0)
+            tracker.set_path(new_path)
+            rig.replan(new_path)
         meas = rig.measure()
+        if opts.input_age_ticks:
+            late.append(meas)
+            meas = late[0]
         if k == 0:
             tracker.engage(meas)
         c0 = time.perf_counter()
@@ -223,7 +237,9 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         "steering_rate_rms": float(np.sqrt(np.mean(rate[win[1:]] ** 2))),
         "steering_cmd_rate_rms": float(np.sqrt(np.mean(cmd_rate[win[1:]] ** 2))),
         "oscillation": oscillation(tr["t"], tr["e_d"]),
-        "plant_understeer_gradient": float(linear_understeer_gradient(pp)),
+        **(step_metrics(sc, tr["t"], tr["e_d"], tr["sw_meas"]) if sc.path_updates else {}),
+        "plant_understeer_gradient": float(rig.linear_understeer_gradient()),
+        "plant_model": opts.plant_model,
         "understeer_gradient": float(tr["k_us_learner"][-1]),
         "understeer_std": float(math.sqrt(tracker.understeer.variance)),
         "model_understeer_gradient": float(tr["k_us"][-1]),

@@ -45,9 +45,12 @@ def falcone_offset(x_rel: np.ndarray) -> np.ndarray:
     return 4.05 / 2.0 * (1.0 + np.tanh(z1)) - 5.7 / 2.0 * (1.0 + np.tanh(z2))
 
 
-def turtle(segments, spacing_m: float = 0.25, x0=0.0, y0=0.0, psi0=0.0):
-    """Points of a path of segments (length m, curvature at start, curvature at end), curvature linear."""
-    xs, ys = [x0], [y0]
+def turtle(segments, spacing_m: float = 0.25, x0=0.0, y0=0.0, psi0=0.0, exact: bool = False):
+    """Points of a path of segments (length m, curvature at start, curvature at end), curvature linear.
+
+    ``exact``: also the heading (rad) and curvature (1/m) of the geometry at each point, as
+    a planner publishes them (a curvature step where segments join)."""
+    xs, ys, hs, ks = [x0], [y0], [psi0], [segments[0][1] if segments else 0.0]
     x, y, psi = x0, y0, psi0
     for length, k0, k1 in segments:
         n = max(1, int(round(length / spacing_m)))
@@ -60,7 +63,24 @@ def turtle(segments, spacing_m: float = 0.25, x0=0.0, y0=0.0, psi0=0.0):
             psi += h * ka
             xs.append(x)
             ys.append(y)
+            hs.append(psi)
+            ks.append(k0 + (k1 - k0) * (i + 1) / n)
+    if exact:
+        return np.array(xs), np.array(ys), np.array(hs), np.array(ks)
     return np.array(xs), np.array(ys)
+
+
+def offset_path(x: np.ndarray, y_of, exact: bool, curvature_smoothing_m: float = 1.0) -> ReferencePath:
+    """The path y = y_of(x) along x; ``exact``: with the heading atan(y') and the curvature
+    y'' / (1 + y'^2)^1.5 of the geometry per point (derivatives by a 1 mm central
+    difference of y_of), as a planner publishes them; else both derived from the points."""
+    y = y_of(x)
+    if not exact:
+        return ReferencePath(x, y, curvature_smoothing_m=curvature_smoothing_m)
+    h = 1e-3
+    yp = (y_of(x + h) - y_of(x - h)) / (2 * h)
+    ypp = (y_of(x + h) - 2 * y + y_of(x - h)) / (h * h)
+    return ReferencePath(x, y, heading=np.arctan(yp), curvature=ypp / (1.0 + yp * yp) ** 1.5)
 
 
 @dataclass
@@ -74,6 +94,7 @@ class Scenario:
     default_load_kg: float = 0.0
     default_mu: float = 1.0
     notes: dict = field(default_factory=dict)
+    path_updates: tuple = ()                   # ((t_s, ReferencePath), ...): the planner re-plans (the road stays)
 
 
 def mass_scenario(speed_kmh: float | None = None) -> Scenario:
@@ -86,22 +107,22 @@ def mass_scenario(speed_kmh: float | None = None) -> Scenario:
     return Scenario("mass", ReferencePath(x, np.zeros_like(x)), SpeedProfile(3.0, target, 3.0, low_mps=8.0), 20.0)
 
 
-def dlc_scenario(speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18) -> Scenario:
+def dlc_scenario(speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18,
+                 exact: bool = False) -> Scenario:
     """ISO 3888-1 double lane change after a run-up at 1.5 m/s^2 (within the wet road's traction,
     so the estimator sees honest data)."""
     v = (speed_kmh or 50.0) * KMH
     run_up = 120.0
     x = np.arange(0.0, run_up + 180.0, 0.25)
-    rel = x - run_up
-    y = iso3888_offset(rel) if shape == "iso" else falcone_offset(rel)
-    path = ReferencePath(x, y)
+    offset = iso3888_offset if shape == "iso" else falcone_offset
+    path = offset_path(x, lambda xs: offset(xs - run_up), exact)
     duration = (run_up + 150.0) / v + 6.0
     return Scenario("dlc" if shape == "iso" else "dlc-falcone", path, SpeedProfile(1.0, v, 1.5), duration,
                     metric_from_m=run_up, metric_to_m=run_up + 140.0, default_load_kg=1000.0, default_mu=0.5,
                     notes={"run_up_m": run_up, "shape": shape, "lanes": iso3888_lanes(vehicle_width_m)})
 
 
-def roundabout_scenario(speed_kmh: float | None = None) -> Scenario:
+def roundabout_scenario(speed_kmh: float | None = None, exact: bool = False) -> Scenario:
     """Straight road into a roundabout (right-hand traffic, counter-clockwise), leaving at the
     third exit (a net left turn of 90 deg): entry flare R 12 m, circle R 18 m, exit flare R 12 m,
     joined by 6 m clothoids."""
@@ -111,8 +132,7 @@ def roundabout_scenario(speed_kmh: float | None = None) -> Scenario:
     circle = (math.pi / 2 - turn_flares) / kc
     segs = [(60.0, 0, 0), (6.0, 0, ke), (6.0, ke, ke), (6.0, ke, kc), (circle, kc, kc),
             (6.0, kc, ke), (6.0, ke, ke), (6.0, ke, 0), (60.0, 0, 0)]
-    x, y = turtle(segs)
-    path = ReferencePath(x, y)
+    path = ReferencePath(*turtle(segs, exact=exact))
     return Scenario("roundabout", path, SpeedProfile(1.0, v, 1.5), path.length_m / v - 6.0,
                     metric_from_m=20.0, default_load_kg=1000.0, default_mu=1.0,
                     notes={"circle_length_m": circle})
@@ -132,7 +152,7 @@ def straight_scenario(speed_kmh: float | None = None) -> Scenario:
                     notes={"oscillation_window_s": 5.0})
 
 
-def winding_scenario(speed_kmh: float | None = None) -> Scenario:
+def winding_scenario(speed_kmh: float | None = None, exact: bool = False) -> Scenario:
     """Mixed driving for the tyre learner: about 60 s at 15 m/s (or ``speed_kmh``) on a
     road of left and right curves (R 60..150 m, lateral acceleration 1.5..3.8 m/s^2),
     joined by 20 m clothoids and short straights."""
@@ -142,24 +162,71 @@ def winding_scenario(speed_kmh: float | None = None) -> Scenario:
                         (-120.0, 70.0), (70.0, 50.0), (-150.0, 60.0)):
         k = 1.0 / radius
         segs += [(20.0, 0, k), (arc, k, k), (20.0, k, 0), (15.0, 0, 0)]
-    x, y = turtle(segs, spacing_m=0.5)
-    path = ReferencePath(x, y)
+    path = ReferencePath(*turtle(segs, spacing_m=0.5, exact=exact))
     return Scenario("winding", path, SpeedProfile(v, v, 1.0), min(path.length_m / v - 2.0, 62.0),
                     default_load_kg=0.0, default_mu=1.0)
 
 
-SCENARIOS = ("mass", "dlc", "roundabout", "straight", "winding")
+def highway_scenario(speed_kmh: float | None = None, exact: bool = False) -> Scenario:
+    """A 3.5 m highway lane change at 80 km/h (or ``speed_kmh``) on a dry road: a raised-cosine
+    transition over 100 m after 200 m at speed, then 150 m in the new lane."""
+    v = (speed_kmh or 80.0) * KMH
+    start = 200.0
+    x = np.arange(0.0, start + 450.0, 0.5)
+
+    def y_of(xs):
+        u = np.clip((xs - start) / 100.0, 0.0, 1.0)
+        return 3.5 * 0.5 * (1.0 - np.cos(np.pi * u))
+    path = offset_path(x, y_of, exact)
+    return Scenario("highway", path, SpeedProfile(v, v, 1.0), (start + 260.0) / v, metric_from_m=start - 20.0,
+                    metric_to_m=start + 250.0, default_load_kg=1000.0, default_mu=1.0)
 
 
-def make_scenario(name: str, speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18):
+STEP_AT_S = 3.0          # the path steps sideways at this time ...
+STEP_HOLD_S = 4.0        # ... and back after this long
+STEP_SETTLE_S = 2.5      # within STEP_SETTLE_M of the new path this long after each step
+STEP_SETTLE_M = 0.05
+
+
+def step_scenario(speed_kmh: float | None = None, offset_m: float = 1.0, exact: bool = False) -> Scenario:
+    """A straight road at constant speed (default 30 km/h) whose planned path steps ``offset_m``
+    to the left at :data:`STEP_AT_S` and back :data:`STEP_HOLD_S` later: the path message changes, the
+    road does not (a re-plan). Judged on the overshoot past the new path, the error
+    :data:`STEP_SETTLE_S` after each step and the steering wheel's reversals."""
+    v = (speed_kmh or 30.0) * KMH
+    duration = STEP_AT_S + 2 * STEP_HOLD_S
+    x = np.arange(-20.0, v * duration + 200.0, 1.0)
+    path = ReferencePath(x, np.zeros_like(x))
+    shifted = ReferencePath(x, np.full_like(x, offset_m),
+                            **({"heading": np.zeros_like(x), "curvature": np.zeros_like(x)} if exact else {}))
+    return Scenario(f"step{offset_m:g}", path, SpeedProfile(v, v, 1.0), duration, default_load_kg=1000.0,
+                    default_mu=1.0, notes={"offset_m": offset_m},
+                    path_updates=((STEP_AT_S, shifted), (STEP_AT_S + STEP_HOLD_S, path)))
+
+
+SCENARIOS = ("mass", "dlc", "roundabout", "straight", "winding", "highway", "step", "step0.5")
+PATH_GEOMETRY = ("points", "exact")     # the path's heading and curvature derived from its points, or published
+
+
+def make_scenario(name: str, speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18,
+                  geometry: str = "points"):
+    """Scenario ``name`` of :data:`SCENARIOS`; ``geometry`` (:data:`PATH_GEOMETRY`): ``exact``
+    publishes each point's heading and curvature as a planner would."""
+    if geometry not in PATH_GEOMETRY:
+        raise ValueError(f"unknown path geometry '{geometry}' ({', '.join(PATH_GEOMETRY)})")
+    exact = geometry == "exact"
     if name == "mass":
         return mass_scenario(speed_kmh)
     if name == "dlc":
-        return dlc_scenario(speed_kmh, shape, vehicle_width_m)
+        return dlc_scenario(speed_kmh, shape, vehicle_width_m, exact)
     if name == "roundabout":
-        return roundabout_scenario(speed_kmh)
+        return roundabout_scenario(speed_kmh, exact)
     if name == "straight":
         return straight_scenario(speed_kmh)
     if name == "winding":
-        return winding_scenario(speed_kmh)
+        return winding_scenario(speed_kmh, exact)
+    if name == "highway":
+        return highway_scenario(speed_kmh, exact)
+    if name in ("step", "step0.5"):
+        return step_scenario(speed_kmh, 1.0 if name == "step" else 0.5, exact)
     raise ValueError(f"unknown scenario '{name}' ({', '.join(SCENARIOS)})")

@@ -88,13 +88,16 @@ class FaultPlan:
 class VirtualVehicle:
     def __init__(self, cfg: Config, bus: can.BusABC, scenario: str = "dlc", load_kg: float | None = None,
                  mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
-                 outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk"):
+                 outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk",
+                 plant_model: str = "own"):
         """``cfg`` is the vehicle file of the PLANT (its truth), which need not be the controller's;
         ``plant_scale`` multiplies its parameters (:data:`pathtrackd.sim.plant.PLANT_SCALES`), ``sensors``
-        names the sensor profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`)."""
+        names the sensor profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`), ``plant_model`` the plant
+        (:data:`pathtrackd.sim.rig.PLANT_MODELS`: ours or the CommonRoad multi-body model)."""
         self.cfg = cfg
         self.plant_scale = dict(plant_scale or {})
         self.sensor_profile = sensors
+        self.plant_model = plant_model
         self.bus = bus
         db = db or load_dbc(cfg.can.dbc_file)
         self.codec = E2ECodec(db, rx=("STEER_COMMAND",), tx=INPUT_FRAMES)
@@ -112,7 +115,8 @@ class VirtualVehicle:
         sc = self.scenario
         act = ActuatorParams(max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
                              max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
-        self.rig = Rig(cfg, sc, load_kg, mu, act, self.plant_scale, self.sensor_profile, seed, outlier_probability)
+        self.rig = Rig(cfg, sc, load_kg, mu, act, self.plant_scale, self.sensor_profile, seed, outlier_probability,
+                       plant_model=self.plant_model)
         self.params, self.plant = self.rig.params, self.rig.plant
         self.last_command = (None, 0.0, False)    # (arrival, angle, request)
         self.errors: list[float] = []
@@ -230,6 +234,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", "--plant", dest="config", help="the plant's vehicle TOML (default built-in)")
     ap.add_argument("--plant-scale", metavar="NAME=FACTOR,...", help="multiply plant parameters (sim.plant.PLANT_SCALES)")
     ap.add_argument("--sensors", choices=["rtk", "field"], default="rtk", help="sensor profile (default rtk)")
+    ap.add_argument("--plant-model", choices=["own", "mb"], default="own",
+                    help="the plant: own (sim/plant.py) or mb (the CommonRoad multi-body model)")
     ap.add_argument("--scenario", default="dlc", choices=["dlc", "roundabout", "mass", "straight", "winding"])
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default="239.74.163.2")
@@ -244,7 +250,8 @@ def main(argv=None) -> int:
     cfg = load_config(args.config)
     bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
     vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed,
-                        plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors)
+                        plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors,
+                        plant_model=args.plant_model)
     vv.faults = FaultPlan(args.inject, args.seed)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

@@ -61,8 +61,8 @@ def test_nothing_cites_a_file_outside_the_repository():
 
 
 def test_every_citation_of_docs_resolves_to_a_section():
-    sections = {name: {m.group(1) for m in re.finditer(r"^## (\d+)\.", (DOCS / name).read_text(), re.M)}
-                for name in ("interfaces.md", "design.md")}
+    sections = {p.name: {m.group(1) for m in re.finditer(r"^## (\d+)\.", p.read_text(), re.M)}
+                for p in DOCS.glob("*.md")}
     bad = []
     for f in tracked_text_files():
         for m in re.finditer(r"docs/(\w+\.md)(?: §(\d+))?", f.read_text(errors="replace")):

@@ -16,8 +16,13 @@ PARAMS = LateralParams.from_vehicle(CFG.vehicle)
 WIDE = Bounds(-10.0, 10.0, 10.0)
 
 
+# The weights these QP cases were written for (the robustness round's): the cases check the
+# solver and the stages, not a tuning, so they do not follow the shipped weights.
+CASE_WEIGHTS = {"q_lateral_error": 20.0, "q_heading_error": 40.0, "q_wheel_angle": 30.0}
+
+
 def make(mass=3030.0, speed=13.89, **mpc):
-    cfg = core("mpc", **mpc)
+    cfg = core("mpc", **{**CASE_WEIGHTS, **mpc})
     return MpcController(cfg), ErrorModel(PARAMS, 0.01).build(mass, speed), cfg
 
 
@@ -248,7 +253,7 @@ def test_daqp_behind_the_seam_gives_piqps_answers():
     an interior-point and an active-set one) and reaches the same stages."""
     rng = np.random.default_rng(17)
     piqp_ctrl, model, cfg = make()
-    daqp_ctrl = MpcController(core("mpc", solver="daqp"))
+    daqp_ctrl = MpcController(core("mpc", solver="daqp", **CASE_WEIGHTS))
     stages, worst, first = set(), 0.0, 0.0
     for _ in range(200):
         size = rng.choice([0.01, 1.0])                           # small errors: nothing binds

@@ -37,7 +37,9 @@ def test_each_scale_moves_its_parameter_only():
         (2 * base.actuator.dead_time_s, 0.5 * base.actuator.lag_s, 0.5 * base.actuator.max_rate_radps))
     p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={"yaw_inertia": 1.5})
     assert p.yaw_inertia_kgm2 == pytest.approx(base.yaw_inertia_kgm2 + 0.5 * VEH.yaw_inertia_kgm2)
-    assert set(expect) | {"cg_position", "dead_time", "lag", "rate", "yaw_inertia"} == set(PLANT_SCALES)
+    p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={"tyre_stiffness": 0.7})
+    assert (p.ca_front_npr, p.ca_rear_npr) == pytest.approx((0.7 * base.ca_front_npr, 0.7 * base.ca_rear_npr))
+    assert set(expect) | {"cg_position", "dead_time", "lag", "rate", "yaw_inertia", "tyre_stiffness"} == set(PLANT_SCALES)
 
 
 def test_understeer_of_a_scaled_plant_by_hand():

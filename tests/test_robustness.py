@@ -104,3 +104,20 @@ def test_the_learned_tyres_are_the_plants_and_make_the_lane_change_warm():
     assert e_warm < 0.9 * e_cold
     assert e_warm <= rb.TARGETS["dlc_warm_max_lateral_error_m_box"]
     assert e_cold <= rb.TARGETS["dlc_max_lateral_error_m_box"]
+
+
+def test_baseline_losses_names_each_case_the_mpc_does_not_win():
+    """Hand-made rows: MFFRLS+MPC wins the lane change on max and rms, loses the roundabout on
+    rms alone; only the roundabout is named, and the summary's target says so."""
+    def row(kind, c, e_max, e_rms):
+        return {"kind": kind, "controller": c, "front": 1.0, "rear": 1.0, "load_kg": 1000.0, "seed": 0,
+                "speed_mps": None, "warm": False, "max_lateral_error_m": e_max, "rms_lateral_error_m": e_rms,
+                "steering_rate_rms": 0.1, "steering_cmd_rate_rms": 0.1, "oscillation": False,
+                "solver_fallbacks": 0}
+    rows = [row("dlc", "mffrls-mpc", 0.03, 0.01), row("dlc", "stanley", 0.08, 0.03),
+            row("roundabout", "mffrls-mpc", 0.04, 0.02), row("roundabout", "stanley", 0.2, 0.015)]
+    losses = rb.baseline_losses(rows)
+    assert len(losses) == 1 and losses[0].startswith("roundabout")
+    s = rb.summarize(rows)
+    assert s["met"]["mffrls-mpc_beats_stanley"] is False
+    assert "every case but 1" in rb.markdown_table(s)

@@ -53,7 +53,8 @@ def test_mpc_tracks_a_curve_and_zero_steering_does_not():
 def test_reference_choice_on_a_steady_curve():
     # docs/design.md §2 note, measured with the paper's weights: the absolute-angle weight with a
     # zero reference leaves a steady offset on the arc; the steady-cornering reference removes it.
-    paper = {"q_lateral_error": 3.0, "q_wheel_angle": 10.0, "q_wheel_angle_speed_mps": 0.0}
+    paper = {"q_lateral_error": 3.0, "q_heading_error": 40.0, "q_wheel_angle": 10.0, "q_wheel_angle_speed_mps": 0.0,
+             "prediction_step_s": 0.0}                  # and the paper's 40 steps of 10 ms
     e_zero, _, _ = closed_loop({"mpc": {"reference": "zero", **paper}})
     e_ss, _, _ = closed_loop({"mpc": {"reference": "steady_state", **paper}})
     assert abs(e_zero[-500:].mean()) > 0.1

@@ -65,8 +65,9 @@ class LqrController:
         q[-1, -1] *= wheel_angle_weight_scale(self.cfg, speed_mps)
         return lqr_gain(m.ak, m.bk, q, self.r * r_scale(self.cfg, speed_mps))
 
-    def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> LateralResult:
-        """du = -K xi0 at the model's mass and speed (gridded); ``curvature`` is not used."""
+    def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds,
+              step_curvature: np.ndarray | None = None) -> LateralResult:
+        """du = -K xi0 at the model's mass and speed (gridded); the curvatures are not used."""
         key = (max(1, int(round(model.speed_mps / SPEED_GRID_MPS))), model.mass_kg)
         k = self._cache.get(key)
         if k is None:

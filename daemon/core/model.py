@@ -7,6 +7,7 @@ Cornering stiffness per axle Caf = 2 C_f, Car = 2 C_r (C_f, C_r per tyre, paper 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -158,6 +159,42 @@ def _steady_state(a12, a32, b1, b3, e1, e3, speed_mps, curvature_1pm):
     return (-(b3 * e1 - b1 * e3) / det) * v_kappa, (-(a12 * e3 - a32 * e1) / det) * v_kappa
 
 
+def expm(m: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring with a degree-12 Taylor polynomial (a few
+    small products; relative error near machine precision for the error model's matrices,
+    checked against ``scipy.linalg.expm`` in tests/test_model.py)."""
+    norm = float(np.abs(m).sum(axis=1).max())
+    squarings = max(0, int(math.ceil(math.log2(norm / 0.25)))) if norm > 0.25 else 0
+    a = m / (2.0 ** squarings)
+    term = np.eye(m.shape[0])
+    out = term.copy()
+    for k in range(1, 13):
+        term = term @ a / k
+        out += term
+    for _ in range(squarings):
+        out = out @ out
+    return out
+
+
+def ramp_incremental_model(a: np.ndarray, b: np.ndarray, e: np.ndarray, step_s: float):
+    """The incremental model over one prediction step of ``step_s`` with the wheel angle
+    ramping linearly over the step (its rate du / step_s held), the path yaw rate held:
+    (A_k 5x5, B_k 5, C_k 5) with xi(j+1) = A_k xi(j) + B_k du(j) + C_k w(j), xi = [x; u].
+
+    Exact (no approximation of the continuous model): the exponential of the augmented
+    generator [[A, B, 0, E], [0, 0, 1/h, 0], [0 ...]] over h, i.e. d/dt [x; u] = [A x + B u
+    + E w; du / h]. With step_s = the control period this is the 10 ms model's exact
+    counterpart (the control-period model, :func:`_bilinear_columns`, is Tustin's)."""
+    h = float(step_s)
+    g = np.zeros((NXI + 2, NXI + 2))
+    g[:NX, :NX] = a
+    g[:NX, NX] = b
+    g[NX, NXI] = 1.0 / h                 # du over the step, as a rate
+    g[:NX, NXI + 1] = e
+    phi = expm(g * h)
+    return phi[:NXI, :NXI].copy(), phi[:NXI, NXI].copy(), phi[:NXI, NXI + 1].copy()
+
+
 def power_sequence(a: np.ndarray, m: np.ndarray, n: int) -> np.ndarray:
     """``[A^0 M, A^1 M, ..., A^(n-1) M]`` as an (n, rows, cols) array (a view), by doubling.
 
@@ -189,12 +226,20 @@ class ErrorModel:
     lateral controller, so nothing is discretised twice. ``ad``, ``bd``, ``ed`` are views
     into ``ak``, ``ck``; every build makes new arrays (nothing held from an earlier cycle
     changes). The continuous ``a``, ``b``, ``e`` are made on demand (tests, diagnostics).
+
+    ``ak``, ``bk``, ``ck`` step one control period (Tustin; the delay propagation and LQR);
+    ``pak``, ``pbk``, ``pck`` one prediction step of ``prediction_step_s`` (the MPC's
+    horizon), by :func:`ramp_incremental_model`; the same arrays as ``ak``.. when the
+    prediction step is the control period.
     """
 
-    def __init__(self, params: LateralParams, period_s: float):
+    def __init__(self, params: LateralParams, period_s: float, prediction_step_s: float | None = None):
         self.params = params              # the configured parameters
         self.built_params = params        # those of the last build (the learned K_us may differ)
         self.period_s = period_s
+        step = period_s if not prediction_step_s else float(prediction_step_s)
+        self.prediction_step_s = period_s if abs(step - period_s) < 1e-12 else step
+        self.pak = self.pbk = self.pck = None
         self.mass_kg = float("nan")
         self.speed_mps = float("nan")
         self._entries: tuple | None = None
@@ -214,6 +259,13 @@ class ErrorModel:
         self.bk = np.array(bd + (1.0,))
         self.ck = np.array(ed + (0.0,))
         self.ad, self.bd, self.ed = self.ak[:NX, :NX], self.ak[:NX, NX], self.ck[:NX]
+        if self.prediction_step_s == self.period_s:
+            self.pak, self.pbk, self.pck = self.ak, self.bk, self.ck
+        else:
+            a11, a12, a13, a31, a32, a33, b1, b3, e1, e3 = self._entries
+            a = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, a11, a12, a13], [0.0, 0.0, 0.0, 1.0], [0.0, a31, a32, a33]])
+            self.pak, self.pbk, self.pck = ramp_incremental_model(a, np.array([0.0, b1, 0.0, b3]),
+                                                                  np.array([0.0, e1, 0.0, e3]), self.prediction_step_s)
         return self
 
     @property

@@ -69,12 +69,13 @@ class Prediction:
         self._w_matrix = np.zeros((horizon, horizon))
 
     def build(self, model: ErrorModel, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> None:
-        """Theta and the free response (dU = 0); ``path_yaw_rate[j]`` drives step j -> j+1."""
+        """Theta and the free response (dU = 0) over the model's prediction steps (``pak``..);
+        ``path_yaw_rate[j]`` drives step j -> j+1."""
         seed = self._seed
-        seed[:, 0] = model.bk
-        seed[:, 1] = model.ck
-        np.matmul(model.ak, xi0, out=seed[:, 2])
-        r = power_sequence(model.ak, seed, self.n_p)           # r[j] = A^j [B, C, A xi0]
+        seed[:, 0] = model.pbk
+        seed[:, 1] = model.pck
+        np.matmul(model.pak, xi0, out=seed[:, 2])
+        r = power_sequence(model.pak, seed, self.n_p)          # r[j] = A^j [B, C, A xi0]
         k = self.scale.size
         np.multiply(r[:, self.pick, 0], self.scale, out=self._impulse[k * self.n_p:].reshape(self.n_p, k))
         np.copyto(self.theta, self._theta_view)
@@ -114,6 +115,7 @@ class MpcController:
         self._rate_solver: QpSolver = make_qp_solver(cfg, None)          # rate bounds only
         self._start = 0                     # index into STAGES of the next cycle's first problem
         self._tol = cfg.eps_abs
+        self._first_share = 1.0            # control period / prediction step: du(0)'s share applied this cycle
         self.last_du = np.zeros(nc)
         # last problem, kept for diagnostics and tests
         self.hessian = np.zeros((nc, nc), order="F")
@@ -133,13 +135,23 @@ class MpcController:
             ref[:, 2], ref[:, NX] = model.steady_state_cornering(curvature)
         return ref.reshape(-1)
 
-    def build_qp(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> None:
+    def build_qp(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds,
+                 step_curvature: np.ndarray | None = None) -> None:
         """Fill P, c and the bounds of this cycle's QP.
 
-        ``curvature`` holds N_p + 1 values (1/m) at the stations of steps 0..N_p.
+        ``curvature`` holds N_p + 1 values (1/m) at the stations of steps 0..N_p (the
+        reference at the ends of the steps); ``step_curvature`` the N_p values over each
+        step that drive the path yaw rate (default ``curvature[:-1]``). The steps are the
+        model's prediction steps h; the weights are per control period T, so the cost is
+        the same integral whatever h: R on a step's increment counts (T / h)^2 (the
+        increment of a ramp over h is h / T times the same rate's over T, and Q weighs
+        every h alike, a common factor). ``bounds.du_max`` is per control period.
         """
         m = self.prediction
-        m.build(model, xi0, model.speed_mps * curvature[:-1])
+        share = model.period_s / model.prediction_step_s
+        self._first_share = share
+        w = curvature[:-1] if step_curvature is None else step_curvature
+        m.build(model, xi0, model.speed_mps * w)
         deviation = np.subtract(m.free, self.reference(model, curvature[1:]), out=self._deviation)
         dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], m.scale, out=self._dev)   # sqrt(2 q) dev
         w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
@@ -149,22 +161,26 @@ class MpcController:
             dev[:, self._u_row] *= f
         h = self.hessian
         np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
-        self._hessian_diagonal += self._two_r * r_scale(self.cfg, model.speed_mps)
+        self._hessian_diagonal += self._two_r * r_scale(self.cfg, model.speed_mps) * share * share
         np.matmul(w.T, dev.reshape(-1), out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can
         # reach, so the QP stays feasible and moves u back as fast as allowed.
         u_prev = float(xi0[NX])
-        reach = np.multiply(self._steps, bounds.du_max, out=self._reach)
+        du_max = bounds.du_max / share                  # per prediction step
+        reach = np.multiply(self._steps, du_max, out=self._reach)
         np.minimum(reach, bounds.u_min - u_prev, out=self.h_l)       # min(u_min, u_prev + reach) - u_prev
         np.negative(reach, out=self.h_u)
         np.maximum(self.h_u, bounds.u_max - u_prev, out=self.h_u)    # max(u_max, u_prev - reach) - u_prev
-        self.x_l.fill(-bounds.du_max)
-        self.x_u.fill(bounds.du_max)
+        self.x_l.fill(-du_max)
+        self.x_u.fill(du_max)
 
-    def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds) -> LateralResult:
-        """First increment of the optimal sequence; ``ok`` False on any non-solved status."""
-        self.build_qp(xi0, model, curvature, bounds)
+    def solve(self, xi0: np.ndarray, model: ErrorModel, curvature: np.ndarray, bounds: Bounds,
+              step_curvature: np.ndarray | None = None) -> LateralResult:
+        """This cycle's increment: the optimal first step's ramp over one control period
+        (all of du(0) when the prediction step is the control period); ``ok`` False on any
+        non-solved status. Arguments as :meth:`build_qp`."""
+        self.build_qp(xi0, model, curvature, bounds, step_curvature)
         self._probe("qp_setup_update")
         res = self.solve_qp()
         self._probe("qp_solve")
@@ -214,7 +230,7 @@ class MpcController:
 
     def _accept(self, x: np.ndarray, iters: int, stage: int) -> LateralResult:
         self.last_du[:] = x
-        return LateralResult(float(x[0]), "solved", iters, True, self.STAGES[stage])
+        return LateralResult(float(x[0]) * self._first_share, "solved", iters, True, self.STAGES[stage])
 
     def _qp(self, full: bool):
         """The QP solver on the full QP or the rate-bounded relaxation: ``(x or None, status, iterations)``."""

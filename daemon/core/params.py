@@ -54,7 +54,7 @@ class ControlParams:
     """Which controller runs and its period."""
 
     period_s: float
-    controller: Literal["mffrls-mpc", "mpc", "lqr"]
+    controller: Literal["mffrls-mpc", "mpc", "lqr", "stanley"]
     nominal_mass_kg: float
 
 
@@ -64,6 +64,7 @@ class MpcParams:
 
     prediction_horizon: int
     control_horizon: int
+    prediction_step_s: float
     q_lateral_error: float
     q_lateral_error_rate: float
     q_heading_error: float
@@ -177,6 +178,25 @@ class PathParams:
 
 
 @dataclass(frozen=True, slots=True)
+class GeometricParams:
+    """The geometric baseline (Stanley with curvature feedforward)."""
+
+    gain: float
+    softening_speed_mps: float
+    yaw_rate_damping_s: float
+    preview_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class LqrParams:
+    """The LQR baseline's own weights (the rest of its weights and schedules are the MPC's)."""
+
+    q_lateral_error: float
+    q_heading_error: float
+    q_wheel_angle: float
+
+
+@dataclass(frozen=True, slots=True)
 class TrackerParams:
     """Everything :class:`pathtrackd.daemon.core.tracker.PathTracker` is built from."""
 
@@ -189,3 +209,5 @@ class TrackerParams:
     gate: GateParams
     limiter: LimiterParams
     path: PathParams
+    geometric: GeometricParams
+    lqr: LqrParams

@@ -119,6 +119,30 @@ class ReferencePath:
             raise PathError("curvature", f"|curvature| {np.abs(curvature).max():.3f} 1/m "
                                          f"above {MAX_CURVATURE_1PM}")
         self.curvature = curvature
+        # the curvature's integral from the start (rad): exact for curvature linear between points
+        self._curvature_integral = np.concatenate([[0.0], np.cumsum(0.5 * (curvature[:-1] + curvature[1:]) * seg_len)])
+        self._curvature_slope = np.diff(curvature) / seg_len
+
+    def curvature_integral(self, stations) -> np.ndarray:
+        """The integral of the curvature from the start to arc lengths ``stations`` (rad), with the
+        curvature linear between points and held constant past either end."""
+        st = np.asarray(stations, dtype=float)
+        i = np.clip(np.searchsorted(self.s, st, side="right") - 1, 0, self.s.size - 2)
+        d = st - self.s[i]
+        inside = (st >= 0.0) & (st <= self.length_m)
+        quad = np.where(inside, 0.5 * self._curvature_slope[i] * d * d, 0.0)
+        before = st < 0.0
+        k_lin = np.where(before, self.curvature[0], np.where(st > self.length_m, self.curvature[-1], self.curvature[i]))
+        base = np.where(before, 0.0, np.where(st > self.length_m, self._curvature_integral[-1], self._curvature_integral[i]))
+        d = np.where(before, st, np.where(st > self.length_m, st - self.length_m, d))
+        return base + k_lin * d + quad
+
+    def mean_curvature(self, s_from, s_to) -> np.ndarray:
+        """Mean curvature (1/m) over each interval [s_from, s_to] of arc length (s_to > s_from):
+        what a vehicle covering the interval turns through per metre, however the curvature
+        steps within it."""
+        a, b = np.asarray(s_from, dtype=float), np.asarray(s_to, dtype=float)
+        return (self.curvature_integral(b) - self.curvature_integral(a)) / (b - a)
 
     @property
     def heading(self) -> np.ndarray:

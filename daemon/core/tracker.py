@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
 from .compensator import SteerCompensator
 from .error_filter import ErrorStateFilter
 from .estimator import MassEstimator
+from .geometric import StanleyController
 from .gate import OutputGate
 from .limiter import RolloverLimiter
 from .lqr import LqrController
@@ -34,6 +36,12 @@ from .types import (
     no_probe,
 )
 from .understeer import UndersteerEstimator
+
+
+def lqr_weights(cfg: TrackerParams) -> MpcParams:
+    """The LQR's weights: [mpc]'s with [lqr]'s own q_lateral_error, q_heading_error and q_wheel_angle."""
+    return replace(cfg.mpc, q_lateral_error=cfg.lqr.q_lateral_error, q_heading_error=cfg.lqr.q_heading_error,
+                   q_wheel_angle=cfg.lqr.q_wheel_angle)
 
 
 def controller_model_params(mpc: MpcParams, vehicle: LateralParams) -> LateralParams:
@@ -61,17 +69,20 @@ class PathTracker:
         vehicle_params = LateralParams.from_vehicle(v)          # the vehicle's own (limiter, gate)
         self.vehicle_params = vehicle_params
         self.params = controller_model_params(cfg.mpc, vehicle_params)
-        self.model = ErrorModel(self.params, self.period_s)
+        self.model = ErrorModel(self.params, self.period_s, cfg.mpc.prediction_step_s)
         self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
         self.controller: LateralController
         if cfg.control.controller == "lqr":
-            self.controller = LqrController(self.params, cfg.mpc, self.period_s)
+            self.controller = LqrController(self.params, lqr_weights(cfg), self.period_s)
+        elif cfg.control.controller == "stanley":
+            self.controller = StanleyController(cfg.geometric, vehicle_params, self.period_s)
         else:
             self.controller = MpcController(cfg.mpc, probe)
         self.uses_estimate = cfg.control.controller == "mffrls-mpc"
         # the learned tyres go to the MPCs; LQR, the paper's fixed baseline, keeps the config's (its gain on
         # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, README "Robustness")
-        self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller != "lqr"
+        self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller not in ("lqr", "stanley")
+        self.model_based = cfg.control.controller != "stanley"      # the geometric law: no prediction, no propagation
         self._model_key: tuple | None = None            # (mass, weights, K_us, J) of the cached model
         self._model_params = self.params
         self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
@@ -89,6 +100,8 @@ class PathTracker:
         # wheel-angle decisions sent but not yet applied by the actuator (oldest first)
         self._pending: deque[float] = deque(maxlen=max(self.delay_steps, 1))
         self._xi = np.zeros(NXI)
+        self._step_index = np.arange(cfg.mpc.prediction_horizon + 1, dtype=float)
+        self._delay_ticks = np.arange(self.delay_steps, dtype=float)
         self.projector: PathProjector | None = None
         self.u_prev_rad = 0.0          # controller's wheel-angle decision u(k-1), no u_f
         self.sw_prev_rad = 0.0         # last gated steering-wheel command
@@ -175,6 +188,18 @@ class PathTracker:
             self._model_key = key
         return self._model_params
 
+    def curvature_ahead(self, station_m: float, speed_mps: float, step_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The path's curvature over the prediction, from where this cycle's decision first reaches
+        the wheel (``delay_steps`` periods ahead at this speed): the mean over one prediction
+        step around each of the N_p + 1 step boundaries (the reference) and over each step
+        (the path yaw rate), in 1/m. Means, not point values: a published curvature step
+        becomes the ramp a vehicle covering it turns through."""
+        n = self.cfg.mpc.prediction_horizon
+        ds = speed_mps * step_s
+        edges = station_m + speed_mps * self.period_s * self.delay_steps + ds * self._step_index[: n + 1]
+        path = self.projector.path
+        return path.mean_curvature(edges - 0.5 * ds, edges + 0.5 * ds), path.mean_curvature(edges[:-1], edges[1:])
+
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
         """The tighter of the actuator's and (if enabled) the rollover bound, rad."""
         if not self.cfg.limiter.enabled:
@@ -207,21 +232,26 @@ class PathTracker:
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
         params = self.model_params(mass)
         model = self.model.build(mass, speed, params)
-        horizon = self.cfg.mpc.prediction_horizon
-        d = self.delay_steps
-        curvature = self.projector.curvature_preview(err.station_m, speed, self.period_s, horizon + 1 + d)
+        d = self.delay_steps if self.model_based else 0
+        if self.model_based:
+            ahead, step_curvature = self.curvature_ahead(err.station_m, speed, model.prediction_step_s)
+        else:
+            preview = err.station_m + speed * self.cfg.geometric.preview_s
+            ahead, step_curvature = self.projector.path.curvature_at(np.array([preview])), None
 
         xi = self._xi
         xi[0], xi[1] = err.lateral_error_m, err.lateral_error_rate_mps
         xi[2], xi[3] = err.heading_error_rad, err.heading_error_rate_radps
         if d:  # the wheel will first see this cycle's decision after d periods
-            xi[:NX] = model.propagate(xi[:NX], list(self._pending), speed * curvature[:d])
+            delay_curvature = self.projector.path.mean_curvature(err.station_m + speed * self.period_s * self._delay_ticks,
+                                                                 err.station_m + speed * self.period_s * (self._delay_ticks + 1))
+            xi[:NX] = model.propagate(xi[:NX], list(self._pending), speed * delay_curvature)
         xi[NX] = self.u_prev_rad
         mark("model_build")
 
         bound = self.front_wheel_bound(mass, speed)
         mark("compensator_limiter")
-        res = self.controller.solve(xi, model, curvature[d:], Bounds(-bound, bound, self.du_max_rad))
+        res = self.controller.solve(xi, model, ahead, Bounds(-bound, bound, self.du_max_rad), step_curvature)
         fallback = not res.ok
         if fallback:                       # hold the previous decision (Autoware)
             self.fallbacks += 1

@@ -47,9 +47,10 @@ class LateralController(Protocol):
     """What the tracker asks of a lateral controller (MPC and LQR implement it)."""
 
     def solve(self, xi0: "np.ndarray", model: "ErrorModel", curvature: "np.ndarray",
-              bounds: Bounds) -> LateralResult:
-        """The first wheel-angle increment (rad) for the augmented state ``xi0``, the model of
-        this cycle, the path curvature (1/m) over the horizon, and the bounds."""
+              bounds: Bounds, step_curvature: "np.ndarray | None" = None) -> LateralResult:
+        """This cycle's wheel-angle increment (rad) for the augmented state ``xi0``, the model of
+        this cycle, the path curvature (1/m) at the prediction's step boundaries and over its
+        steps, and the bounds (per control period)."""
 
     def reset(self) -> None:
         """Forget solver state (after a failure or a re-engagement)."""

@@ -1,0 +1,86 @@
+"""The road, not our simulator (issue 20): the path step, the multi-body plant, the
+geometric baseline. Closed-loop runs with the field sensors, judged on the true errors."""
+
+import math
+
+import numpy as np
+import pytest
+
+from pathtrackd.daemon.config import Config, load_config
+from pathtrackd.daemon.core.geometric import StanleyController
+from pathtrackd.daemon.core.model import ErrorModel, LateralParams
+from pathtrackd.daemon.core.types import Bounds
+from pathtrackd.sim.plant import ActuatorParams, PlantState
+from pathtrackd.sim.rig import turning_points
+from pathtrackd.sim.runner import RunOptions, run
+from helpers import core
+
+vehiclemodels = pytest.importorskip("vehiclemodels", reason="the multi-body plant is in the [sim] extra")
+
+
+def step_run(**mpc):
+    return run(RunOptions("step", sensors="field", constant_speed=True, seed=1,
+                          overrides={"mpc": mpc} if mpc else {})).metrics
+
+
+def test_a_one_metre_replan_settles_without_swinging():
+    m = step_run()
+    assert m["step_overshoot_m"] <= 0.10
+    assert m["step_settle_error_m"] <= 0.05
+    assert m["step_reversals"] <= 1
+
+
+def test_the_paper_horizon_swings_on_the_same_replan():
+    """40 steps of 10 ms (0.4 s): the loop swings past the new path by more than the step.
+    This is the failure the horizon in seconds fixes (the same run, only the step changed)."""
+    m = step_run(prediction_step_s=0.0)
+    assert m["step_overshoot_m"] > 1.0
+
+
+def test_turning_points_hand_cases():
+    assert turning_points([0, 1, 2, 1, 0, -1, 0, 1]) == 2
+    assert turning_points([0, 0.01, 0, 0.01, 0]) == 0          # within the hysteresis
+    assert turning_points(np.sin(np.linspace(0, 6 * np.pi, 600))) == 6      # 3 periods: 3 crests, 3 troughs
+
+
+def test_stanley_steers_towards_the_path():
+    """Vehicle 0.5 m left of a straight path, moving parallel: steer right (negative), and the
+    feedforward of a left curve is (L + K_us V^2) kappa, positive."""
+    params = LateralParams.from_vehicle(core("vehicle"))
+    ctrl = StanleyController(core("geometric"), params, 0.01)
+    model = ErrorModel(params, 0.01).build(3030.0, 10.0)
+    big = Bounds(-1.0, 1.0, 1.0)
+    assert ctrl.solve(np.array([0.5, 0.0, 0.0, 0.0, 0.0]), model, np.array([0.0]), big).du < 0.0
+    ff = ctrl.solve(np.zeros(5), model, np.array([0.01]), big).du
+    assert ff == pytest.approx(params.steady_state_lever_m(3030.0, 10.0) * 0.01)
+    assert ctrl.solve(np.zeros(5), model, np.array([0.01]), Bounds(-1, 1, 0.001)).du == pytest.approx(0.001)
+
+
+def test_multibody_plant_is_independent_and_iso_signed():
+    """The CommonRoad model through our adapter: a left steer gives a left turn, roll to the
+    right side (ISO 8855 positive) and load on the right wheels (LTR positive); its tyres'
+    stiffness follows their load, so it steers near neutrally where our file understeers."""
+    from pathtrackd.sim.plant_mb import multibody_plant
+    cfg = load_config(None, environ={})
+    pp, plant = multibody_plant(cfg.vehicle, 1000.0, 1.0, ActuatorParams(), {}, 0.01, PlantState(vx=15.0))
+    for k in range(400):
+        plant.step(0.8 * min(1.0, k / 100), 150.0, 0.0)
+    s = plant.s
+    assert s.r > 0.05 and s.ay > 1.0
+    assert s.roll > 0.0 and s.ltr > 0.0
+    lever = (0.8 / cfg.vehicle.steering_ratio - cfg.vehicle.wheelbase_m * s.r / s.vx) / s.ay
+    own_kus = LateralParams.from_vehicle(core("vehicle")).understeer_gradient(pp.mass_kg)
+    assert abs(lever) < 0.5 * own_kus
+    with pytest.raises(ValueError, match="one tyre"):
+        multibody_plant(cfg.vehicle, 0.0, 1.0, ActuatorParams(), {"front_stiffness": 0.6}, 0.01, PlantState(vx=5.0))
+
+
+def test_mpc_beats_the_geometric_baseline_on_the_multibody_lane_change():
+    """The lane change on the multi-body plant, the planner's exact curvature: MFFRLS+MPC within
+    the issue's box target and better than Stanley on max and rms lateral error."""
+    rows = {c: run(RunOptions("dlc", controller=c, sensors="field", plant_model="mb", geometry="exact")).metrics
+            for c in ("mffrls-mpc", "stanley")}
+    mpc, stanley = rows["mffrls-mpc"], rows["stanley"]
+    assert mpc["max_lateral_error_m"] <= 0.06
+    assert mpc["max_lateral_error_m"] < stanley["max_lateral_error_m"]
+    assert mpc["rms_lateral_error_m"] < stanley["rms_lateral_error_m"]
