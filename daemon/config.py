@@ -103,9 +103,9 @@ class MpcConfig(_Section):
     """Lateral MPC on the incremental error model (paper 3.2). Weights act on SI errors."""
 
     prediction_horizon: int = Field(
-        40, ge=1, le=100, description="N_p, steps of prediction_step_s; at most 100: the dense QP's cost grows "
+        30, ge=1, le=100, description="N_p, steps of prediction_step_s; at most 100: the dense QP's cost grows "
                                       "with N^3 (N = 160: 2.4 ms to solve, 400: cycles of 30-400 ms)")
-    control_horizon: int = Field(40, ge=1, le=100, description="N_c <= N_p; du = 0 beyond it")
+    control_horizon: int = Field(30, ge=1, le=100, description="N_c <= N_p; du = 0 beyond it")
     prediction_step_s: float = Field(
         0.05, ge=0, le=0.5, description="the prediction's step (s; 0 = the control period): the horizon covers "
                                        "prediction_horizon times it, the wheel angle ramping over each step; "
@@ -348,6 +348,8 @@ class ModesConfig(_Section):
     degraded_inputs_s: float = Field(0.2, gt=0, le=5, description="DEGRADED -> STANDBY after inputs stale this long")
     degraded_path_s: float = Field(3.0, gt=0, le=30, description="DEGRADED -> STANDBY after the path stale this long")
     handback_lateral_error_m: float = Field(2.0, gt=0, le=10, description="hand back at once above this |e_d|")
+    engage_hold_s: float = Field(0.5, ge=0, le=10, description="after a hand-back, the engage conditions must hold "
+                                                              "this long without a break before engaging again")
 
 
 class DaemonConfig(_Section):

@@ -281,7 +281,7 @@ class ControlLoop:
             rejected_paths=self.zenoh.rejected_counts() if self.zenoh is not None else {},
             lost_frames=self.can.lost_frames, deadline_misses=self.deadline_misses, path_seq=self.path_seq,
             telemetry_skipped=self.telemetry_skipped, steering_ratio=self.cfg.vehicle.steering_ratio,
-            ins_age_s=self.ins_age_s)
+            ins_age_s=self.ins_age_s, handbacks=self.modes.handbacks, engagements=self.modes.engagements)
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> None:

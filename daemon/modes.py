@@ -3,7 +3,9 @@
 INIT -> STANDBY   every input has been fresh once.
 STANDBY -> ACTIVE autonomy enabled, no driver override, all inputs fresh, a path not
                   older than path_stale_s, vehicle within engage_max_lateral_error_m and
-                  engage_max_heading_error_rad of it.
+                  engage_max_heading_error_rad of it; after a hand-back these must hold
+                  without a break for engage_hold_s first (the engage hold: a fault that
+                  comes and goes causes one hand-back, never a toggling SteerRequest).
 ACTIVE -> DEGRADED an input stale, the path stale, or a solver fallback. DEGRADED keeps
                   steering on the last good data, and returns to ACTIVE when the cause clears.
 DEGRADED -> STANDBY the cause lasted degraded_inputs_s (inputs, solver) or degraded_path_s
@@ -45,10 +47,20 @@ class ModeMachine:
         self.mode = INIT
         self.reason = "start"
         self._degraded_since: float | None = None
+        self._handed_back = False              # a hand-back happened: the next engagement waits for the hold
+        self._engage_ok_since: float | None = None
         self.transitions = 0
+        self.handbacks = 0                     # ACTIVE/DEGRADED -> STANDBY or FAULT, since start
+        self.engagements = 0                   # STANDBY -> ACTIVE, since start
 
     def _go(self, mode: str, reason: str) -> None:
         if mode != self.mode:
+            if self.mode in IN_CONTROL and mode not in IN_CONTROL:
+                self.handbacks += 1
+                self._handed_back = True
+                self._engage_ok_since = None
+            elif mode == ACTIVE and self.mode == STANDBY:
+                self.engagements += 1
             self.mode, self.reason = mode, reason
             self.transitions += 1
 
@@ -93,7 +105,13 @@ class ModeMachine:
                     and i.lateral_error_m is not None and abs(i.lateral_error_m) <= c.engage_max_lateral_error_m
                     and i.heading_error_rad is not None
                     and abs(i.heading_error_rad) <= c.engage_max_heading_error_rad):
-                self._go(ACTIVE, "engaged")
+                if self._engage_ok_since is None:
+                    self._engage_ok_since = i.now
+                if not self._handed_back or i.now - self._engage_ok_since >= c.engage_hold_s - 1e-9:
+                    self._engage_ok_since = None
+                    self._go(ACTIVE, "engaged")
+            else:
+                self._engage_ok_since = None          # a break: the hold starts again
         return self.mode
 
     @staticmethod

@@ -63,6 +63,8 @@ class Telemetry(BaseModel):
     path_seq: int | None
     telemetry_skipped: int = Field(ge=0)
     solver_fallbacks: int = Field(ge=0)
+    handbacks: int = Field(ge=0, description="hand-backs (ACTIVE/DEGRADED -> STANDBY or FAULT) since start")
+    engagements: int = Field(ge=0, description="engagements (STANDBY -> ACTIVE) since start")
 
 
 def telemetry_json(record: dict) -> bytes:
@@ -77,7 +79,8 @@ def _finite(v) -> float:
 def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err, state, steering_wheel_cmd: float,
                      steer_request: bool, faults, compute_s: float, rejected_frames: dict, rejected_paths: dict,
                      lost_frames: int, deadline_misses: int, path_seq, telemetry_skipped: int,
-                     steering_ratio: float, ins_age_s: float = 0.0) -> dict:
+                     steering_ratio: float, ins_age_s: float = 0.0, handbacks: int = 0,
+                     engagements: int = 0) -> dict:
     """One record as a dict of JSON types (``diag``, ``err``, ``state`` may be None)."""
     d, est, us = diag, tracker.estimator, tracker.understeer
     return {
@@ -104,4 +107,5 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "faults": sorted(faults), "rejected_frames": rejected_frames, "rejected_paths": rejected_paths,
         "lost_frames": lost_frames, "deadline_misses": deadline_misses, "steer_request": steer_request,
         "path_seq": path_seq, "telemetry_skipped": telemetry_skipped, "solver_fallbacks": tracker.fallbacks,
+        "handbacks": handbacks, "engagements": engagements,
     }

@@ -160,8 +160,11 @@ def test_input_frame_missing_degraded_then_handback(h):
     assert log[-2][2] == "input_timeout" and log[-1][0] - log[-2][0] == pytest.approx(0.2, abs=0.011)
     assert "input_timeout" in h.loop.faults and no_step(h.commands)
     h.vehicle.faults = FaultPlan([])
-    h.run(0.5)
+    h.run(0.45)
+    assert h.loop.modes.mode == STANDBY                         # the engage hold (INTERFACES §5): 0.5 s unbroken
+    h.run(0.3)
     assert h.loop.modes.mode == ACTIVE
+    assert (h.loop.modes.handbacks, h.loop.modes.engagements) == (1, 2)
 
 
 @pytest.mark.parametrize("attr", ["driver_override", "autonomy"])
@@ -190,6 +193,8 @@ def test_a_second_steer_command_sender_hands_back_and_blocks_engagement(h):
     h.run(0.9)
     assert h.loop.modes.mode == STANDBY                        # blocked for 1 s after the last one
     h.run(0.5)
+    assert h.loop.modes.mode == STANDBY                        # then the engage hold: 0.5 s unbroken
+    h.run(0.3)
     assert h.loop.modes.mode == ACTIVE                          # then engages again
     assert h.loop.can.codec.rejected["foreign_sender"] == 1     # our own frames never counted
 

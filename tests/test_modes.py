@@ -64,3 +64,36 @@ def test_fault_is_terminal():
     m.fault()
     assert m.mode == FAULT
     assert m.update(good(2.0)) == FAULT
+
+
+def test_engage_hold_after_a_handback():
+    """INTERFACES §5: after a hand-back the engage conditions must hold without a break for
+    engage_hold_s before the controller engages again; the first engagement needs no hold."""
+    m = active()                                        # engaged at once (no hand-back yet)
+    assert (m.handbacks, m.engagements) == (0, 1)
+    assert m.update(good(0.02, lateral_error_m=2.5)) == STANDBY     # hand-back
+    assert m.handbacks == 1
+    # a condition that comes and goes (every other cycle) never re-engages
+    t = 0.03
+    for k in range(200):
+        bad = {"lateral_error_m": 1.5} if k % 2 else {}       # the last of them a break
+        assert m.update(good(t, **bad)) == STANDBY, k
+        t += 0.01
+    # held without a break: engages once 0.5 s have passed, not before
+    start = t
+    while m.update(good(t)) == STANDBY:
+        t += 0.01
+    assert t - start == pytest.approx(ModesConfig().engage_hold_s, abs=1e-6)
+    assert (m.handbacks, m.engagements) == (1, 2)
+
+
+def test_a_flickering_fault_causes_one_handback():
+    """The path alternates with a far one each cycle (issue 21's first row): one hand-back, no toggling."""
+    m = active()
+    modes = []
+    t = 0.02
+    for k in range(200):                                 # 2 s
+        modes.append(m.update(good(t, lateral_error_m=2.5 if k % 10 == 5 else 0.1)))
+        t += 0.01
+    toggles = sum(1 for a, b in zip(modes, modes[1:]) if a != b)
+    assert m.handbacks == 1 and toggles == 1

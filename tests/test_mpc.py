@@ -217,10 +217,11 @@ def test_prediction_row_scale_scales_each_states_rows():
     _, model, cfg = make()
     xi0 = np.array([0.4, -0.1, 0.05, 0.02, 0.01])
     w = np.linspace(0.0, 0.2, cfg.prediction_horizon)
-    plain, scaled = Prediction(40, 40), Prediction(40, 40, np.array([2.0, 0.0, 3.0, 0.5, 1.0]))
+    n = cfg.prediction_horizon
+    plain, scaled = Prediction(n, n), Prediction(n, n, np.array([2.0, 0.0, 3.0, 0.5, 1.0]))
     plain.build(model, xi0, w)
     scaled.build(model, xi0, w)
-    s = np.tile([2.0, 0.0, 3.0, 0.5, 1.0], 40)
+    s = np.tile([2.0, 0.0, 3.0, 0.5, 1.0], n)
     assert list(scaled.states) == [0, 2, 3, 4]                      # state 1's rows (scale 0) are left out
     np.testing.assert_allclose(scaled.theta, (s[:, None] * plain.theta)[s != 0], rtol=1e-14, atol=0)
     np.testing.assert_array_equal(scaled.free, plain.free)         # the free response is never scaled

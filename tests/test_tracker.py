@@ -124,7 +124,10 @@ def test_solver_failure_holds_previous_command_flagged_and_counted():
 
 
 def test_rollover_bound_follows_estimated_mass():
-    cfg = config_from_dict({"estimator": {"restore_variance_kg2": 100.0}}, environ={})   # confident estimates
+    # confident estimates; the output gate's lateral-acceleration bound (part of the controller's bound, at the
+    # lightest mass) set out of the way: this is the rollover bound's test
+    cfg = config_from_dict({"estimator": {"restore_variance_kg2": 100.0}, "gate": {"max_lateral_accel_mps2": 15.0}},
+                           environ={})
     t = PathTracker(tracker_params(cfg))
     t.set_path(ReferencePath(*straight_then_arc()))
     s = chassis(speed_mps=20.0)

@@ -159,18 +159,26 @@ def _steady_state(a12, a32, b1, b3, e1, e3, speed_mps, curvature_1pm):
     return (-(b3 * e1 - b1 * e3) / det) * v_kappa, (-(a12 * e3 - a32 * e1) / det) * v_kappa
 
 
+_PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353796428800.0, 129060195264000.0,
+           10559470521600.0, 670442572800.0, 33522128640.0, 1323241920.0, 40840800.0, 960960.0, 16380.0, 182.0, 1.0)
+_PADE13_THETA = 5.371920351148152       # Higham (2005): the [13/13] approximant's bound on ||A||_1
+
+
 def expm(m: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring with a degree-12 Taylor polynomial (a few
-    small products; relative error near machine precision for the error model's matrices,
-    checked against ``scipy.linalg.expm`` in tests/test_model.py)."""
-    norm = float(np.abs(m).sum(axis=1).max())
-    squarings = max(0, int(math.ceil(math.log2(norm / 0.25)))) if norm > 0.25 else 0
-    a = m / (2.0 ** squarings)
-    term = np.eye(m.shape[0])
-    out = term.copy()
-    for k in range(1, 13):
-        term = term @ a / k
-        out += term
+    """Matrix exponential: the [13/13] Pade approximant with scaling and squaring (Higham 2005,
+    the algorithm of ``scipy.linalg.expm``; checked against it in tests/test_horizon.py). Six
+    products and one solve for the prediction step's generator (||G h||_1 of about 10: one squaring)."""
+    norm = float(np.abs(m).sum(axis=0).max())
+    squarings = max(0, int(math.ceil(math.log2(norm / _PADE13_THETA)))) if norm > _PADE13_THETA else 0
+    a = m * (0.5 ** squarings) if squarings else m
+    b = _PADE13
+    eye = np.eye(m.shape[0])
+    a2 = a @ a
+    a4 = a2 @ a2
+    a6 = a4 @ a2
+    u = a @ (a6 @ (b[13] * a6 + b[11] * a4 + b[9] * a2) + b[7] * a6 + b[5] * a4 + b[3] * a2 + b[1] * eye)
+    v = a6 @ (b[12] * a6 + b[10] * a4 + b[8] * a2) + b[6] * a6 + b[4] * a4 + b[2] * a2 + b[0] * eye
+    out = np.linalg.solve(v - u, v + u)
     for _ in range(squarings):
         out = out @ out
     return out

@@ -101,7 +101,9 @@ class PathTracker:
         self._pending: deque[float] = deque(maxlen=max(self.delay_steps, 1))
         self._xi = np.zeros(NXI)
         self._step_index = np.arange(cfg.mpc.prediction_horizon + 1, dtype=float)
-        self._delay_ticks = np.arange(self.delay_steps, dtype=float)
+        self._tick_index = np.arange(self.delay_steps + 1, dtype=float)
+        self._stations = np.zeros(self.delay_steps + 1 + 3 * (cfg.mpc.prediction_horizon + 1))
+        self._delay_curvature = np.zeros(self.delay_steps)
         self.projector: PathProjector | None = None
         self.u_prev_rad = 0.0          # controller's wheel-angle decision u(k-1), no u_f
         self.sw_prev_rad = 0.0         # last gated steering-wheel command
@@ -194,17 +196,31 @@ class PathTracker:
         step around each of the N_p + 1 step boundaries (the reference) and over each step
         (the path yaw rate), in 1/m. Means, not point values: a published curvature step
         becomes the ramp a vehicle covering it turns through."""
-        n = self.cfg.mpc.prediction_horizon
-        ds = speed_mps * step_s
-        edges = station_m + speed_mps * self.period_s * self.delay_steps + ds * self._step_index[: n + 1]
-        path = self.projector.path
-        return path.mean_curvature(edges - 0.5 * ds, edges + 0.5 * ds), path.mean_curvature(edges[:-1], edges[1:])
+        n, d = self.cfg.mpc.prediction_horizon, self.delay_steps
+        ds, tick = speed_mps * step_s, speed_mps * self.period_s
+        st = self._stations                    # [delay ticks' edges (d + 1), step edges (n + 1), step centres -+ ds/2]
+        np.multiply(self._tick_index, tick, out=st[: d + 1])
+        edges = st[d + 1: d + n + 2]
+        np.multiply(self._step_index, ds, out=edges)
+        edges += d * tick
+        np.subtract(edges, 0.5 * ds, out=st[d + n + 2: d + 2 * n + 3])
+        np.add(edges, 0.5 * ds, out=st[d + 2 * n + 3:])
+        st += station_m
+        k = self.projector.path.curvature_integral(st)      # one evaluation for every mean below
+        self._delay_curvature = np.diff(k[: d + 1]) / tick if d else k[:0]
+        k_edges = k[d + 1: d + n + 2]
+        around = (k[d + 2 * n + 3:] - k[d + n + 2: d + 2 * n + 3]) / ds
+        return around, np.diff(k_edges) / ds
 
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
-        """The tighter of the actuator's and (if enabled) the rollover bound, rad."""
+        """The tightest of the actuator's, the output gate's lateral-acceleration bound and (if
+        enabled) the rollover bound, rad of front wheel. The gate's is the controller's too: a
+        plan through angles the gate then clips is not the path driven (the paper's steep lane
+        change overshot by 0.23 m against the gate's clamp it did not know of)."""
+        bound = min(self.actuator_bound_rad, self.gate.lateral_accel_bound(speed_mps) / self.ratio)
         if not self.cfg.limiter.enabled:
-            return self.actuator_bound_rad
-        return min(self.actuator_bound_rad, self.limiter.front_wheel_bound(mass_kg, speed_mps))
+            return bound
+        return min(bound, self.limiter.front_wheel_bound(mass_kg, speed_mps))
 
     # ------------------------------------------------------------------- step
     def measure(self, state: ChassisState) -> TrackingErrors:
@@ -243,9 +259,7 @@ class PathTracker:
         xi[0], xi[1] = err.lateral_error_m, err.lateral_error_rate_mps
         xi[2], xi[3] = err.heading_error_rad, err.heading_error_rate_radps
         if d:  # the wheel will first see this cycle's decision after d periods
-            delay_curvature = self.projector.path.mean_curvature(err.station_m + speed * self.period_s * self._delay_ticks,
-                                                                 err.station_m + speed * self.period_s * (self._delay_ticks + 1))
-            xi[:NX] = model.propagate(xi[:NX], list(self._pending), speed * delay_curvature)
+            xi[:NX] = model.propagate(xi[:NX], list(self._pending), speed * self._delay_curvature)
         xi[NX] = self.u_prev_rad
         mark("model_build")
 
