@@ -96,6 +96,42 @@ class ActuatorParams:
     max_angle_rad: float = 8.0      # at the steering wheel
 
 
+class SteeringActuator:
+    """The steering actuator at the steering wheel, the same for every plant: the command
+    through a pure dead time (whole control periods), then a first-order lag, then the rate
+    and angle limits (:meth:`substep`, per integration substep)."""
+
+    def __init__(self, act: ActuatorParams, period_s: float, angle_rad: float = 0.0):
+        self.act = act
+        self._dead = deque([angle_rad] * int(round(act.dead_time_s / period_s)))
+
+    def target(self, sw_cmd: float, current_rad: float) -> float:
+        """This period's command out of the dead time (a non-finite command holds the last one)."""
+        if self._dead:
+            self._dead.append(sw_cmd if math.isfinite(sw_cmd) else self._dead[-1])
+            return self._dead.popleft()
+        return sw_cmd if math.isfinite(sw_cmd) else current_rad
+
+    def limits(self, h: float) -> tuple[float, float, float]:
+        """(lag blend, largest move, angle bound) for substeps of ``h`` s."""
+        a = self.act
+        return (1.0 - math.exp(-h / a.lag_s) if a.lag_s > 0 else 1.0), a.max_rate_radps * h, a.max_angle_rad
+
+    @staticmethod
+    def substep(sw: float, target: float, blend: float, max_step: float, max_angle: float) -> float:
+        """The angle after one substep: the lag towards ``target``, then the rate and angle limits."""
+        move = (target - sw) * blend
+        move = max_step if move > max_step else (-max_step if move < -max_step else move)
+        new = sw + move
+        return max_angle if new > max_angle else (-max_angle if new < -max_angle else new)
+
+
+def drive_force(p: "PlantParams", motor_torque_nm: float) -> float:
+    """Tractive force (N) of a motor torque (Nm), within the motor's range, through the driveline."""
+    torque = max(-p.max_motor_torque_nm, min(p.max_motor_torque_nm, motor_torque_nm))
+    return torque * p.drive_ratio * p.efficiency / p.wheel_radius_m
+
+
 @dataclass(frozen=True)
 class PlantParams:
     """True vehicle of one run (SI). Built from a VehicleConfig by :func:`plant_params`."""
@@ -263,8 +299,7 @@ class VehiclePlant:
         self.period_s = period_s
         self.substeps = substeps
         self.s = state or PlantState()
-        n_dead = int(round(params.actuator.dead_time_s / period_s))
-        self._dead = deque([self.s.sw_angle] * n_dead)
+        self.actuator = SteeringActuator(params.actuator, period_s, self.s.sw_angle)
         p = params
         L = p.lf_m + p.lr_m
         m0 = p.mass_unladen_kg
@@ -354,20 +389,15 @@ class VehiclePlant:
         """Advance one control period with a steering-wheel command (rad), motor torque (Nm)
         and service-brake force (N, >= 0). A non-finite command holds the last one."""
         p, s = self.p, self.s
-        if self._dead:
-            self._dead.append(sw_cmd if math.isfinite(sw_cmd) else self._dead[-1])
-            target = self._dead.popleft()
-        else:
-            target = sw_cmd if math.isfinite(sw_cmd) else s.sw_angle
-        torque = max(-p.max_motor_torque_nm, min(p.max_motor_torque_nm, motor_torque_nm))
-        drive = torque * p.drive_ratio * p.efficiency / p.wheel_radius_m
+        actuator = self.actuator
+        target = actuator.target(sw_cmd, s.sw_angle)
+        drive = drive_force(p, motor_torque_nm)
         brake = max(brake_force_n, 0.0)
         h = self.period_s / self.substeps
         half_h = 0.5 * h
         half_drive = 0.5 * drive
-        act = p.actuator
-        blend = 1.0 - math.exp(-h / act.lag_s) if act.lag_s > 0 else 1.0
-        max_step, max_angle = act.max_rate_radps * h, act.max_angle_rad
+        blend, max_step, max_angle = actuator.limits(h)
+        substep = actuator.substep
         inv_ratio = 1.0 / p.steering_ratio
         rhs = self._rhs
         y0 = (s.x, s.y, s.psi, s.vx, s.vy, s.r, s.roll, s.roll_rate)
@@ -375,10 +405,7 @@ class VehiclePlant:
         ax, ay, roll_acc, ltr = s.ax, s.ay, s.roll_acc, s.ltr
         for _ in range(self.substeps):
             # actuator: first-order lag towards the dead-timed target, then rate and angle limits
-            move = (target - sw) * blend
-            move = max_step if move > max_step else (-max_step if move < -max_step else move)
-            new = sw + move
-            new = max_angle if new > max_angle else (-max_angle if new < -max_angle else new)
+            new = substep(sw, target, blend, max_step, max_angle)
             sw_rate = (new - sw) / h
             sw = new
             delta = sw * inv_ratio

@@ -34,10 +34,9 @@ from __future__ import annotations
 
 import copy
 import math
-from collections import deque
 from dataclasses import dataclass
 
-from .plant import G, ActuatorParams, PlantParams, PlantState, plant_params
+from .plant import G, ActuatorParams, PlantParams, PlantState, SteeringActuator, drive_force, plant_params
 
 MB_SCALES = ("tyre_stiffness", "yaw_inertia", "steering_ratio", "dead_time", "lag", "rate", "mass",
              "front_stiffness", "rear_stiffness")
@@ -137,8 +136,7 @@ class MultiBodyPlant:
         s = state or PlantState()
         self.s = s
         self.x = _init_state(self.mb, s.x, s.y, s.psi, s.vx)
-        n_dead = int(round(params.actuator.dead_time_s / period_s))
-        self._dead = deque([s.sw_angle] * n_dead)
+        self.actuator = SteeringActuator(params.actuator, period_s, s.sw_angle)
         mb = self.mb
         # the wheel-spin mode's rate per unit speed: R_w^2 K_x / I_w, K_x = p_kx1 F_z (the heaviest tyre)
         fz = max(mb.m_s * 9.81 * mb.b / (mb.a + mb.b) / 2 + mb.m_uf * 9.81 / 2,
@@ -173,13 +171,9 @@ class MultiBodyPlant:
     def step(self, sw_cmd: float, motor_torque_nm: float, brake_force_n: float) -> None:
         """One control period with a steering-wheel command (rad), motor torque (Nm) and brake force (N >= 0)."""
         p, s = self.p, self.s
-        if self._dead:
-            self._dead.append(sw_cmd if math.isfinite(sw_cmd) else self._dead[-1])
-            target = self._dead.popleft()
-        else:
-            target = sw_cmd if math.isfinite(sw_cmd) else s.sw_angle
-        torque = max(-p.max_motor_torque_nm, min(p.max_motor_torque_nm, motor_torque_nm))
-        drive = torque * p.drive_ratio * p.efficiency / p.wheel_radius_m
+        actuator = self.actuator
+        target = actuator.target(sw_cmd, s.sw_angle)
+        drive = drive_force(p, motor_torque_nm)
         vx = max(self.x[3], 0.0)
         resist = (0.5 * p.air_density * p.drag_area_m2 * vx * vx + (p.rolling_resistance * p.mass_kg * G
                   * math.cos(p.grade_rad) if vx > 0.05 else 0.0) + p.mass_kg * G * math.sin(p.grade_rad))
@@ -187,16 +181,12 @@ class MultiBodyPlant:
         accel = (drive - resist - brake) / (p.mass_kg + p.rot_mass_kg)
         n = max(1, math.ceil(self.period_s / min(_MAX_SUBSTEP_S, 2.0 * max(vx, 0.5) / self._spin_rate)))
         h = self.period_s / n
-        act = p.actuator
-        blend = 1.0 - math.exp(-h / act.lag_s) if act.lag_s > 0 else 1.0
-        max_step = act.max_rate_radps * h
+        blend, max_step, max_angle = actuator.limits(h)
         inv_ratio = 1.0 / p.steering_ratio
         sw = s.sw_angle
         vx0, vy0, r0 = self.x[3], self.x[10], self.x[5]
         for _ in range(n):
-            move = (target - sw) * blend
-            move = max(-max_step, min(max_step, move))
-            new = max(-act.max_angle_rad, min(act.max_angle_rad, sw + move))
+            new = actuator.substep(sw, target, blend, max_step, max_angle)
             s.sw_rate = (new - sw) / h
             sw = new
             self._rk4((sw * inv_ratio - self.x[2]) / h, accel, h)
