@@ -392,7 +392,45 @@ class Config(_Section):
         v = self.vehicle
         if not v.mass_min_kg <= self.control.nominal_mass_kg <= v.mass_max_kg:
             raise ValueError("control.nominal_mass_kg must lie within the vehicle's mass range")
+        problem = timing_problem(self)
+        if problem:
+            raise ValueError(problem)
         return self
+
+
+# docs/interfaces.md §1: the chassis releases the actuator when no valid STEER_COMMAND has come
+# for this long, and every input frame is sent at this period.
+CHASSIS_COMMAND_TIMEOUT_S = 0.05
+INPUT_FRAME_PERIOD_S = 0.01
+
+
+def timing_problem(cfg: "Config") -> str | None:
+    """The first timing setting that cannot run, as one line naming the key; None if all can.
+
+    A command period must leave one late cycle inside the chassis's command timeout (so at
+    most half of it); every timeout must span at least two periods of what it watches (the
+    loop's and the input frames'), else one frame's jitter is a timeout."""
+    t = cfg.control.period_s
+    if t > CHASSIS_COMMAND_TIMEOUT_S / 2 + 1e-12:
+        return (f"control.period_s = {t:g} s: above half the chassis's {CHASSIS_COMMAND_TIMEOUT_S * 1e3:.0f} ms "
+                f"command timeout (docs/interfaces.md §1), the vehicle would release the actuator between commands; "
+                f"at most {CHASSIS_COMMAND_TIMEOUT_S / 2:g} s")
+    frame = max(t, INPUT_FRAME_PERIOD_S)
+    checks = (
+        ("can.input_timeout_s", cfg.can.input_timeout_s, 2 * frame,
+         f"two periods of the loop or of the input frames ({INPUT_FRAME_PERIOD_S * 1e3:.0f} ms)"),
+        ("modes.degraded_inputs_s", cfg.modes.degraded_inputs_s, 2 * t, "two control periods"),
+        ("modes.path_stale_s", cfg.modes.path_stale_s, 2 * t, "two control periods"),
+        ("modes.degraded_path_s", cfg.modes.degraded_path_s, 2 * t, "two control periods"),
+        ("daemon.status_period_s", cfg.daemon.status_period_s, t, "one control period"),
+    )
+    for key, value, least, what in checks:
+        if value < least - 1e-12:
+            return f"{key} = {value:g} s: below {what}, {least:g} s at control.period_s = {t:g} s"
+    h = cfg.mpc.prediction_step_s
+    if 0 < h < t - 1e-12:
+        return f"mpc.prediction_step_s = {h:g} s: below control.period_s = {t:g} s (0 = the period)"
+    return None
 
 
 MAX_CONFIG_BYTES = 1024 * 1024
@@ -442,8 +480,11 @@ def apply_env_overrides(data: dict[str, Any], environ: Mapping[str, str]) -> dic
 
 def _format_validation_error(err: ValidationError) -> str:
     first = err.errors()[0]
-    key = ".".join(str(p) for p in first["loc"]) or "(top level)"
-    msg = first["msg"]
+    key = ".".join(str(p) for p in first["loc"])
+    msg = first["msg"].removeprefix("Value error, ")
+    if not key:                                # a cross-section check names its keys itself
+        more = len(err.errors()) - 1
+        return msg + (f" (and {more} more)" if more else "")
     if first["type"] == "extra_forbidden":
         msg = "unknown key"
     more = len(err.errors()) - 1

@@ -19,7 +19,7 @@ from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_sess
 from .config import Config
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
-from .warmup import warm_up
+from .warmup import runnable_problem, warm_up
 
 log = logging.getLogger("pathtrackd")
 
@@ -54,6 +54,9 @@ def make_recorder(cfg: Config, directory: str, first_name: str | None = None, ex
 def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None) -> int:
     """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line)."""
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
+    problem = runnable_problem(cfg)                 # before anything is opened or sent
+    if problem:
+        return _fail(f"config error: {problem}")
     try:
         db = load_dbc(cfg.can.dbc_file)
     except (OSError, ValueError) as err:

@@ -1,15 +1,20 @@
 """Before READY: pay the first-use costs of a cycle (lazy imports, caches, solver set-up)
-on synthetic data, so the first real cycles do not. A process-layer step: it knows the
-DBC's signal names, which the loop does not need to."""
+on synthetic data, so the first real cycles do not; and, before anything is opened, refuse
+a config that cannot run on this machine (:func:`runnable_problem`: the warm-up path must
+fit ``zenoh.path_max_bytes``, the measured cycle must fit half the period). A process-layer
+step: it knows the DBC's signal names, which the loop does not need to."""
 
 from __future__ import annotations
 
 import json
+import math
+import time
 
 import numpy as np
 
 from pathtrackd.daemon.config import tracker_params
 from pathtrackd.daemon.core.tracker import PathTracker
+from pathtrackd.daemon.core.types import ChassisState
 from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, FrameSyncing
 from pathtrackd.drivers.chassis_can import ChassisInputs
 from pathtrackd.drivers.path_message import parse_path, path_to_message
@@ -32,8 +37,7 @@ def warm_up(loop) -> None:
         except FrameSyncing:
             pass
         inputs.update(*rx.decode(*tx.encode(name, signals[name])), 0.0)   # ... and the frame in sequence
-    x = np.arange(0.0, 50.0, 0.5)
-    _, path = parse_path(path_to_message(x, np.zeros_like(x), 0, 0.0), loop.cfg.zenoh.path_max_bytes)
+    _, path = parse_path(warmup_path_message(), loop.cfg.zenoh.path_max_bytes)
     tracker = PathTracker(tracker_params(loop.cfg))
     tracker.set_path(path)
     state = inputs.state()
@@ -43,3 +47,60 @@ def warm_up(loop) -> None:
         tracker.control(state, err)
     rx.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": 0.0, "SteerRequest": 0})
     json.dumps(loop.telemetry(0.0, err, state), allow_nan=False)
+
+
+def warmup_path_message() -> bytes:
+    """The warm-up's path: 100 points, 0.5 m apart, straight (the smallest useful planner path
+    is of this order: 50 m of road)."""
+    x = np.arange(0.0, 50.0, 0.5)
+    return path_to_message(x, np.zeros_like(x), 0, 0.0)
+
+
+BUDGET_SHARE = 0.5          # the control step's p99 may take at most this share of the period
+
+
+def measure_cycle(cfg, cycles: int = 300) -> dict[str, float]:
+    """CPU time of the control step (projection, estimator, MPC, limiter) per cycle, in ms
+    (p50, p99, max), on a synthetic 3.5 m lane change at 50 km/h tracked with a wandering
+    offset, so that the QP's bounds come into play. Process CPU time (every thread, a solver's
+    too), not wall time: what the config costs, not how loaded this machine happens to be (the
+    RT priority is for that)."""
+    v = 13.9
+    x = np.arange(0.0, 400.0, 0.5)
+    y = np.where(x < 60.0, 0.0, np.where(x > 90.0, 3.5, 1.75 * (1.0 - np.cos(np.pi * (x - 60.0) / 30.0))))
+    _, path = parse_path(path_to_message(x, y, 0, 0.0), 1 << 30, cfg.path.curvature_smoothing_m)
+    tracker = PathTracker(tracker_params(cfg))
+    tracker.set_path(path)
+    times = np.empty(cycles)
+    state = None
+    for i in range(cycles):
+        px = 5.0 + 200.0 * i / cycles                  # faster than v: the whole lane change within the run
+        py = float(np.interp(px, x, y)) + 0.3 * math.sin(i / 25.0)
+        state = ChassisState(speed_mps=v, long_accel_mps2=0.5, yaw_rate_radps=0.02 * math.sin(i / 30.0),
+                             steering_wheel_angle_rad=0.3 * math.sin(i / 40.0), steering_wheel_rate_radps=0.0,
+                             lat_accel_mps2=0.3, motor_torque_nm=100.0, gear_ratio=9.0, brake_active=False,
+                             driver_override=False, autonomy_enabled=True, pos_x_m=px, pos_y_m=py,
+                             heading_rad=0.05 * math.cos(i / 20.0), roll_rad=0.0, pitch_rad=0.0)
+        if i == 0:
+            tracker.engage(state)
+        t0 = time.process_time_ns()
+        tracker.control(state, tracker.measure(state))
+        times[i] = (time.process_time_ns() - t0) * 1e-6
+    return {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99)),
+            "max_ms": float(times.max())}
+
+
+def runnable_problem(cfg) -> str | None:
+    """Why ``cfg`` cannot run here, as one line naming the key (None: it can). The checks
+    pydantic cannot make: they need the path codec and a measurement."""
+    need = len(warmup_path_message())
+    if cfg.zenoh.path_max_bytes < need:
+        return (f"zenoh.path_max_bytes = {cfg.zenoh.path_max_bytes}: below the warm-up path's {need} bytes "
+                f"(100 points, 50 m); a planner's path would be refused as too_large")
+    m = measure_cycle(cfg)
+    budget = BUDGET_SHARE * cfg.control.period_s * 1e3
+    if m["p99_ms"] > budget:
+        return (f"mpc.prediction_horizon = {cfg.mpc.prediction_horizon}, control.period_s = {cfg.control.period_s:g}: "
+                f"the control step's measured p99 is {m['p99_ms']:.2f} ms, above {BUDGET_SHARE:.0%} of the period "
+                f"({budget:.2f} ms); shorten the horizon or lengthen the step")
+    return None

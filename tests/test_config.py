@@ -65,8 +65,8 @@ def test_env_overrides_apply_and_are_validated():
 @pytest.mark.parametrize("data,message", [
     ({"mpc": {"horizon": 3}}, "mpc.horizon: unknown key"),
     ({"vehicel": {}}, "vehicel: unknown key"),
-    ({"mpc": {"prediction_horizon": 10, "control_horizon": 20}}, "mpc: Value error, control_horizon must not exceed"),
-    ({"vehicle": {"mass_min_kg": 5000.0}}, "vehicle: Value error, mass_min_kg must be below mass_max_kg"),
+    ({"mpc": {"prediction_horizon": 10, "control_horizon": 20}}, "mpc: control_horizon must not exceed"),
+    ({"vehicle": {"mass_min_kg": 5000.0}}, "vehicle: mass_min_kg must be below mass_max_kg"),
     ({"estimator": {"method": "kalman"}}, "estimator.method: Input should be 'mffrls' or 'rls'"),
     ({"vehicle": {"steering_ratio": "22"}}, None),       # strings that are numbers are accepted by pydantic
 ])
@@ -172,3 +172,52 @@ def test_a_cpu_this_machine_lacks_is_logged_not_raised():
         gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(interval)
+
+
+# issue 21: configs that validate but cannot run (each was accepted before)
+@pytest.mark.parametrize("data,needle", [
+    ({"control": {"period_s": 0.1}}, "control.period_s = 0.1 s: above half the chassis's 50 ms command timeout"),
+    ({"can": {"input_timeout_s": 1e-6}}, "can.input_timeout_s = 1e-06 s: below two periods"),
+    ({"control": {"period_s": 0.02}, "can": {"input_timeout_s": 0.03}}, "can.input_timeout_s = 0.03 s"),
+    ({"modes": {"degraded_inputs_s": 0.01}}, "modes.degraded_inputs_s"),
+    ({"daemon": {"status_period_s": 0.005}}, "daemon.status_period_s"),
+    ({"mpc": {"prediction_step_s": 0.005}}, "mpc.prediction_step_s = 0.005 s: below control.period_s"),
+])
+def test_timings_that_cannot_run_are_refused_naming_the_key(data, needle):
+    with pytest.raises(ConfigError) as info:
+        config_from_dict(data, environ={})
+    assert str(info.value).startswith(needle) and "\n" not in str(info.value)
+
+
+def test_the_shipped_timings_are_accepted_and_the_edges_hold():
+    for shipped in ("config/ev18.toml", "config/euro_van.toml"):
+        load_config(ROOT / shipped, environ={})
+    cfg = config_from_dict({"control": {"period_s": 0.025}, "can": {"input_timeout_s": 0.05}}, environ={})
+    assert cfg.control.period_s == 0.025
+    with pytest.raises(ConfigError, match="control.period_s"):
+        config_from_dict({"control": {"period_s": 0.026}, "can": {"input_timeout_s": 0.06}}, environ={})
+
+
+def test_a_path_limit_below_the_warm_up_path_is_refused_by_check_config(tmp_path):
+    f = tmp_path / "small.toml"
+    f.write_text("[zenoh]\npath_max_bytes = 1024\n")
+    out = cli("check-config", str(f), env={})
+    assert out.returncode == 2 and out.stdout == ""
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "zenoh.path_max_bytes = 1024: below the warm-up path's" in lines[0]
+
+
+def test_a_cycle_over_half_the_period_is_refused_by_measurement(tmp_path):
+    from pathtrackd.daemon.warmup import measure_cycle, runnable_problem
+    # 100 steps solved every 2 ms: the control step costs > 1 ms CPU on any machine we know
+    slow = config_from_dict({"mpc": {"prediction_horizon": 100, "control_horizon": 100},
+                             "control": {"period_s": 0.002}}, environ={})
+    problem = runnable_problem(slow)
+    assert problem is not None and problem.startswith("mpc.prediction_horizon = 100, control.period_s = 0.002")
+    assert runnable_problem(config_from_dict({}, environ={})) is None
+    fast, big = measure_cycle(config_from_dict({}, environ={})), measure_cycle(slow)
+    assert big["p50_ms"] > 1.5 * fast["p50_ms"]          # the measurement sees the horizon's cost
+    f = tmp_path / "slow.toml"
+    f.write_text("[mpc]\nprediction_horizon = 100\ncontrol_horizon = 100\n[control]\nperiod_s = 0.002\n")
+    out = cli("check-config", str(f), env={})
+    assert out.returncode == 2 and "measured p99" in out.stderr and len(out.stderr.strip().splitlines()) == 1
