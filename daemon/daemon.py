@@ -16,6 +16,7 @@ from pathtrackd.drivers.chassis_can import BusUnavailable, ChassisCan, open_bus
 from pathtrackd.drivers.state_file import StateWriter, load_state
 from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
 
+from . import log_sink
 from .config import Config
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
@@ -25,8 +26,15 @@ log = logging.getLogger("pathtrackd")
 
 
 def _fail(what: str) -> int:
-    print(f"pathtrackd: {what}", file=sys.stderr)
+    _say(2, f"pathtrackd: {what}")
     return 2
+
+
+def _say(fd: int, line: str, timeout_s: float = 1.0) -> None:
+    """One line to stdout (1) or stderr (2), given up after ``timeout_s`` if nobody reads the pipe."""
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    log_sink.write_within(fd, (line + "\n").encode(), timeout_s)
 
 
 def make_recorder(cfg: Config, directory: str, first_name: str | None = None, extra_schemas: dict | None = None,
@@ -53,7 +61,14 @@ def make_recorder(cfg: Config, directory: str, first_name: str | None = None, ex
 
 def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None) -> int:
     """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line)."""
-    logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="pathtrackd %(levelname)s %(message)s")
+    pipeline = log_sink.start(sys.stderr.fileno())     # logging never blocks the loop, nor the exit
+    try:
+        return _open_and_run(cfg, warnings, record_dir, pipeline)
+    finally:
+        pipeline.stop()
+
+
+def _open_and_run(cfg: Config, warnings, record_dir, pipeline) -> int:
     problem = runnable_problem(cfg)                 # before anything is opened or sent
     if problem:
         return _fail(f"config error: {problem}")
@@ -81,7 +96,7 @@ def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = N
             return _fail(f"--record {record_dir}: {err}")
     ready = []
     try:
-        return _run(cfg, db, bus, session, ready, warnings, recorder)
+        return _run(cfg, db, bus, session, ready, warnings, recorder, pipeline)
     except Exception as err:                  # past the resources: close them, never a hang
         log.exception("%s", "internal error" if ready else "start-up failed")
         for close in (bus.shutdown, session.close):
@@ -91,12 +106,12 @@ def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = N
                 pass
         what = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
         if ready:                             # after READY: an internal error, systemd restarts it
-            print(f"pathtrackd: internal error: {what}", file=sys.stderr)
+            _say(2, f"pathtrackd: internal error: {what}")
             return 1
         return _fail(f"start-up failed: {what}")
 
 
-def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None) -> int:
+def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None, pipeline=None) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
@@ -152,12 +167,13 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None)
                    "rejected_paths": link.rejected_counts(), "lost_frames": can_link.lost_frames,
                    "mass_estimate_kg": loop.tracker.estimator.mass_kg, "restored_mass_kg": restored,
                    "process_start": at_start, "process_end": process_figures(),
-                   "rss_kb_every_10s": loop.rss_samples}
+                   "rss_kb_every_10s": loop.rss_samples,
+                   "log_lines_lost": pipeline.counts() if pipeline is not None else {}}
         if recorder is not None:
             recorder.close()
             summary["recording"] = {"files": [str(f) for f in recorder.files], "written": recorder.written,
                                     "dropped": recorder.dropped, "errors": recorder.errors}
-        print(json.dumps(summary), flush=True)
+        _say(1, json.dumps(summary), timeout_s=2.0)
         if writer is not None:
             writer.close()
         link.close()
