@@ -2,7 +2,9 @@
 the five input frames, keep the last good value of each with its arrival time, send
 STEER_COMMAND and CONTROLLER_STATUS.
 
-Times are the caller's monotonic clock (seconds); this module never reads a clock.
+Times are the caller's monotonic clock (seconds). Two clocks are read here, never for
+control: the wall clock, to age a frame by its bus timestamp, and ``drain_clock``, to bound
+how long one poll may drain.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from .can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, loa
 
 MAX_TRUSTED_AGE_S = 10.0     # a bus timestamp older than this (or in the future) is not believed
 ECHO_WINDOW_S = 1.0          # a frame of our ids with bytes we sent this recently is our echo
+SENT_KEPT = 512              # our last frames remembered for echoes, whatever their age (5 s at 110 frames/s)
+DRAIN_BUDGET_S = 0.003       # one poll drains for at most this long: a flood never costs the command its slot
 
 MODE_CODES = {"INIT": 0, "STANDBY": 1, "ACTIVE": 2, "DEGRADED": 3, "FAULT": 4}
 FAULT_BITS = {"input_timeout": 0, "e2e_errors": 1, "path_invalid": 2, "solver_fallback": 3,
@@ -103,7 +107,7 @@ class ChassisInputs:
 class ChassisCan:
     """Controller side: ``poll`` drains the receive queue, ``send_*`` writes our frames."""
 
-    def __init__(self, bus: can.BusABC, db, timeout_s: float):
+    def __init__(self, bus: can.BusABC, db, timeout_s: float, drain_clock=time.monotonic):
         self.bus = bus
         self.dbc = db                                 # the cantools database every frame comes from
         self.codec = E2ECodec(db, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
@@ -115,7 +119,8 @@ class ChassisCan:
         # our own frames as sent (id, 8 bytes) -> when: a frame with our id and these bytes
         # within ECHO_WINDOW_S is our echo (udp_multicast and others loop a sender's frames back)
         self._sent: dict[tuple[int, bytes], float] = {}
-        self._sent_pruned_at = -math.inf
+        self.drain_clock = drain_clock
+        self.drain_cut = 0                            # polls the budget ended with frames still waiting
         self.foreign_seen_at: float | None = None     # last frame of our ids that we did not send
         # optional tap(direction "rx" | "tx", id, data bytes, bus timestamp s): every raw frame
         # read or written, for a recorder (None: no cost beyond one test per frame)
@@ -126,8 +131,10 @@ class ChassisCan:
         db = load_dbc(can_cfg.dbc_file)
         return cls(open_bus(can_cfg.interface, can_cfg.channel, can_cfg.options), db, can_cfg.input_timeout_s)
 
-    def poll(self, now: float, max_frames: int = 1000) -> int:
-        """Drain up to ``max_frames`` waiting frames; returns how many were accepted.
+    def poll(self, now: float, max_frames: int = 1000, budget_s: float = DRAIN_BUDGET_S) -> int:
+        """Drain waiting frames, at most ``max_frames`` and for at most ``budget_s`` (what is
+        left waits for the next cycle: a flood of bad frames must not delay the command);
+        returns how many were accepted.
 
         Each input is stamped with its bus receive time on the caller's clock: ``now`` less
         the frame's age (wall clock minus the interface's timestamp), so a frame that waited
@@ -135,7 +142,11 @@ class ChassisCan:
         timestamp in the future or over 10 s old is not trusted: the frame gets ``now``."""
         accepted = 0
         wall = time.time()
-        for _ in range(max_frames):
+        until = self.drain_clock() + budget_s
+        for k in range(max_frames):
+            if k & 15 == 15 and self.drain_clock() > until:
+                self.drain_cut += 1
+                break
             try:
                 msg = self.bus.recv(timeout=0.0)
             except can.CanError:
@@ -154,9 +165,11 @@ class ChassisCan:
                 # match an input id, an FD frame, a remote frame are never decoded
                 self.codec.rejected["format"] += 1
                 continue
+            age = wall - msg.timestamp if msg.timestamp else 0.0
+            received = now - age if 0.0 <= age <= MAX_TRUSTED_AGE_S else now
             if msg.arbitration_id not in self._input_ids:
                 if msg.arbitration_id in self._own_ids:
-                    self._check_own_id(msg, now)
+                    self._check_own_id(msg, received)
                 else:
                     self.codec.rejected["unknown_id"] += 1     # counted without the cost of raising
                 continue
@@ -164,19 +177,20 @@ class ChassisCan:
                 name, values = self.codec.decode(msg.arbitration_id, msg.data)
             except FrameRejected:
                 continue
-            age = wall - msg.timestamp if msg.timestamp else 0.0
-            self.inputs.update(name, values, now - age if 0.0 <= age <= MAX_TRUSTED_AGE_S else now)
+            self.inputs.update(name, values, received)
             accepted += 1
         return accepted
 
-    def _check_own_id(self, msg, now: float) -> None:
-        """A frame with an id we write: our echo (same bytes sent within ECHO_WINDOW_S), or
-        someone else's: counted ``foreign_sender`` (docs/interfaces.md §1)."""
+    def _check_own_id(self, msg, received: float) -> None:
+        """A frame with an id we write, ``received`` at its bus time (the caller's clock): our
+        echo (the same bytes sent within ECHO_WINDOW_S before it arrived), or someone else's:
+        counted ``foreign_sender`` (docs/interfaces.md §1). By the bus time, not the poll's:
+        echoes read late after a stall are still ours."""
         sent = self._sent.get((msg.arbitration_id, bytes(msg.data)))
-        if sent is not None and now - sent <= ECHO_WINDOW_S:
+        if sent is not None and -0.05 <= received - sent <= ECHO_WINDOW_S:
             return
         self.codec.rejected["foreign_sender"] += 1
-        self.foreign_seen_at = now
+        self.foreign_seen_at = received
 
     # ------------------------------------------------------------ the port the loop uses
     def state(self):
@@ -214,10 +228,12 @@ class ChassisCan:
     def _send(self, name: str, signals: dict, now: float | None = None) -> bool:
         frame_id, data = self.codec.encode(name, signals)
         if now is not None:
-            self._sent[(frame_id, data)] = now
-            if now - self._sent_pruned_at > ECHO_WINDOW_S:       # forget what can no longer echo
-                self._sent = {k: t for k, t in self._sent.items() if now - t <= ECHO_WINDOW_S}
-                self._sent_pruned_at = now
+            key = (frame_id, data)
+            self._sent.pop(key, None)                    # re-inserted: the dict stays in send order
+            self._sent[key] = now
+            if len(self._sent) > 2 * SENT_KEPT:          # by count, not age: a stall forgets nothing
+                for old in list(self._sent)[:SENT_KEPT]:
+                    del self._sent[old]
         if self.tap is not None:
             self.tap("tx", frame_id, data, 0.0)
         try:

@@ -91,3 +91,45 @@ def test_freshness_is_the_bus_timestamp_not_the_poll_time(pair):
     assert link.poll(now) == 5
     assert sorted(link.inputs.stale(now)) == sorted(INPUT_FRAMES)
     assert all(now - 0.2 < link.inputs.arrival[n] <= now - 0.075 for n in INPUT_FRAMES)
+
+
+def test_echoes_read_late_after_a_stall_are_still_ours():
+    """Issue 21: starved for a while, the loop read its own echoes more than 1 s after it sent
+    them and took them for a foreign sender (a hand-back). Judged by the bus time they are ours."""
+    import time
+    chan = "chassis-can-echo-stall"
+    rx = can.Bus(interface="virtual", channel=chan, receive_own_messages=True)
+    try:
+        link = ChassisCan(rx, DB, 0.05)
+        link.send_command(0.3, True, now=10.0)
+        link.send_status(3030.0, "ACTIVE", set(), 10.0, now=10.0)
+        time.sleep(1.2)                                  # the stall: nothing polled meanwhile
+        link.poll(11.2)
+        assert link.codec.rejected["foreign_sender"] == 0 and not link.foreign_sender(11.2)
+        for k in range(2000):                            # many sends later the old bytes are forgotten
+            link.send_command(0.001 * k, True, now=11.3 + 0.01 * k)
+        assert len(link._sent) <= 1024
+    finally:
+        rx.shutdown()
+
+
+def test_one_poll_drains_for_its_budget_and_leaves_the_rest_waiting(pair):
+    """Issue 21: 10,000 bad-CRC frames; draining 1000 of them per cycle held the command back
+    (31.9 ms gap). A poll stops at its time budget (here a clock that advances 1 ms a read)."""
+    link, tx = pair
+    ticks = [0.0]
+
+    def clock():
+        ticks[0] += 0.001
+        return ticks[0]
+    link.drain_clock = clock
+    frame_id, data = _powertrain(override=False)
+    bad = bytes([data[0] ^ 0xFF]) + data[1:]
+    for _ in range(500):
+        tx.send(can.Message(arbitration_id=frame_id, data=bad, is_extended_id=False))
+    link.poll(0.0, budget_s=0.003)
+    first = link.codec.rejected["crc"]
+    assert 16 <= first < 100 and link.drain_cut == 1        # stopped by the budget, not the frame cap
+    while link.codec.rejected["crc"] < 500:                   # the rest on the next polls, nothing lost
+        link.poll(0.0, budget_s=0.003)
+    assert link.codec.rejected["crc"] == 500
