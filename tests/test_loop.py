@@ -443,3 +443,18 @@ def test_fault_flags_derived_beside_the_mode_machine():
     assert derive_faults(FaultInputs(**{**calm, "path_age_s": 1.5})) == {"path_invalid"}
     assert derive_faults(FaultInputs(**{**calm, "mass_kg": 5000.0})) == {"estimator_invalid"}
     assert derive_faults(FaultInputs(**{**calm, "mode": FAULT})) == {"internal_error"}
+
+
+def test_a_path_that_begins_ahead_of_the_vehicle_keeps_control(h):
+    """Issue 21: a re-plan whose first point lies 5 m ahead of the vehicle projected on that
+    point (e_d = 5 m) and handed back at once. On the first segment's extension it tracks on."""
+    h.run(2.0)
+    assert h.loop.modes.mode == ACTIVE
+    sc = h.vehicle.scenario
+    s_now = h.vehicle.stations[-1]
+    keep = sc.path.s >= s_now + 5.0
+    h.pub.set_path(sc.path.x[keep], sc.path.y[keep])
+    h.run(1.5)
+    assert h.loop.modes.handbacks == 0 and h.loop.modes.mode == ACTIVE, h.loop.mode_log
+    assert h.loop.errors.station_m > 0.0                      # driven onto the new path
+    assert max(abs(e) for e in h.vehicle.errors[-150:]) < 0.15

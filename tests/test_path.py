@@ -38,11 +38,15 @@ def random_path(seed, n=400, ds=0.5):
 
 
 def brute_nearest(path, px, py, lo, hi):
+    """The nearest point of segments lo..hi-1; the path's first and last segments extend
+    past its ends (a vehicle before the start is beside the first segment's line)."""
     best = math.inf
+    last = path.x.size - 2
     for i in range(lo, hi):
         ax, ay, bx, by = path.x[i], path.y[i], path.x[i + 1], path.y[i + 1]
         dx, dy = bx - ax, by - ay
-        t = min(max(((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy), 0.0), 1.0)
+        t = ((px - ax) * dx + (py - ay) * dy) / (dx * dx + dy * dy)
+        t = min(max(t, -math.inf if i == 0 else 0.0), math.inf if i == last else 1.0)
         best = min(best, math.hypot(px - ax - t * dx, py - ay - t * dy))
     return best
 
@@ -155,3 +159,33 @@ def test_wrap_angle_range():
     assert wrap_angle(math.pi) == pytest.approx(math.pi)
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
     assert wrap_angle(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+
+
+def test_a_path_that_begins_ahead_is_projected_on_its_first_segments_extension():
+    """Issue 21: a valid path whose first point lies 5 m ahead gave e_d = 5 m (the distance to
+    that point) and an immediate hand-back. On the extension e_d is the sideways offset."""
+    x = np.arange(5.0, 100.0, 0.5)
+    proj = PathProjector(ReferencePath(x, np.zeros_like(x)))
+    err = proj.errors(0.0, 0.3, 0.0, 10.0, 0.0)
+    assert err.lateral_error_m == pytest.approx(0.3) and err.station_m == pytest.approx(-5.0)
+    assert err.heading_error_rad == pytest.approx(0.0)
+    err = proj.errors(0.0, -0.2, 0.1, 10.0, 0.0)
+    assert err.lateral_error_m == pytest.approx(-0.2) and err.heading_error_rad == pytest.approx(0.1)
+    # past the end: the last segment's extension (a projector with no progress yet)
+    err = PathProjector(ReferencePath(x, np.zeros_like(x))).errors(x[-1] + 2.0, 0.4, 0.0, 10.0, 0.0)
+    assert err.lateral_error_m == pytest.approx(0.4) and err.station_m == pytest.approx(x[-1] - 5.0 + 2.0)
+
+
+def test_an_arc_that_begins_ahead_keeps_its_start_heading_on_the_extension():
+    th = np.linspace(0.0, 1.0, 101)
+    r = 30.0
+    x, y = 10.0 + r * np.sin(th), r * (1 - np.cos(th))      # starts at (10, 0) heading east
+    path = ReferencePath(x, y)
+    err = PathProjector(path).errors(4.0, 0.5, 0.0, 10.0, 0.0)
+    ux, uy = x[1] - x[0], y[1] - y[0]                          # the first segment's line, by hand
+    norm = math.hypot(ux, uy)
+    rx, ry = 4.0 - x[0], 0.5 - y[0]
+    assert err.lateral_error_m == pytest.approx((ux * ry - uy * rx) / norm, abs=1e-9)
+    assert err.station_m == pytest.approx((ux * rx + uy * ry) / norm, abs=1e-9)
+    assert err.heading_error_rad == pytest.approx(-path.heading[0], abs=1e-12)   # the start's, not the arc's
+    assert err.curvature_1pm == pytest.approx(path.curvature[0])

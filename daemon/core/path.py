@@ -159,14 +159,20 @@ class ReferencePath:
 
         With ``heading``, segments whose direction differs from it by more than
         ``max_mismatch`` are skipped (unless that skips all). Returns
-        ``(segment, t, distance_m)``, t in [0, 1] along the segment.
+        ``(segment, t, distance_m)``, t in [0, 1] along the segment; t < 0 on the first
+        segment's extension before the start, t > 1 on the last one's beyond the end.
         """
         dx, dy = self._dx[lo:hi], self._dy[lo:hi]
         rx, ry = px - self.x[lo:hi], py - self.y[lo:hi]
         t = rx * dx
         t += ry * dy
         t *= self._inv_seg_len2[lo:hi]
+        first, last = t[0].item(), t[-1].item()
         np.minimum(np.maximum(t, 0.0, out=t), 1.0, out=t)
+        if lo == 0 and first < 0.0:                    # before the path's start: on the first
+            t[0] = first                               # segment's extension, not its end point
+        if hi == self._dx.size and last > 1.0:         # past its end: on the last one's
+            t[-1] = last
         rx -= t * dx                                   # (rx, ry) now from the nearest point
         ry -= t * dy
         d2 = rx * rx
@@ -232,15 +238,16 @@ class PathProjector:
         rx, ry = px - (p.x.item(seg) + t * dx), py - (p.y.item(seg) + t * dy)
         # heading and curvature interpolated within the segment (as np.interp at the station)
         h0, h1 = p.heading_unwrapped.item(seg), p.heading_unwrapped.item(seg + 1)
-        psi_path = wrap_angle(h0 + t * (h1 - h0))
-        if 0.0 < t < 1.0:
+        tc = min(max(t, 0.0), 1.0)                             # an extension keeps the end's heading
+        psi_path = wrap_angle(h0 + tc * (h1 - h0))
+        if t != 0.0 and t != 1.0:         # within a segment, or on an end's extension (t < 0, t > 1)
             e_d = (dx * ry - dy * rx) / math.sqrt(p._seg_len2.item(seg))
         else:  # projection on a vertex: signed distance, side from the path tangent there
             side = math.cos(psi_path) * ry - math.sin(psi_path) * rx
             e_d = math.copysign(math.hypot(rx, ry), side)
         e_phi = wrap_angle(heading - psi_path)
         k0, k1 = p.curvature.item(seg), p.curvature.item(seg + 1)
-        kappa = k0 + t * (k1 - k0)
+        kappa = k0 + tc * (k1 - k0)
         return TrackingErrors(
             lateral_error_m=e_d,
             lateral_error_rate_mps=lateral_velocity_mps * math.cos(e_phi) + speed_mps * math.sin(e_phi),
