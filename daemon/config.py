@@ -244,11 +244,14 @@ class ErrorFilterConfig(_Section):
     yaw_rate_std_radps: float = Field(0.005, gt=0, le=1, description="std of the yaw rate")
     lateral_velocity_walk_mps: float = Field(
         0.01, ge=0, le=10, description="random walk of v_y beyond the kinematics (m/s per sqrt(s)): roll, grade")
-    bias_walk_mps2: float = Field(0.01, ge=0, le=10, description="random walk of the accelerometer bias (m/s^2 per sqrt(s))")
+    bias_walk_mps2: float = Field(0.01, ge=0, le=10,
+        description="random walk of the accelerometer bias (m/s^2 per sqrt(s))")
     initial_lateral_velocity_std_mps: float = Field(0.3, gt=0, le=10, description="prior std of v_y")
     initial_bias_std_mps2: float = Field(0.3, gt=0, le=10, description="prior std of the accelerometer bias")
-    gate_sigma: float = Field(5.0, gt=1, le=100, description="skip a measurement beyond this many std of its innovation")
-    max_rejected: int = Field(20, ge=1, le=1000, description="after this many skips in a row the measurement is taken")
+    gate_sigma: float = Field(5.0, gt=1, le=100,
+        description="skip a measurement beyond this many std of its innovation")
+    max_rejected: int = Field(20, ge=1, le=1000,
+        description="after this many skips in a row the measurement is taken")
 
 
 class LimiterConfig(_Section):
@@ -297,6 +300,51 @@ class GeometricConfig(_Section):
                                                             "(the actuator's delay)")
 
 
+class MonitorConfig(_Section):
+    """The runtime monitor of the closed loop (daemon/core/monitor.py): on a sustained
+    oscillation or a model that no longer predicts the vehicle the geometric law takes over
+    (FaultFlags bit 3, telemetry ``monitor``); on divergence there, or an actuator that does
+    not follow its command, it hands back."""
+
+    enabled: bool = Field(True,
+        description="watch the closed loop (false: never fall back or hand back on its findings)")
+    window_s: float = Field(2.0, gt=0, le=20, description="the steering rate's window (s)")
+    saturation_rate_share: float = Field(0.9, gt=0, le=1,
+        description="a command rate this share of the rate bound counts as saturated (-)")
+    saturation_share: float = Field(0.7, gt=0, le=1,
+        description="oscillation: this share of the window saturated, with a reversal (-)")
+    saturation_reversals: int = Field(4, ge=1, le=100,
+        description="oscillation: this many reversals of the saturated rate within the window")
+    overshoot_arm_m: float = Field(0.5, gt=0, le=20, description="an |e_d| this large arms the swing check (m)")
+    overshoot_m: float = Field(0.3, gt=0, le=20,
+        description="oscillation: after an armed error, this far on the other side of the path (m)")
+    prediction_ahead_s: float = Field(0.5, gt=0, le=20,
+        description="the prediction compared with the realised lateral error, this far ahead (s)")
+    prediction_gap_m: float = Field(0.3, gt=0, le=20,
+        description="prediction_gap: realised minus predicted e_d beyond this (m) ...")
+    prediction_gap_s: float = Field(0.3, gt=0, le=20, description="... for this long without a break (s)")
+    divergence_m: float = Field(0.8, gt=0, le=20,
+        description="divergence (on the fallback law): |e_d| beyond this (m) ...")
+    divergence_s: float = Field(0.5, gt=0, le=20, description="... and growing for this long (s): hand back")
+    frozen_window_s: float = Field(0.25, gt=0, le=20,
+        description="actuator_unresponsive: the measured angle still over this window (s) ...")
+    frozen_measured_change_rad: float = Field(0.002, ge=0, le=1,
+        description="... within this (steering wheel, rad; 2 DBC steps) ...")
+    frozen_command_change_rad: float = Field(0.05, gt=0, le=20,
+        description="... while the command moved this much (steering wheel, rad) ...")
+    actuator_response_s: float = Field(0.12, gt=0, le=20,
+        description="... at least this long ago (dead time and lag of a live actuator, s)")
+    handback_block_s: float = Field(2.0, ge=0, le=60,
+        description="after a hand-back of the monitor, no engagement for this long (s): a frozen actuator "
+                    "hands back once, not at every engagement")
+    fallback_yaw_rate_damping_s: float = Field(0.3, ge=0, le=2,
+        description="the fallback's Stanley yaw-rate damping (s; [geometric]'s other gains): more than the "
+                    "baseline's, it takes over a loop already swinging")
+    fallback_preview_s: float = Field(0.3, ge=0, le=2, description="the fallback's Stanley preview (s)")
+    fallback_max_steering_wheel_rate_radps: float = Field(8.0, gt=0, le=50,
+        description="the geometric fallback's rate bound (rad/s at the wheel)")
+
+
 class PathConfig(_Section):
     """Reference path geometry and projection."""
 
@@ -310,7 +358,8 @@ class PathConfig(_Section):
 class CanConfig(_Section):
     """CAN bus (any python-can interface). The DBC defines every frame (docs/interfaces.md §1)."""
 
-    interface: str = Field("socketcan", min_length=1, description="python-can interface: socketcan, virtual, udp_multicast, ...")
+    interface: str = Field("socketcan", min_length=1,
+        description="python-can interface: socketcan, virtual, udp_multicast, ...")
     channel: str = Field("can0", min_length=1, description="interface channel (can0, vcan0, a multicast group, ...)")
     options: dict[str, str | int | float | bool] = Field(
         default_factory=dict, description="extra keyword arguments for can.Bus (e.g. port, bitrate)")
@@ -377,6 +426,7 @@ class Config(_Section):
     path: PathConfig = PathConfig()
     geometric: GeometricConfig = GeometricConfig()
     lqr: LqrConfig = LqrConfig()
+    monitor: MonitorConfig = MonitorConfig()
     can: CanConfig = CanConfig()
     zenoh: ZenohConfig = ZenohConfig()
     modes: ModesConfig = ModesConfig()

@@ -32,9 +32,8 @@ def _fail(what: str) -> int:
 
 def _say(fd: int, line: str, timeout_s: float = 1.0) -> None:
     """One line to stdout (1) or stderr (2), given up after ``timeout_s`` if nobody reads the pipe."""
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
-    log_sink.write_within(fd, (line + "\n").encode(), timeout_s)
+    sys.stdout.flush()
+    log_sink.say(sys.stdout if fd == 1 else sys.stderr, line, timeout_s)
 
 
 def make_recorder(cfg: Config, directory: str, first_name: str | None = None, extra_schemas: dict | None = None,
@@ -61,7 +60,7 @@ def make_recorder(cfg: Config, directory: str, first_name: str | None = None, ex
 
 def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None) -> int:
     """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line)."""
-    pipeline = log_sink.start(sys.stderr.fileno())     # logging never blocks the loop, nor the exit
+    pipeline = log_sink.start(sys.stderr)     # logging never blocks the loop, nor the exit
     try:
         return _open_and_run(cfg, warnings, record_dir, pipeline)
     finally:

@@ -74,18 +74,46 @@ class DroppingQueueHandler(logging.Handler):
 
 
 class NonBlockingFdHandler:
-    """Writes queued lines to ``fd``, waiting at most ``write_timeout_s`` per line."""
+    """Writes queued lines to ``fd``, waiting at most ``write_timeout_s`` per line. Given a
+    stream without a file descriptor (a test's captured stderr), writes to the stream."""
 
-    def __init__(self, fd: int, write_timeout_s: float = 0.05):
+    def __init__(self, fd, write_timeout_s: float = 0.05):
+        self.stream = None
+        if not isinstance(fd, int):
+            fd, self.stream = file_descriptor(fd), fd
         self.fd, self.write_timeout_s = fd, write_timeout_s
         self.dropped = 0
 
     def write(self, line: str) -> bool:
+        if self.fd is None:
+            self.stream.write(line + "\n")
+            self.stream.flush()
+            return True
         data = (line.encode("utf-8", "replace")[:MAX_LINE_BYTES - 1]) + b"\n"
         ok = write_within(self.fd, data, self.write_timeout_s)
         if not ok:
             self.dropped += 1
         return ok
+
+
+def file_descriptor(stream) -> int | None:
+    """The stream's file descriptor, None if it has none (an in-memory stream)."""
+    try:
+        return stream.fileno()
+    except (AttributeError, OSError, ValueError):      # io.UnsupportedOperation is an OSError
+        return None
+
+
+def say(stream, line: str, timeout_s: float = 1.0) -> None:
+    """One line to ``stream`` (stdout, stderr), given up after ``timeout_s`` if nobody reads
+    the pipe behind it."""
+    stream.flush()
+    fd = file_descriptor(stream)
+    if fd is None:
+        stream.write(line + "\n")
+        stream.flush()
+        return
+    write_within(fd, (line + "\n").encode(), timeout_s)
 
 
 def write_within(fd: int, data: bytes, timeout_s: float) -> bool:
@@ -112,7 +140,7 @@ def write_within(fd: int, data: bytes, timeout_s: float) -> bool:
 class LogPipeline:
     """Root logging through a bounded queue to a writer thread (:func:`start`)."""
 
-    def __init__(self, fd: int, level: int, fmt: str, queue_size: int = 1000, burst: int = 5,
+    def __init__(self, fd, level: int, fmt: str, queue_size: int = 1000, burst: int = 5,
                  window_s: float = 10.0):
         self.queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self.handler = DroppingQueueHandler(self.queue)
@@ -155,6 +183,6 @@ class LogPipeline:
                 "rate_limited": self.limit.suppressed}
 
 
-def start(fd: int, level: int = logging.INFO, fmt: str = "pathtrackd %(levelname)s %(message)s") -> LogPipeline:
-    """Route the root logger through a :class:`LogPipeline` writing to ``fd``."""
+def start(fd, level: int = logging.INFO, fmt: str = "pathtrackd %(levelname)s %(message)s") -> LogPipeline:
+    """Route the root logger through a :class:`LogPipeline` writing to ``fd`` (or a stream)."""
     return LogPipeline(fd, level, fmt).start()

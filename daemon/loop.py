@@ -18,6 +18,7 @@ import numpy as np
 
 from .config import Config, tracker_params
 from .core.gate import guard_output, ramp_towards
+from .core.monitor import HANDBACK
 from .core.tracker import PathTracker
 from .core.types import no_probe
 from .modes import ACTIVE, FAULT, IN_CONTROL, STANDBY, FaultInputs, ModeInputs, ModeMachine, derive_faults
@@ -122,6 +123,8 @@ class ControlLoop:
         self.state_writer = state_writer
         self._save_every = max(1, int(round(cfg.daemon.state_save_period_s / self.period)))
         self._saved_updates: tuple[int, int] | None = None
+        self._monitor_handback_at: float | None = None   # when the runtime monitor last handed back
+        self._monitor_reported: str | None = None
         self.stalls = 0                       # cycles that started later than the input timeout
         self._stalled_at: float | None = None
         self.recorder = recorder
@@ -164,8 +167,14 @@ class ControlLoop:
             lateral_error_m=err.lateral_error_m if err else None,
             heading_error_rad=err.heading_error_rad if err else None,
             solver_fallback=bool(self.diag and self.diag.solver_fallback and prev in IN_CONTROL),
-            foreign_sender=self.can.foreign_sender(now)))
+            foreign_sender=self.can.foreign_sender(now),
+            monitor_handback=self.tracker.monitor.handback if prev in IN_CONTROL and cfg.monitor.enabled else None,
+            monitor_blocked=self._monitor_handback_at is not None
+            and now - self._monitor_handback_at < cfg.monitor.handback_block_s))
         engaged = False
+        if mode != prev and prev in IN_CONTROL and self.modes.reason in HANDBACK:
+            self._monitor_handback_at = now
+            log.warning("runtime monitor: %s, handed back", self.modes.reason)
         if mode != prev:
             self.mode_log.append((now, mode, self.modes.reason))
             log.info("mode %s -> %s (%s)", prev, mode, self.modes.reason)
@@ -173,12 +182,17 @@ class ControlLoop:
                 self.recorder.record("/mode", self._log_time_ns(), {"mode": mode, "reason": self.modes.reason})
             if mode == ACTIVE and prev == STANDBY:
                 self.tracker.engage(state)
+                self._monitor_reported = None
                 engaged = True
 
         measured = state.steering_wheel_angle_rad if state is not None else self.sw_out
         action = "none"
         if mode in IN_CONTROL and state is not None and err is not None:
             cmd, self.diag = self.tracker.control(state, err)
+            if self.diag.monitor and self.diag.monitor != self._monitor_reported:
+                self._monitor_reported = self.diag.monitor
+                if self.tracker.on_fallback_law and self.diag.monitor not in HANDBACK:
+                    log.warning("runtime monitor: %s, the geometric law steers", self.diag.monitor)
             angle, request = cmd.steering_wheel_angle_rad, True
             action = "control"
         else:
@@ -266,6 +280,8 @@ class ControlLoop:
             foreign_sender=self.can.foreign_sender(now), path_age_s=path_age,
             path_stale_s=self.cfg.modes.path_stale_s,
             solver_fallback=self.diag is not None and self.diag.solver_fallback,
+            monitor_finding=(self.modes.mode in IN_CONTROL and self.tracker.on_fallback_law)
+            or (self._monitor_handback_at is not None and now - self._monitor_handback_at <= 1.0),
             overran_last_second=bool(self.deadline_misses and self.stats.n
                                      and any(c > self.period for c in self.stats.recent_max)),
             stalled_last_second=self._stalled_at is not None and now - self._stalled_at <= 1.0,
@@ -281,7 +297,8 @@ class ControlLoop:
             rejected_paths=self.zenoh.rejected_counts() if self.zenoh is not None else {},
             lost_frames=self.can.lost_frames, deadline_misses=self.deadline_misses, path_seq=self.path_seq,
             telemetry_skipped=self.telemetry_skipped, steering_ratio=self.cfg.vehicle.steering_ratio,
-            ins_age_s=self.ins_age_s, handbacks=self.modes.handbacks, engagements=self.modes.engagements)
+            ins_age_s=self.ins_age_s, handbacks=self.modes.handbacks, engagements=self.modes.engagements,
+            monitor=self.tracker.monitor.reason or "", monitor_findings=dict(self.tracker.monitor.findings))
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> None:

@@ -11,8 +11,10 @@ ACTIVE -> DEGRADED an input stale, the path stale, or a solver fallback. DEGRADE
 DEGRADED -> STANDBY the cause lasted degraded_inputs_s (inputs, solver) or degraded_path_s
                   (path).
 ACTIVE|DEGRADED -> STANDBY at once on driver override, autonomy disabled, |e_d| above
-                  handback_lateral_error_m, or a foreign sender of our frame ids (no
-                  engagement either while one was seen within the last second).
+                  handback_lateral_error_m, a foreign sender of our frame ids (no
+                  engagement either while one was seen within the last second), or a
+                  hand-back finding of the runtime monitor (divergence, actuator_unresponsive;
+                  no engagement for monitor.handback_block_s after it).
 any -> FAULT      on an internal error (e.g. the output guard caught a non-finite value);
                   stays until restart.
 Leaving ACTIVE/DEGRADED hands the wheel back: SteerRequest = 0, the commanded angle
@@ -39,6 +41,8 @@ class ModeInputs:
     heading_error_rad: float | None
     solver_fallback: bool = False
     foreign_sender: bool = False     # someone else sent one of our frame ids within the last second
+    monitor_handback: str | None = None   # the runtime monitor asks for a hand-back (its finding)
+    monitor_blocked: bool = False    # the monitor handed back within monitor.handback_block_s: no engagement
 
 
 class ModeMachine:
@@ -86,6 +90,8 @@ class ModeMachine:
                 self._go(STANDBY, "lateral_error")
             elif i.foreign_sender:
                 self._go(STANDBY, "foreign_sender")
+            elif i.monitor_handback:
+                self._go(STANDBY, i.monitor_handback)
         if self.mode == ACTIVE:
             cause = self._degraded_cause(i, path_fresh)
             if cause:
@@ -101,7 +107,8 @@ class ModeMachine:
                 if i.now - self._degraded_since >= limit - 1e-9:
                     self._go(STANDBY, cause)
         elif self.mode == STANDBY:
-            if (i.autonomy_enabled and not i.driver_override and not i.foreign_sender and i.inputs_fresh and path_fresh
+            if (i.autonomy_enabled and not i.driver_override and not i.foreign_sender and not i.monitor_blocked
+                    and i.inputs_fresh and path_fresh
                     and i.lateral_error_m is not None and abs(i.lateral_error_m) <= c.engage_max_lateral_error_m
                     and i.heading_error_rad is not None
                     and abs(i.heading_error_rad) <= c.engage_max_heading_error_rad):
@@ -135,6 +142,7 @@ class FaultInputs:
     path_age_s: float | None            # None: no valid path yet
     path_stale_s: float
     solver_fallback: bool
+    monitor_finding: bool               # the runtime monitor's fallback law steers, or it handed back within 1 s
     overran_last_second: bool           # a cycle's compute exceeded the period in the last second
     stalled_last_second: bool           # a cycle started later than the input timeout
     mass_kg: float
@@ -153,8 +161,8 @@ def derive_faults(x: FaultInputs) -> set[str]:
         f.add("e2e_errors")                   # bit 1: E2E errors or a foreign sender
     if x.path_age_s is None or x.path_age_s > x.path_stale_s:
         f.add("path_invalid")
-    if x.solver_fallback:
-        f.add("solver_fallback")
+    if x.solver_fallback or x.monitor_finding:
+        f.add("solver_fallback")              # bit 3: the solver's or the runtime monitor's fallback
     if x.overran_last_second or x.stalled_last_second:
         f.add("deadline_misses")              # bit 4, also for a second after a stall
     if not (x.mass_min_kg < x.mass_kg < x.mass_max_kg):

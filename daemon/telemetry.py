@@ -65,6 +65,10 @@ class Telemetry(BaseModel):
     solver_fallbacks: int = Field(ge=0)
     handbacks: int = Field(ge=0, description="hand-backs (ACTIVE/DEGRADED -> STANDBY or FAULT) since start")
     engagements: int = Field(ge=0, description="engagements (STANDBY -> ACTIVE) since start")
+    monitor: str = Field(description="the runtime monitor's finding of this engagement ('' = none): oscillation, "
+                                     "prediction_gap (the geometric law steers), divergence, actuator_unresponsive "
+                                     "(handed back)")
+    monitor_findings: dict[str, int] = Field(description="the runtime monitor's findings since start, by reason")
 
 
 def telemetry_json(record: dict) -> bytes:
@@ -80,7 +84,7 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
                      steer_request: bool, faults, compute_s: float, rejected_frames: dict, rejected_paths: dict,
                      lost_frames: int, deadline_misses: int, path_seq, telemetry_skipped: int,
                      steering_ratio: float, ins_age_s: float = 0.0, handbacks: int = 0,
-                     engagements: int = 0) -> dict:
+                     engagements: int = 0, monitor: str = "", monitor_findings: dict | None = None) -> dict:
     """One record as a dict of JSON types (``diag``, ``err``, ``state`` may be None)."""
     d, est, us = diag, tracker.estimator, tracker.understeer
     return {
@@ -108,4 +112,5 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "lost_frames": lost_frames, "deadline_misses": deadline_misses, "steer_request": steer_request,
         "path_seq": path_seq, "telemetry_skipped": telemetry_skipped, "solver_fallbacks": tracker.fallbacks,
         "handbacks": handbacks, "engagements": engagements,
+        "monitor": monitor, "monitor_findings": monitor_findings or {},
     }

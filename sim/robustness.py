@@ -39,6 +39,7 @@ ORDER_TOLERANCE_M = 1e-6       # the ordering of the nominal lane change holds t
 # targets of the matrix (issue 14); "box" = every plant and load, "nominal" = the config's plant
 TARGETS = {
     "straight_oscillations": 0,
+    "monitor_findings": 0,                              # issue 21: no false trigger over the matrix
     "straight_max_lateral_error_m": 0.05,
     "straight_steering_rate_rms_nominal": 0.6,
     "straight_steering_rate_rms_box": 1.5,
@@ -122,7 +123,8 @@ def run_case(case: Case) -> dict:
            "max_lateral_error_m": m["max_lateral_error_m"], "rms_lateral_error_m": m["rms_lateral_error_m"],
            "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
            "oscillation": bool(m["oscillation"]), "mass_error_pct": m["mass_error_pct"],
-           "mass_converged_s": m["mass_converged_s"], "solver_fallbacks": m["solver_fallbacks"]}
+           "mass_converged_s": m["mass_converged_s"], "solver_fallbacks": m["solver_fallbacks"],
+           "monitor": m["monitor"]}
     if case.kind == "drift":
         mass = tr["mass"]
         row["mass_drift_pct"] = float(100.0 * np.abs(mass / mass[0] - 1.0).max())
@@ -205,6 +207,7 @@ def summarize(rows: list[dict]) -> dict:
             "roundabout_max_lateral_error_m_nominal": _worst(nom, "max_lateral_error_m", kind="roundabout"),
             "roundabout_max_lateral_error_m_box": _worst(mine, "max_lateral_error_m", kind="roundabout"),
             "solver_fallbacks": sum(r["solver_fallbacks"] for r in mine),
+            "monitor_findings": sum(1 for r in mine if r["monitor"]),
         }
         out["controllers"][c] = s
     est = out["estimators"]
@@ -245,7 +248,8 @@ def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: 
 def _targets_met(summary: dict) -> dict:
     met = {}
     for c, s in summary["controllers"].items():
-        for key in ("straight_oscillations", "straight_max_lateral_error_m", "straight_steering_rate_rms_nominal",
+        for key in ("straight_oscillations", "monitor_findings", "straight_max_lateral_error_m",
+                    "straight_steering_rate_rms_nominal",
                     "straight_steering_rate_rms_box", "dlc_max_lateral_error_m_nominal", "dlc_max_lateral_error_m_box",
                     "dlc_warm_max_lateral_error_m_nominal", "dlc_warm_max_lateral_error_m_box",
                     "roundabout_max_lateral_error_m_box"):
@@ -295,6 +299,7 @@ def markdown_table(summary: dict) -> str:
         ("roundabout_max_lateral_error_m_nominal", "roundabout 20 km/h: max error, m (nominal)"),
         ("roundabout_max_lateral_error_m_box", "roundabout: max error, m (box)"),
         ("solver_fallbacks", "solver fallbacks"),
+        ("monitor_findings", "runtime monitor findings (runs; false triggers, issue 21)"),
     ]
     for key, label in labels:
         target = TARGETS.get(key)

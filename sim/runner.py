@@ -179,6 +179,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     recorder = _recorder(opts, cfg, rig, sc) if opts.record else None
     wall0 = time.perf_counter()
     fallbacks = 0
+    monitor_at = None                  # (s, finding) of the runtime monitor's first finding
     updates = list(sc.path_updates)
     late = deque(maxlen=opts.input_age_ticks + 1)
     for k in range(n):
@@ -197,6 +198,8 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         cmd, diag = tracker.step(meas)
         tr["compute_s"][k] = time.perf_counter() - c0
         fallbacks += diag.solver_fallback
+        if diag.monitor and monitor_at is None:
+            monitor_at = (t, diag.monitor)
         s = plant.s
         err = rig.errors()
         tr["t"][k], tr["x"][k], tr["y"][k], tr["station"][k] = t, s.x, s.y, err.station_m
@@ -237,6 +240,8 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         "steering_rate_rms": float(np.sqrt(np.mean(rate[win[1:]] ** 2))),
         "steering_cmd_rate_rms": float(np.sqrt(np.mean(cmd_rate[win[1:]] ** 2))),
         "oscillation": oscillation(tr["t"], tr["e_d"]),
+        "monitor": monitor_at[1] if monitor_at else "",          # the runtime monitor's first finding
+        "monitor_at_s": monitor_at[0] if monitor_at else None,
         **(step_metrics(sc, tr["t"], tr["e_d"], tr["sw_meas"]) if sc.path_updates else {}),
         "plant_understeer_gradient": float(rig.linear_understeer_gradient()),
         "plant_model": opts.plant_model,

@@ -58,7 +58,9 @@ class FaultPlan:
     ``counter_stuck:NAME@T0-T1`` repeat one counter value; ``counter_jump:NAME@T`` skip 8;
     ``range@T0-T1`` VehicleSpeed 50 m/s (outside the DBC range, valid CRC); ``unknown:N``
     N frames of an id not in the DBC every cycle (bus load); ``drop:NAME@T0-T1`` do not
-    send; ``delay@T0-T1`` hold every frame and send them in one burst at T1.
+    send; ``delay@T0-T1`` hold every frame and send them in one burst at T1;
+    ``steer_frozen@T0-T1`` SteeringWheelAngle holds its value of T0 (valid E2E: a stuck sensor
+    or actuator).
     """
 
     def __init__(self, specs: list[str], seed: int = 0):
@@ -70,10 +72,11 @@ class FaultPlan:
             t0, _, t1 = window.partition("-")
             self.items.append((kind, arg, float(t0) if t0 else -math.inf, float(t1 or t0) if t0 else math.inf))
             if kind not in ("crc", "length", "counter_stuck", "counter_jump", "range", "unknown",
-                                         "drop", "delay"):
+                                         "drop", "delay", "steer_frozen"):
                 raise ValueError(f"unknown fault {spec!r}")
         self.held: list = []
         self.injected: dict[str, int] = {}
+        self.frozen_angle: float | None = None
 
     def active(self, kind: str, t: float, name: str | None = None):
         for k, arg, t0, t1 in self.items:
@@ -179,6 +182,14 @@ class VirtualVehicle:
                 f.count("drop")
                 continue
             strict = True
+            if name == "CHASSIS_STEER":
+                if f.active("steer_frozen", t):
+                    if f.frozen_angle is None:
+                        f.frozen_angle = values["SteeringWheelAngle"]
+                    values = dict(values, SteeringWheelAngle=f.frozen_angle, SteeringWheelRate=0.0)
+                    f.count("steer_frozen")
+                else:
+                    f.frozen_angle = None
             if name == "CHASSIS_MOTION" and f.active("range", t):
                 values, strict = dict(values, VehicleSpeed=50.0), False
                 f.count("range")

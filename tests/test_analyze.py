@@ -57,10 +57,13 @@ def test_an_unstable_linear_loop_oscillates_in_the_simulator_and_a_stable_one_do
     lin_good = ClosedLoop(CFG, plant).analyse(29.0)
     assert lin_bad.spectral_radius > 1.0 and lin_bad.mode_damping < 0
     assert lin_good.spectral_radius < 1.0 and lin_good.mode_damping > 0.03
-    m_bad = _sim_straight({"steering": {"delay_propagation_s": 0.0}})
+    m_bad = _sim_straight({"steering": {"delay_propagation_s": 0.0}, "monitor": {"enabled": False}})
     m_good = _sim_straight({})
     assert m_bad["oscillation"] and m_bad["max_lateral_error_m"] > 0.1
-    assert not m_good["oscillation"] and m_good["max_lateral_error_m"] < 0.05
+    assert not m_good["oscillation"] and m_good["max_lateral_error_m"] < 0.05 and m_good["monitor"] == ""
+    # with the runtime monitor on, the unstable loop is caught and handed to the geometric law
+    m_caught = _sim_straight({"steering": {"delay_propagation_s": 0.0}})
+    assert m_caught["monitor"] in ("oscillation", "prediction_gap") and not m_caught["oscillation"]
 
 
 def test_critical_speed_falls_towards_oversteer():

@@ -431,11 +431,12 @@ def test_hand_back_ramp_and_output_guard_are_pure_functions():
 def test_fault_flags_derived_beside_the_mode_machine():
     from pathtrackd.daemon.modes import FAULT, FaultInputs, derive_faults
     calm = dict(inputs_stale=False, e2e_errors_last_second=False, foreign_sender=False, path_age_s=0.1,
-                path_stale_s=1.0, solver_fallback=False, overran_last_second=False, stalled_last_second=False,
-                mass_kg=3500.0, mass_min_kg=2500.0, mass_max_kg=5000.0, driver_override=False, mode=ACTIVE)
+                path_stale_s=1.0, solver_fallback=False, monitor_finding=False, overran_last_second=False,
+                stalled_last_second=False, mass_kg=3500.0, mass_min_kg=2500.0, mass_max_kg=5000.0, driver_override=False, mode=ACTIVE)
     assert derive_faults(FaultInputs(**calm)) == set()
     cases = {"inputs_stale": "input_timeout", "foreign_sender": "e2e_errors", "e2e_errors_last_second": "e2e_errors",
-             "solver_fallback": "solver_fallback", "stalled_last_second": "deadline_misses",
+             "solver_fallback": "solver_fallback", "monitor_finding": "solver_fallback",
+             "stalled_last_second": "deadline_misses",
              "overran_last_second": "deadline_misses", "driver_override": "driver_override"}
     for key, fault in cases.items():
         assert derive_faults(FaultInputs(**{**calm, key: True})) == {fault}, key
@@ -458,3 +459,24 @@ def test_a_path_that_begins_ahead_of_the_vehicle_keeps_control(h):
     assert h.loop.modes.handbacks == 0 and h.loop.modes.mode == ACTIVE, h.loop.mode_log
     assert h.loop.errors.station_m > 0.0                      # driven onto the new path
     assert max(abs(e) for e in h.vehicle.errors[-150:]) < 0.15
+
+
+def test_a_frozen_steering_angle_hands_back_once_within_0_3_s(h):
+    """Issue 21: SteeringWheelAngle frozen (valid E2E) for 1 s at the first curve went unseen.
+    The runtime monitor finds the actuator not following its command (actuator_unresponsive):
+    one hand-back within 0.3 s, FaultFlags bit 3, and no re-engagement while it lasts."""
+    for _ in range(2000):                       # drive to the first curve: the command moves
+        h.run(0.01)
+        if h.loop.modes.mode == ACTIVE and abs(h.loop.sw_out) > 0.05:
+            break
+    assert h.loop.modes.mode == ACTIVE and h.loop.modes.handbacks == 0
+    t0 = h.vehicle.t
+    h.vehicle.faults = FaultPlan([f"steer_frozen@{t0}-{t0 + 1.0}"])
+    frozen_at = h.now
+    h.run(1.5)
+    handbacks = [(t, m, r) for t, m, r in h.loop.mode_log if t > frozen_at and m == STANDBY]
+    assert len(handbacks) == 1 and handbacks[0][2] == "actuator_unresponsive", h.loop.mode_log
+    assert handbacks[0][0] - frozen_at <= 0.3
+    assert h.loop.modes.handbacks == 1 and h.loop.modes.mode == STANDBY       # blocked: no flutter
+    assert any(s["FaultFlags"] & (1 << 3) for s in h.status[-150:])
+    assert h.loop.tracker.monitor.findings == {"actuator_unresponsive": 1}

@@ -18,9 +18,10 @@ from helpers import core
 vehiclemodels = pytest.importorskip("vehiclemodels", reason="the multi-body plant is in the [sim] extra")
 
 
-def step_run(**mpc):
-    return run(RunOptions("step", sensors="field", constant_speed=True, seed=1,
-                          overrides={"mpc": mpc} if mpc else {})).metrics
+def step_run(monitor=True, sensors="field", plant_model="own", **mpc):
+    overrides = ({"mpc": mpc} if mpc else {}) | ({} if monitor else {"monitor": {"enabled": False}})
+    return run(RunOptions("step", sensors=sensors, constant_speed=True, seed=1, plant_model=plant_model,
+                          overrides=overrides)).metrics
 
 
 def test_a_one_metre_replan_settles_without_swinging():
@@ -28,13 +29,37 @@ def test_a_one_metre_replan_settles_without_swinging():
     assert m["step_overshoot_m"] <= 0.10
     assert m["step_settle_error_m"] <= 0.05
     assert m["step_reversals"] <= 1
+    assert m["monitor"] == ""                      # the manoeuvre is no finding of the runtime monitor
 
 
 def test_the_paper_horizon_swings_on_the_same_replan():
     """40 steps of 10 ms (0.4 s): the loop swings past the new path by more than the step.
     This is the failure the horizon in seconds fixes (the same run, only the step changed)."""
-    m = step_run(prediction_step_s=0.0)
+    m = step_run(monitor=False, prediction_step_s=0.0)
     assert m["step_overshoot_m"] > 1.0
+
+
+@pytest.mark.parametrize("plant_model", ["own", "mb"])
+def test_the_runtime_monitor_catches_the_paper_horizons_swing(plant_model):
+    """Issue 21: the robustness fix undone (40 steps of 10 ms), the monitor sees the error swing
+    through the path and hands the loop to the geometric law: caught within 1.0 s of the swing's
+    start (the crossing of the new path), before |e_d| reaches 1.0 m beyond it; the swing then
+    stops instead of growing (RTK sensors: with the field sensors' noise this horizon chatters
+    on the straight, which the monitor catches before the step)."""
+    def step(monitor):
+        return run(RunOptions("step", sensors="rtk", constant_speed=True, seed=1, plant_model=plant_model,
+                              overrides={"mpc": {"prediction_step_s": 0.0}, "monitor": {"enabled": monitor}}))
+    swing, caught = step(False), step(True)
+    assert swing.metrics["monitor"] == "" and caught.metrics["monitor"] == "oscillation"
+    t, e = caught.traces["t"], caught.traces["e_d"]
+    t_step, t_back = (u[0] for u in caught.scenario.path_updates)
+    after = t > t_step + 0.1
+    crossing = t[after][np.nonzero(np.diff(np.sign(e[after])))[0][0]]
+    found = caught.metrics["monitor_at_s"]
+    assert t_step < crossing < found <= crossing + 1.0
+    assert np.abs(e[(t >= crossing) & (t <= found)]).max() < 1.0
+    before_back = np.nonzero(t < t_back)[0][-1]
+    assert abs(caught.traces["e_d"][before_back]) < 0.3 < 1.0 < abs(swing.traces["e_d"][before_back])
 
 
 def test_turning_points_hand_cases():

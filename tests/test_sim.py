@@ -148,7 +148,10 @@ def test_zero_steering_controller_fails_the_smoke_bounds(monkeypatch):
 def test_delay_compensation_reduces_lateral_error_with_default_actuator():
     # default actuator: 60 ms dead time + 80 ms lag. Measured (seed 0): none 1.07 m,
     # PD + propagation 0.048 m (README table).
-    none = {"steering": {"compensator_kp": 0.0, "compensator_kd": 0.0, "delay_propagation_s": 0.0}}
+    # the runtime monitor off: it catches the uncompensated loop's swing and hands it to the
+    # geometric law (0.051 m), which is not what this test measures
+    none = {"steering": {"compensator_kp": 0.0, "compensator_kd": 0.0, "delay_propagation_s": 0.0},
+            "monitor": {"enabled": False}}
     off = run(RunOptions("dlc", overrides=none)).metrics["max_lateral_error_m"]
     on = run(RunOptions("dlc")).metrics["max_lateral_error_m"]
     assert on < 0.25 * off

@@ -228,6 +228,19 @@ class MpcController:
         lx = np.cumsum(x, out=self._cum)
         return bool((lx - self.h_l).min() >= -self._tol and (self.h_u - lx).min() >= -self._tol)
 
+    def predicted_lateral_error(self, step: int) -> float | None:
+        """e_d (m) that the last solved plan predicts at the end of prediction step ``step``
+        (1..N_p), from the free response and the plan's increments; None when e_d is not
+        among the weighted states (q_lateral_error = 0). Valid until the next ``build_qp``."""
+        m = self.prediction
+        kept = list(m.states)
+        if 0 not in kept or not 1 <= step <= m.n_p:
+            return None
+        r, k = kept.index(0), len(kept)
+        j = step - 1
+        gain = float(m.theta[j * k + r] @ self.last_du) / float(m.scale[r])
+        return float(m.free[j * NXI]) + gain
+
     def _accept(self, x: np.ndarray, iters: int, stage: int) -> LateralResult:
         self.last_du[:] = x
         return LateralResult(float(x[0]) * self._first_share, "solved", iters, True, self.STAGES[stage])

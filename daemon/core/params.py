@@ -188,6 +188,32 @@ class GeometricParams:
 
 
 @dataclass(frozen=True, slots=True)
+class MonitorParams:
+    """The runtime monitor of the closed loop (daemon/core/monitor.py)."""
+
+    enabled: bool
+    window_s: float
+    saturation_rate_share: float
+    saturation_share: float
+    saturation_reversals: int
+    overshoot_arm_m: float
+    overshoot_m: float
+    prediction_ahead_s: float
+    prediction_gap_m: float
+    prediction_gap_s: float
+    divergence_m: float
+    divergence_s: float
+    frozen_window_s: float
+    frozen_measured_change_rad: float
+    frozen_command_change_rad: float
+    actuator_response_s: float
+    handback_block_s: float
+    fallback_yaw_rate_damping_s: float
+    fallback_preview_s: float
+    fallback_max_steering_wheel_rate_radps: float
+
+
+@dataclass(frozen=True, slots=True)
 class LqrParams:
     """The LQR baseline's own weights (the rest of its weights and schedules are the MPC's)."""
 
@@ -211,3 +237,4 @@ class TrackerParams:
     path: PathParams
     geometric: GeometricParams
     lqr: LqrParams
+    monitor: MonitorParams

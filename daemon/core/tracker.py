@@ -21,6 +21,7 @@ from .geometric import StanleyController
 from .gate import OutputGate
 from .limiter import RolloverLimiter
 from .lqr import LqrController
+from .monitor import LoopMonitor
 from .model import NX, NXI, ErrorModel, LateralParams, steady_state_lateral_velocity
 from .mpc import MpcController
 from .params import MpcParams, TrackerParams
@@ -83,6 +84,12 @@ class PathTracker:
         # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, README "Robustness")
         self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller not in ("lqr", "stanley")
         self.model_based = cfg.control.controller != "stanley"      # the geometric law: no prediction, no propagation
+        # the runtime monitor, and the geometric law it falls back to (daemon/core/monitor.py)
+        self.monitor = LoopMonitor(cfg.monitor, self.period_s, cfg.steering.max_steering_wheel_rate_radps)
+        mc = cfg.monitor
+        self.fallback_law = StanleyController(replace(cfg.geometric, yaw_rate_damping_s=mc.fallback_yaw_rate_damping_s,
+                                                      preview_s=mc.fallback_preview_s), vehicle_params, self.period_s)
+        self._fallback_du_max = cfg.monitor.fallback_max_steering_wheel_rate_radps / v.steering_ratio * self.period_s
         self._model_key: tuple | None = None            # (mass, weights, K_us, J) of the cached model
         self._model_params = self.params
         self.error_filter = ErrorStateFilter(cfg.error_filter, self.period_s) if cfg.error_filter.enabled else None
@@ -122,6 +129,7 @@ class PathTracker:
         self.projector = PathProjector(path, pc.search_behind_m, pc.search_ahead_m, pc.max_heading_mismatch_rad)
         if self.error_filter is not None:
             self.error_filter.path_changed()
+        self.monitor.path_changed()
 
     def engage(self, state: ChassisState) -> None:
         """Start (or restart) control from the measured steering: no step at engagement."""
@@ -132,6 +140,7 @@ class PathTracker:
         self._pending.extend([delta_meas] * self.delay_steps)
         self.compensator.reset()
         self.controller.reset()
+        self.monitor.reset()
 
     def observe(self, state: ChassisState) -> bool:
         """Feed the mass estimator and the tyre learner (every cycle, in control or not).
@@ -212,6 +221,20 @@ class PathTracker:
         around = (k[d + 2 * n + 3:] - k[d + n + 2: d + 2 * n + 3]) / ds
         return around, np.diff(k_edges) / ds
 
+    @property
+    def on_fallback_law(self) -> bool:
+        """True while the monitor has the geometric law steer in place of the MPC or LQR (until
+        the next :meth:`engage`)."""
+        return self.cfg.monitor.enabled and self.monitor.fallback and self.model_based
+
+    def _tell_monitor_the_prediction(self, step_s: float, delay_ticks: int) -> None:
+        """The e_d the MPC's plan predicts ``monitor.prediction_ahead_s`` ahead, to the monitor."""
+        n = self.cfg.mpc.prediction_horizon
+        j = min(max(int(round(self.cfg.monitor.prediction_ahead_s / step_s)), 1), n)
+        predicted = self.controller.predicted_lateral_error(j)
+        if predicted is not None:
+            self.monitor.predict(delay_ticks + int(round(j * step_s / self.period_s)), predicted)
+
     def front_wheel_bound(self, mass_kg: float, speed_mps: float) -> float:
         """The tightest of the actuator's, the output gate's lateral-acceleration bound and (if
         enabled) the rollover bound, rad of front wheel. The gate's is the controller's too: a
@@ -248,11 +271,13 @@ class PathTracker:
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
         params = self.model_params(mass)
         model = self.model.build(mass, speed, params)
-        d = self.delay_steps if self.model_based else 0
-        if self.model_based:
+        on_fallback = self.on_fallback_law
+        model_based = self.model_based and not on_fallback
+        d = self.delay_steps if model_based else 0
+        if model_based:
             ahead, step_curvature = self.curvature_ahead(err.station_m, speed, model.prediction_step_s)
         else:
-            preview = err.station_m + speed * self.cfg.geometric.preview_s
+            preview = err.station_m + speed * (self.fallback_law if on_fallback else self.controller).cfg.preview_s
             ahead, step_curvature = self.projector.path.curvature_at(np.array([preview])), None
 
         xi = self._xi
@@ -265,7 +290,12 @@ class PathTracker:
 
         bound = self.front_wheel_bound(mass, speed)
         mark("compensator_limiter")
-        res = self.controller.solve(xi, model, ahead, Bounds(-bound, bound, self.du_max_rad), step_curvature)
+        if on_fallback:
+            res = self.fallback_law.solve(xi, model, ahead, Bounds(-bound, bound, self._fallback_du_max))
+        else:
+            res = self.controller.solve(xi, model, ahead, Bounds(-bound, bound, self.du_max_rad), step_curvature)
+            if res.ok and self.cfg.monitor.enabled and isinstance(self.controller, MpcController):
+                self._tell_monitor_the_prediction(model.prediction_step_s, d)
         fallback = not res.ok
         if fallback:                       # hold the previous decision (Autoware)
             self.fallbacks += 1
@@ -285,8 +315,10 @@ class PathTracker:
             u = front
         self.u_prev_rad = u
         self.sw_prev_rad = sw
-        if d:
-            self._pending.append(u)
+        if self.delay_steps and self.model_based:
+            self._pending.append(u)              # on the fallback law too: the MPC resumes with them
+        if self.cfg.monitor.enabled:
+            self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad)
 
         diag = Diagnostics(
             lateral_error=err.lateral_error_m,
@@ -308,6 +340,7 @@ class PathTracker:
             solver_fallback=fallback,
             estimator_updated=updated,
             gate_activations=acted,
+            monitor=self.monitor.reason or "",
         )
         mark("compensator_limiter")
         return SteerCommand(sw, front), diag

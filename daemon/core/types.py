@@ -125,3 +125,4 @@ class Diagnostics:
     solver_fallback: bool = False
     estimator_updated: bool = False
     gate_activations: tuple[str, ...] = field(default_factory=tuple)
+    monitor: str = ""                     # the runtime monitor's finding ("" = none; daemon/core/monitor.py)
