@@ -345,6 +345,29 @@ class MonitorConfig(_Section):
         description="the geometric fallback's rate bound (rad/s at the wheel)")
 
 
+class PlausibilityConfig(_Section):
+    """Plausibility of the input frames across signals (drivers/plausibility.py): a frame that
+    contradicts the vehicle's own motion is rejected (``implausible``) and renews no freshness."""
+
+    enabled: bool = Field(True, description="check INS position and heading against the vehicle's motion")
+    position_tolerance_m: float = Field(0.3, gt=0, le=10,
+        description="INS position off the dead-reckoned one by more than this (m) ...")
+    dead_reckoning_share: float = Field(0.05, ge=0, le=1,
+        description="... plus this share of the distance driven since the last accepted position (-) ...")
+    timing_tolerance_s: float = Field(0.05, ge=0, le=1,
+        description="... plus the distance driven in this time: the jitter of the frames' receive stamps (s)")
+    heading_jump_tolerance_rad: float = Field(0.02, gt=0, le=1,
+        description="INS heading change off the integrated yaw rate by more than this, frame to frame (rad)")
+    course_tolerance_rad: float = Field(0.015, gt=0, le=1,
+        description="on a straight, INS heading off the course over ground by more than this (rad) ...")
+    course_window_s: float = Field(1.0, gt=0, le=10, description="... the course over this window of positions (s) ...")
+    course_min_speed_mps: float = Field(5.0, gt=0, le=60, description="... above this speed (m/s) ...")
+    course_max_yaw_rate_radps: float = Field(0.02, gt=0, le=1, description="... and below this |yaw rate| (rad/s) ...")
+    drift_confirm_s: float = Field(1.0, gt=0, le=60, description="... for this long: a drifting heading (s)")
+    reanchor_s: float = Field(1.0, gt=0, le=60,
+        description="after this long without an accepted frame the next one is the new reference (s)")
+
+
 class PathConfig(_Section):
     """Reference path geometry and projection."""
 
@@ -428,6 +451,7 @@ class Config(_Section):
     lqr: LqrConfig = LqrConfig()
     monitor: MonitorConfig = MonitorConfig()
     can: CanConfig = CanConfig()
+    plausibility: PlausibilityConfig = PlausibilityConfig()
     zenoh: ZenohConfig = ZenohConfig()
     modes: ModesConfig = ModesConfig()
     daemon: DaemonConfig = DaemonConfig()
@@ -597,6 +621,12 @@ def tracker_params(cfg: Config) -> TrackerParams:
     """The core's parameters (plain frozen dataclasses, daemon/core/params.py) from a
     validated config: what :class:`~pathtrackd.daemon.core.tracker.PathTracker` is built from."""
     return TrackerParams(**{name: _core_section(cls, getattr(cfg, name)) for name, cls in _CORE_TYPES.items()})
+
+
+def plausibility_params(cfg: Config):
+    """The CAN side's plausibility tolerances (drivers/plausibility.py) from a validated config."""
+    from pathtrackd.drivers.plausibility import PlausibilityParams
+    return PlausibilityParams(**cfg.plausibility.model_dump())
 
 
 def config_json_schema() -> dict:

@@ -17,7 +17,7 @@ from pathtrackd.drivers.state_file import StateWriter, load_state
 from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
 
 from . import log_sink
-from .config import Config
+from .config import Config, plausibility_params
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
 from .warmup import runnable_problem, warm_up
@@ -111,7 +111,7 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline) -> int:
 
 
 def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None, pipeline=None) -> int:
-    can_link = ChassisCan(bus, db, cfg.can.input_timeout_s)
+    can_link = ChassisCan(bus, db, cfg.can.input_timeout_s, plausibility=plausibility_params(cfg))
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
     notifier = Notifier()

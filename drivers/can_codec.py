@@ -129,6 +129,7 @@ class E2ECodec:
         self._tx = {n: _Frame(db.get_message_by_name(n)) for n in tx}
         self._last_counter: dict[int, int | None] = {fid: None for fid in self._rx}
         self._candidate: dict[int, int | None] = {fid: None for fid in self._rx}   # sync candidate's counter
+        self._repeat_ok: dict[int, int | None] = {}       # a counter that may come once more (allow_repeat)
         self.rejected: Counter[str] = Counter()
         self.lost = 0
         self.syncing = 0                 # sync candidates dropped, since start
@@ -143,6 +144,12 @@ class E2ECodec:
         for fid in ([frame_id] if frame_id is not None else list(self._last_counter)):
             self._last_counter[fid] = None
             self._candidate[fid] = None
+
+    def allow_repeat(self, frame_id: int) -> None:
+        """The frame just accepted had intact E2E but implausible content (a replayed copy sent
+        just before the live frame, with the live frame's counter): the next frame may repeat
+        its counter once, so that the live frame is not dropped as a repeat."""
+        self._repeat_ok[frame_id] = self._last_counter.get(frame_id)
 
     def decode(self, frame_id: int, data: bytes) -> tuple[str, dict]:
         """Checked decode of a received frame: ``(name, physical signals)``; raises FrameRejected
@@ -175,7 +182,9 @@ class E2ECodec:
         else:
             delta = (counter - last) % 16
             if delta == 0:
-                raise FrameRejected("counter", f"{f.name} repeated {counter}")
+                if self._repeat_ok.pop(frame_id, None) != counter:
+                    raise FrameRejected("counter", f"{f.name} repeated {counter}")
+                delta = 1                             # the live frame after an implausible copy
             if delta >= 4:                            # resync, this frame the first candidate
                 self._last_counter[frame_id] = None
                 self._candidate[frame_id] = counter
@@ -192,6 +201,7 @@ class E2ECodec:
                 self._last_counter[frame_id] = counter
                 raise FrameRejected("range", f"{f.name}.{name} = {v}")
         self._last_counter[frame_id] = counter
+        self._repeat_ok.pop(frame_id, None)
         return f.name, values
 
     def encode(self, name: str, signals: dict, strict: bool = True) -> tuple[int, bytes]:

@@ -18,6 +18,7 @@ import can
 from pathtrackd.daemon.core.types import ChassisState
 
 from .can_codec import INPUT_FRAMES, OUTPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
+from .plausibility import MotionPlausibility, PlausibilityParams
 
 MAX_TRUSTED_AGE_S = 10.0     # a bus timestamp older than this (or in the future) is not believed
 ECHO_WINDOW_S = 1.0          # a frame of our ids with bytes we sent this recently is our echo
@@ -107,7 +108,8 @@ class ChassisInputs:
 class ChassisCan:
     """Controller side: ``poll`` drains the receive queue, ``send_*`` writes our frames."""
 
-    def __init__(self, bus: can.BusABC, db, timeout_s: float, drain_clock=time.monotonic):
+    def __init__(self, bus: can.BusABC, db, timeout_s: float, drain_clock=time.monotonic,
+                 plausibility: PlausibilityParams | None = None):
         self.bus = bus
         self.dbc = db                                 # the cantools database every frame comes from
         self.codec = E2ECodec(db, rx=INPUT_FRAMES, tx=OUTPUT_FRAMES)
@@ -120,6 +122,7 @@ class ChassisCan:
         # within ECHO_WINDOW_S is our echo (udp_multicast and others loop a sender's frames back)
         self._sent: dict[tuple[int, bytes], float] = {}
         self.drain_clock = drain_clock
+        self.plausibility = MotionPlausibility(plausibility)   # content against the vehicle's own motion
         self.drain_cut = 0                            # polls the budget ended with frames still waiting
         self.foreign_seen_at: float | None = None     # last frame of our ids that we did not send
         # optional tap(direction "rx" | "tx", id, data bytes, bus timestamp s): every raw frame
@@ -127,9 +130,10 @@ class ChassisCan:
         self.tap = None
 
     @classmethod
-    def from_config(cls, can_cfg) -> "ChassisCan":
+    def from_config(cls, can_cfg, plausibility: PlausibilityParams | None = None) -> "ChassisCan":
         db = load_dbc(can_cfg.dbc_file)
-        return cls(open_bus(can_cfg.interface, can_cfg.channel, can_cfg.options), db, can_cfg.input_timeout_s)
+        return cls(open_bus(can_cfg.interface, can_cfg.channel, can_cfg.options), db, can_cfg.input_timeout_s,
+                   plausibility=plausibility)
 
     def poll(self, now: float, max_frames: int = 1000, budget_s: float = DRAIN_BUDGET_S) -> int:
         """Drain waiting frames, at most ``max_frames`` and for at most ``budget_s`` (what is
@@ -176,6 +180,12 @@ class ChassisCan:
             try:
                 name, values = self.codec.decode(msg.arbitration_id, msg.data)
             except FrameRejected:
+                continue
+            if not self.plausibility.accept(name, values, received):
+                # intact but contradicting the vehicle's motion (a jump, a replayed copy): counted, no
+                # freshness, and the live frame after a copy may carry the same counter
+                self.codec.rejected["implausible"] += 1
+                self.codec.allow_repeat(msg.arbitration_id)
                 continue
             self.inputs.update(name, values, received)
             accepted += 1

@@ -26,7 +26,7 @@ from pathtrackd.sim.path_publisher import PathPublisher
 from pathtrackd.sim.virtual_vehicle import VirtualVehicle
 from pathtrackd.drivers.zenoh_link import ZenohLink, zenoh_config
 
-from pathtrackd.daemon.config import config_from_dict
+from pathtrackd.daemon.config import config_from_dict, plausibility_params
 from pathtrackd.daemon.loop import ControlLoop
 from pathtrackd.daemon.realtime import Notifier, apply_realtime
 from pathtrackd.daemon.warmup import warm_up
@@ -110,7 +110,7 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     vehicle_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
     daemon_session = zenoh.open(zenoh_config("peer", [], cfg.zenoh.listen, False))
     planner_session = zenoh.open(zenoh_config("peer", cfg.zenoh.listen, [], False))
-    can_link = ChassisCan(daemon_bus, db, cfg.can.input_timeout_s)
+    can_link = ChassisCan(daemon_bus, db, cfg.can.input_timeout_s, plausibility=plausibility_params(cfg))
     link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
     recorder = None

@@ -18,6 +18,7 @@ import math
 import signal
 import sys
 import time
+from collections import deque
 
 import can
 import numpy as np
@@ -60,7 +61,10 @@ class FaultPlan:
     N frames of an id not in the DBC every cycle (bus load); ``drop:NAME@T0-T1`` do not
     send; ``delay@T0-T1`` hold every frame and send them in one burst at T1;
     ``steer_frozen@T0-T1`` SteeringWheelAngle holds its value of T0 (valid E2E: a stuck sensor
-    or actuator).
+    or actuator); ``ins_offset:DY@T0-T1`` PosY off by DY m; ``heading_drift:RATE@T0-T1`` Heading
+    drifting RATE rad/s from T0; ``ins_replay:AGE@T0-T1`` before each INS_POSITION frame, a
+    copy of the one sent AGE s earlier with the counter the live frame will carry (the replay
+    E2E alone cannot tell).
     """
 
     def __init__(self, specs: list[str], seed: int = 0):
@@ -72,16 +76,25 @@ class FaultPlan:
             t0, _, t1 = window.partition("-")
             self.items.append((kind, arg, float(t0) if t0 else -math.inf, float(t1 or t0) if t0 else math.inf))
             if kind not in ("crc", "length", "counter_stuck", "counter_jump", "range", "unknown",
-                                         "drop", "delay", "steer_frozen"):
+                                         "drop", "delay", "steer_frozen", "ins_offset", "heading_drift",
+                                         "ins_replay"):
                 raise ValueError(f"unknown fault {spec!r}")
         self.held: list = []
         self.injected: dict[str, int] = {}
         self.frozen_angle: float | None = None
+        self.ins_history: deque = deque(maxlen=1000)          # (t, INS_POSITION values) for a replay
 
     def active(self, kind: str, t: float, name: str | None = None):
         for k, arg, t0, t1 in self.items:
             if k == kind and t0 <= t <= t1 and (name is None or arg in (name, "ALL", "")):
                 return arg or True
+        return None
+
+    def start(self, kind: str, t: float) -> float | None:
+        """The start of the ``kind`` fault active at ``t`` (s), None if none is."""
+        for k, _, t0, t1 in self.items:
+            if k == kind and t0 <= t <= t1:
+                return t0
         return None
 
     def count(self, kind: str) -> None:
@@ -190,6 +203,25 @@ class VirtualVehicle:
                     f.count("steer_frozen")
                 else:
                     f.frozen_angle = None
+            if name == "INS_POSITION":
+                f.ins_history.append((t, values))
+                dy = f.active("ins_offset", t)
+                if dy:
+                    values = dict(values, PosY=values["PosY"] + float(dy))
+                    f.count("ins_offset")
+                age = f.active("ins_replay", t)
+                if age:
+                    old = next((v for tv, v in f.ins_history if tv >= t - float(age) - 1e-9), None)
+                    if old is not None:                  # the live frame's counter, on the old content
+                        frame_id, data = self.codec.encode(name, old)
+                        self.codec.shift_counter(name, -1)
+                        out.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+                        f.count("ins_replay")
+            if name == "INS_ATTITUDE" and f.active("heading_drift", t):
+                drift = float(f.active("heading_drift", t)) * (t - f.start("heading_drift", t))
+                values = dict(values, Heading=math.atan2(math.sin(values["Heading"] + drift),
+                                                         math.cos(values["Heading"] + drift)))
+                f.count("heading_drift")
             if name == "CHASSIS_MOTION" and f.active("range", t):
                 values, strict = dict(values, VehicleSpeed=50.0), False
                 f.count("range")

@@ -354,8 +354,9 @@ def test_a_stalled_loop_degrades_at_once_and_sends_no_burst(h):
     missed cycles up as a burst of commands."""
     h.run(6.0)
     assert h.loop.modes.mode == ACTIVE
-    h.vehicle.step(h.now)
-    h.now += 0.3                                          # the loop was frozen for 300 ms
+    for _ in range(30):                                   # the loop was frozen for 300 ms; the vehicle
+        h.vehicle.step(h.now)                             # drove on and its frames waited in the buffer
+        h.now += 0.01
     h.loop.cycle(h.now, lateness_s=0.3)
     assert h.loop.modes.mode == DEGRADED and h.loop.modes.reason == "input_timeout"
     assert "deadline_misses" in h.loop.faults and h.loop.stalls == 1
@@ -480,3 +481,70 @@ def test_a_frozen_steering_angle_hands_back_once_within_0_3_s(h):
     assert h.loop.modes.handbacks == 1 and h.loop.modes.mode == STANDBY       # blocked: no flutter
     assert any(s["FaultFlags"] & (1 << 3) for s in h.status[-150:])
     assert h.loop.tracker.monitor.findings == {"actuator_unresponsive": 1}
+
+
+def _handbacks_after(h, t):
+    return [(tm, m, r) for tm, m, r in h.loop.mode_log if tm > t and m == STANDBY]
+
+
+def test_one_ins_frame_2_m_off_is_implausible_and_keeps_control(h):
+    """Issue 21: one INS frame with PosY +2 m at 50 km/h handed back. It contradicts dead
+    reckoning: rejected and counted (implausible), the vehicle stays under control."""
+    h.run(4.0)
+    assert h.loop.modes.mode == ACTIVE
+    t0, at = h.vehicle.t, h.now
+    h.vehicle.faults = FaultPlan([f"ins_offset:2.0@{t0 + 0.005}-{t0 + 0.014}"])       # one frame
+    h.run(2.0)
+    assert h.vehicle.faults.injected == {"ins_offset": 1}
+    assert h.loop.can.codec.rejected["implausible"] == 1 and not _handbacks_after(h, at)
+    assert max(abs(e) for e in h.vehicle.errors[-200:]) < 0.1
+
+
+def test_half_a_second_of_ins_2_m_off_hands_back_at_most_once(h):
+    h.run(4.0)
+    t0, at = h.vehicle.t, h.now
+    h.vehicle.faults = FaultPlan([f"ins_offset:2.0@{t0}-{t0 + 0.5}"])
+    h.run(3.0)
+    assert h.loop.can.codec.rejected["implausible"] >= 45
+    assert len(_handbacks_after(h, at)) <= 1 and h.loop.modes.handbacks <= 1
+    assert max(abs(e) for e in h.vehicle.errors[-300:]) < 0.3        # never steered onto the false position
+
+
+def test_a_replayed_ins_frame_with_the_live_counter_is_refused_and_the_live_one_kept(h):
+    """Issue 21: a 2-s-old INS_POSITION sent just before the live one, with the counter the live
+    one carries: E2E alone took the old content (999 of 1000 cycles). Dead reckoning refuses
+    it, its counter is given back, and the live frame is accepted in sequence."""
+    h.vehicle.faults = FaultPlan(["ins_replay:2.0@3.0-13.0"])        # the plan records what is sent from now
+    h.run(3.0)
+    at = h.now
+    h.run(10.0)                                          # through the lane change
+    injected = h.vehicle.faults.injected["ins_replay"]
+    assert injected > 900
+    assert h.loop.can.codec.rejected["implausible"] >= injected - 5
+    handbacks = _handbacks_after(h, at)
+    worst = max(abs(e) for e in h.vehicle.errors[-1000:])
+    assert (not handbacks and worst <= 0.10) or len(handbacks) == 1, (handbacks, worst)
+    assert not handbacks                                  # in fact: the live frames kept it in control
+
+
+def test_a_drifting_ins_heading_is_found_and_hands_back_once():
+    """Issue 21: the INS heading drifting 1 mrad/s for 20 s went unseen (-0.082 m). On the
+    straight the heading leaves the course over ground: refused (implausible), the attitude
+    goes stale, one hand-back."""
+    h = Harness(scenario="straight")
+    try:
+        h.run(3.0)
+        assert h.loop.modes.mode == ACTIVE
+        t0, at = h.vehicle.t, h.now
+        h.vehicle.faults = FaultPlan([f"heading_drift:0.001@{t0}-{t0 + 20.0}"])
+        h.run(20.0)
+        in_control = h.vehicle.errors[-2000:]
+        pl = h.loop.can.plausibility
+        assert pl.rejected["heading_drift"] > 0 and h.loop.can.codec.rejected["implausible"] > 0
+        handbacks = _handbacks_after(h, at)
+        assert len(handbacks) == 1 and handbacks[0][2] == "input_timeout"
+        assert 15.0 < handbacks[0][0] - at < 19.0            # 15 mrad off the course, confirmed 1 s later
+        steered = int(round((handbacks[0][0] - at) / 0.01))
+        assert max(abs(e) for e in in_control[:steered]) < 0.10        # while it steered (0.080 measured)
+    finally:
+        h.close()
