@@ -308,6 +308,9 @@ class MonitorConfig(_Section):
 
     enabled: bool = Field(True,
         description="watch the closed loop (false: never fall back or hand back on its findings)")
+    min_speed_mps: float = Field(3.0, ge=0, le=30,
+        description="the steering rate is judged above this speed (m/s): creeping, the wheel's swing moves "
+                    "the van by millimetres")
     window_s: float = Field(2.0, gt=0, le=20, description="the steering rate's window (s)")
     saturation_rate_share: float = Field(0.9, gt=0, le=1,
         description="a command rate this share of the rate bound counts as saturated (-)")

@@ -26,6 +26,7 @@ caller passes one cycle at a time; no clock, no I/O.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 from .params import MonitorParams
@@ -86,14 +87,19 @@ class LoopMonitor:
         if ahead_cycles > 0:
             self._predicted.append((self.cycle + ahead_cycles, lateral_error_m))
 
-    def update(self, lateral_error_m: float, command_rad: float, measured_rad: float) -> str | None:
-        """One cycle in control: this cycle's (filtered) lateral error, its steering-wheel command
-        and the measured steering-wheel angle. Returns :attr:`reason`."""
+    def update(self, lateral_error_m: float, command_rad: float, measured_rad: float,
+               speed_mps: float = math.inf) -> str | None:
+        """One cycle in control: this cycle's (filtered) lateral error, its steering-wheel command,
+        the measured steering-wheel angle and the speed. Returns :attr:`reason`."""
         c = self.cfg
         self.cycle += 1
         e = lateral_error_m
-        # -- the command rate at its bound, and its reversals there
-        if self._last_cmd is not None:
+        # -- the command rate at its bound, and its reversals there (judged above walking pace:
+        # creeping away, the MPC swings the wheel over millimetres of position noise, which
+        # moves the van by millimetres; docs/interfaces.md §5)
+        if speed_mps < c.min_speed_mps:
+            self._sat.clear()
+        elif self._last_cmd is not None:
             rate = (command_rad - self._last_cmd) / self.period_s
             self._sat.append((1 if rate > 0 else -1) if abs(rate) >= c.saturation_rate_share * self.max_rate_radps else 0)
         self._last_cmd = command_rad

@@ -192,6 +192,7 @@ class MonitorParams:
     """The runtime monitor of the closed loop (daemon/core/monitor.py)."""
 
     enabled: bool
+    min_speed_mps: float
     window_s: float
     saturation_rate_share: float
     saturation_share: float

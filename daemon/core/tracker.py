@@ -318,7 +318,7 @@ class PathTracker:
         if self.delay_steps and self.model_based:
             self._pending.append(u)              # on the fallback law too: the MPC resumes with them
         if self.cfg.monitor.enabled:
-            self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad)
+            self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad, state.speed_mps)
 
         diag = Diagnostics(
             lateral_error=err.lateral_error_m,
