@@ -90,7 +90,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     missing = vehicle_keys_left_to_defaults(args.config)
     warnings = [f"{args.config} leaves {len(missing)} vehicle parameters to the built-in EV18 defaults "
                 f"({', '.join(missing)}); `pathtrackd check-config --complete` lists them"] if missing else []
-    return run_daemon(cfg, warnings, record_dir=args.record)
+    return run_daemon(cfg, warnings, record_dir=args.record, insecure=args.insecure)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -330,6 +330,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; overrides zenoh.connect)")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; overrides zenoh.listen)")
+    p.add_argument("--insecure", action="store_true",
+                   help="run a Zenoh session others can reach (an endpoint off loopback, peer mode's default "
+                        "listener, multicast scouting) without access control; refused otherwise (exit 2)")
     p.add_argument("--record", metavar="DIR", help="record the drive to MCAP files in DIR (the record extra; under "
                                                    "systemd: $LOGS_DIRECTORY)")
     p.set_defaults(func=_cmd_run)

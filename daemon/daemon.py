@@ -14,7 +14,8 @@ import sys
 from pathtrackd.drivers.can_codec import load_dbc
 from pathtrackd.drivers.chassis_can import BusUnavailable, ChassisCan, open_bus
 from pathtrackd.drivers.state_file import StateWriter, load_state
-from pathtrackd.drivers.zenoh_link import ZenohLink, ZenohUnavailable, open_session
+from pathtrackd.drivers.zenoh_link import (ZenohLink, ZenohUnavailable, access_controlled, exposure, open_session,
+                                          zenoh_file_missing)
 
 from . import log_sink
 from .config import Config, plausibility_params
@@ -58,19 +59,22 @@ def make_recorder(cfg: Config, directory: str, first_name: str | None = None, ex
                         first_name=first_name)
 
 
-def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None) -> int:
-    """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line)."""
+def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None, insecure: bool = False) -> int:
+    """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line).
+    A Zenoh session others can reach needs access control (``zenoh.config_file`` with an ACL)
+    unless ``insecure``."""
     pipeline = log_sink.start(sys.stderr)     # logging never blocks the loop, nor the exit
     try:
-        return _open_and_run(cfg, warnings, record_dir, pipeline)
+        return _open_and_run(cfg, warnings, record_dir, pipeline, insecure)
     finally:
         pipeline.stop()
 
 
-def _open_and_run(cfg: Config, warnings, record_dir, pipeline) -> int:
+def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool = False) -> int:
     problem = runnable_problem(cfg)                 # before anything is opened or sent
     if problem:
         return _fail(f"config error: {problem}")
+
     try:
         db = load_dbc(cfg.can.dbc_file)
     except (OSError, ValueError) as err:
@@ -79,6 +83,13 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline) -> int:
         bus = open_bus(cfg.can.interface, cfg.can.channel, cfg.can.options)
     except BusUnavailable as err:
         return _fail(str(err))
+    exposed = exposure(cfg.zenoh)
+    if exposed and not access_controlled(cfg.zenoh) and not zenoh_file_missing(cfg.zenoh):
+        if not insecure:
+            bus.shutdown()
+            return _fail(f"zenoh: {exposed}, and there is no access control (zenoh.config_file with an ACL, "
+                         f"e.g. zenoh-acl.json5): anyone there could publish the path; --insecure runs anyway")
+        warnings = [*warnings, f"--insecure: {exposed}, without access control: anyone there can publish the path"]
     try:
         session = open_session(cfg.zenoh)
     except ZenohUnavailable as err:

@@ -73,6 +73,51 @@ def zenoh_config(mode: str, connect: list[str], listen: list[str], multicast_sco
     return conf
 
 
+LOOPBACK_HOSTS = ("127.", "localhost", "[::1]", "::1")
+
+
+def _endpoint_is_local(endpoint: str) -> bool:
+    """``tcp/127.0.0.1:7447``, ``udp/[::1]:7447``, ``unixsock-stream/...``: reachable from this host only."""
+    proto, _, rest = endpoint.partition("/")
+    if proto.startswith("unixsock"):
+        return True
+    address = rest.split("#", 1)[0]                       # endpoint options after '#'
+    host = address[: address.find("]") + 1] if address.startswith("[") else address.rsplit(":", 1)[0]
+    return host.startswith(LOOPBACK_HOSTS)
+
+
+def exposure(zcfg) -> str | None:
+    """Why this Zenoh setup can be reached from beyond this host (None: loopback only):
+    an endpoint off loopback, peer mode's default listener on every interface, a client
+    looking for routers, or multicast scouting."""
+    far = [e for e in (*zcfg.listen, *zcfg.connect) if not _endpoint_is_local(e)]
+    if far:
+        return f"endpoint {far[0]} is not on loopback"
+    if zcfg.mode == "peer" and not zcfg.listen:
+        return "peer mode with no zenoh.listen listens on every interface (tcp/[::]:0)"
+    if zcfg.mode == "client" and not zcfg.connect:
+        return "client mode with no zenoh.connect scouts the network for routers"
+    if zcfg.multicast_scouting:
+        return "zenoh.multicast_scouting announces the session on the network"
+    return None
+
+
+def access_controlled(zcfg) -> bool:
+    """True when ``zenoh.config_file`` enables Zenoh access control (its ``access_control``)."""
+    if not zcfg.config_file:
+        return False
+    path = resolve_config_file(zcfg.config_file)
+    try:
+        return json.loads(zenoh.Config.from_file(str(path)).get_json("access_control/enabled")) is True
+    except Exception:
+        return False             # a missing or broken file fails open_session with its own message
+
+
+def zenoh_file_missing(zcfg) -> bool:
+    """True when ``zenoh.config_file`` is set and not there (open_session says so)."""
+    return bool(zcfg.config_file) and not resolve_config_file(zcfg.config_file).is_file()
+
+
 def open_session(zcfg) -> zenoh.Session:
     conf = zenoh_config(zcfg.mode, zcfg.connect, zcfg.listen, zcfg.multicast_scouting, zcfg.config_file,
                         max_message_bytes=zcfg.path_max_bytes + ZENOH_MESSAGE_OVERHEAD_BYTES)

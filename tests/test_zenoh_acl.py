@@ -238,3 +238,79 @@ def test_mutual_tls_only_the_planner_certificate_may_put_a_path(tls_secured, tmp
     assert wait_for(lambda: len(got) >= 5)       # the observer still reads telemetry
     assert list(impostor.liveliness().get(f"{NS}/status", timeout=0.5)) == []
     sub.undeclare()
+
+
+# --- secure by default (issue 21): a session others can reach needs access control ---
+
+@pytest.mark.parametrize("zenoh_cfg,reason", [
+    ({}, "peer mode with no zenoh.listen listens on every interface"),
+    ({"listen": ["tcp/0.0.0.0:7447"], "multicast_scouting": False}, "endpoint tcp/0.0.0.0:7447 is not on loopback"),
+    ({"connect": ["tcp/10.0.0.1:7447"], "listen": ["tcp/127.0.0.1:7447"], "multicast_scouting": False},
+     "endpoint tcp/10.0.0.1:7447 is not on loopback"),
+    ({"mode": "client", "multicast_scouting": False}, "client mode with no zenoh.connect"),
+    ({"listen": ["tcp/127.0.0.1:7447"]}, "multicast_scouting announces"),
+    ({"listen": ["tcp/127.0.0.1:7447", "tcp/[::1]:7448"], "multicast_scouting": False}, None),
+])
+def test_exposure_names_what_others_can_reach(zenoh_cfg, reason):
+    from pathtrackd.drivers.zenoh_link import exposure
+    got = exposure(ZenohConfig(**zenoh_cfg))
+    assert (got is None) if reason is None else (got is not None and reason in got)
+
+
+def test_the_shipped_acl_files_count_as_access_control_and_none_does_not():
+    from pathtrackd.drivers.zenoh_link import access_controlled
+    assert access_controlled(ZenohConfig(config_file="zenoh-acl.json5"))
+    assert access_controlled(ZenohConfig(config_file="zenoh-mtls-acl.json5"))
+    assert not access_controlled(ZenohConfig())
+
+
+def _run_daemon(tmp_path, zenoh_toml: str, *extra, wait_ready=False):
+    import os
+    import signal
+    import socket
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "sec-{free_port()}"\n[zenoh]\n{zenoh_toml}\n'
+                   f'[daemon]\nrt_priority = 0\nlock_memory = false\n')
+    exe = [sys.executable, "-m", "pathtrackd.daemon.cli", "run", "--config", str(cfg), *extra]
+    if not wait_ready:
+        return subprocess.run(exe, cwd=root, capture_output=True, text=True, timeout=60)
+    sock_path = tmp_path / "n.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(0.2)
+    proc = subprocess.Popen(exe, cwd=root, env=dict(os.environ, NOTIFY_SOCKET=str(sock_path)),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0, got = time.monotonic(), []
+    while time.monotonic() - t0 < 30 and "READY=1" not in got:
+        try:
+            got.append(sock.recv(4096).decode().split("\n")[0])
+        except socket.timeout:
+            pass
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=20)
+    return subprocess.CompletedProcess(exe, proc.returncode, out, err), got
+
+
+def test_run_reachable_without_acl_exits_2_and_says_why(tmp_path):
+    out = _run_daemon(tmp_path, f'listen = ["tcp/0.0.0.0:{free_port()}"]\nmulticast_scouting = false')
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and "is not on loopback" in lines[0] and "--insecure" in lines[0]
+    out = _run_daemon(tmp_path, "")                        # the defaults: peer mode, every interface, scouting
+    assert out.returncode == 2 and "peer mode with no zenoh.listen" in out.stderr
+
+
+def test_run_insecure_runs_and_warns(tmp_path):
+    out, got = _run_daemon(tmp_path, f'listen = ["tcp/0.0.0.0:{free_port()}"]\nmulticast_scouting = false',
+                           "--insecure", wait_ready=True)
+    assert "READY=1" in got and out.returncode == 0, out.stderr[-1000:]
+    assert "--insecure: endpoint tcp/0.0.0.0:" in out.stderr
+
+
+def test_the_demo_stays_on_loopback():
+    from pathtrackd.drivers.zenoh_link import exposure
+    from pathtrackd.sim import demo
+    assert exposure(demo.demo_config().zenoh) is None
