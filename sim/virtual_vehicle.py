@@ -143,6 +143,8 @@ class VirtualVehicle:
         self.bus_errors = 0
         self.in_control_cycles = 0
         self.command_stamps: list[float] = []   # receive timestamps of valid commands (s)
+        self.step_gaps: list[tuple[float, float]] = []   # (from, to) of periods this process overslept (s)
+        self._last_step: float | None = None
 
     @property
     def t(self) -> float:
@@ -168,8 +170,13 @@ class VirtualVehicle:
             self.command_stamps.append(msg.timestamp or now)
             self.last_command = (now, values["SteeringWheelAngleCmd"], bool(values["SteerRequest"]))
 
+    STEP_GAP_S = 0.04           # a step this much after the last: the vehicle itself was starved
+
     def step(self, now: float) -> None:
         """One 10 ms period at time ``now`` (s, the caller's clock)."""
+        if self._last_step is not None and now - self._last_step > self.STEP_GAP_S and len(self.step_gaps) < 1000:
+            self.step_gaps.append((self._last_step, now))     # its frames came late: not the controller's doing
+        self._last_step = now
         self._receive(now)
         arrival, angle, request = self.last_command
         s = self.plant.s
@@ -269,7 +276,8 @@ class VirtualVehicle:
                 "max_command_gap_ms": float(np.diff(self.command_stamps).max() * 1e3) if len(self.command_stamps) > 1 else None,
                 "max_command_gap_ends_s": (float(self.command_stamps[int(np.argmax(np.diff(self.command_stamps))) + 1]
                                                  - self.command_stamps[0]) if len(self.command_stamps) > 1 else None),
-                "injected": dict(self.faults.injected)}
+                "injected": dict(self.faults.injected),
+                "step_gaps_s": [list(g) for g in self.step_gaps]}
 
 
 def main(argv=None) -> int:

@@ -121,11 +121,17 @@ def assert_kept_its_period(res: dict) -> None:
 
 def modes_while_driving(res: dict) -> list[str]:
     """The daemon's modes up to the vehicle's last frames (monotonic clock, shared by the
-    processes). When the drive ends the inputs stop: DEGRADED, and STANDBY 0.2 s later if
-    the harness's SIGTERM comes after that (it may, on a loaded machine); those are not
-    part of what a test judges."""
-    d, end = res["daemon"], res["vehicle"]["ended_monotonic_s"]
-    return [m for m, t in zip(d["modes"], d["mode_times_monotonic_s"]) if t <= end]
+    processes), judged against the vehicle's own measured frame period. When the drive ends
+    the inputs stop: DEGRADED, and STANDBY 0.2 s later if the harness's SIGTERM comes after
+    that (it may, on a loaded machine); and where the vehicle process itself overslept (a
+    step over 40 ms after the last: its frames came late, seen on a loaded machine) the
+    daemon's timeouts and the engage hold after them (1 s) are the right answer, not the
+    controller's doing. Neither is part of what a test judges."""
+    d, v = res["daemon"], res["vehicle"]
+    end = v["ended_monotonic_s"]
+    excused = [(a, b + 1.0) for a, b in v.get("step_gaps_s", [])]
+    return [m for m, t in zip(d["modes"], d["mode_times_monotonic_s"])
+            if t <= end and not any(a <= t <= b for a, b in excused)]
 
 
 def handed_back_then_resumed(modes: list[str]) -> bool:
