@@ -64,7 +64,8 @@ class FaultPlan:
     or actuator); ``ins_offset:DY@T0-T1`` PosY off by DY m; ``heading_drift:RATE@T0-T1`` Heading
     drifting RATE rad/s from T0; ``ins_replay:AGE@T0-T1`` before each INS_POSITION frame, a
     copy of the one sent AGE s earlier with the counter the live frame will carry (the replay
-    E2E alone cannot tell).
+    E2E alone cannot tell); ``crc_flood:N@T0-T1`` N frames of an input id with a bad CRC every
+    period (a burst of 10,000 in 0.4 s is ``crc_flood:250@T-T+0.4``).
     """
 
     def __init__(self, specs: list[str], seed: int = 0):
@@ -77,7 +78,7 @@ class FaultPlan:
             self.items.append((kind, arg, float(t0) if t0 else -math.inf, float(t1 or t0) if t0 else math.inf))
             if kind not in ("crc", "length", "counter_stuck", "counter_jump", "range", "unknown",
                                          "drop", "delay", "steer_frozen", "ins_offset", "heading_drift",
-                                         "ins_replay"):
+                                         "ins_replay", "crc_flood"):
                 raise ValueError(f"unknown fault {spec!r}")
         self.held: list = []
         self.injected: dict[str, int] = {}
@@ -248,6 +249,12 @@ class VirtualVehicle:
                 data = data[:7]
                 f.count("length")
             out.append(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        n_flood = f.active("crc_flood", t)
+        if n_flood:
+            frame_id, data = out[0].arbitration_id, bytes(out[0].data)
+            bad = bytes([data[0] ^ 0xA5]) + data[1:]
+            out += [can.Message(arbitration_id=frame_id, data=bad, is_extended_id=False) for _ in range(int(n_flood))]
+            f.count("crc_flood")
         n_unknown = f.active("unknown", t)
         if n_unknown:
             out += [can.Message(arbitration_id=UNKNOWN_ID, data=bytes(8), is_extended_id=False)

@@ -185,6 +185,23 @@ def test_unknown_id_flood_and_delayed_burst(interface):
 
 
 @pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
+def test_a_burst_of_10000_bad_crc_frames():
+    """Issue 21: 10,000 bad-CRC frames in 0.4 s (a 1000-frame drain per cycle held the command
+    back: 31.9 ms gap, 4 deadline misses). A poll drains for at most 3 ms, the rest waits: the
+    loop keeps its period, every bad frame is counted, the drive goes on (the tight figure,
+    <= 20 ms at the vehicle on a quiet machine, is printed, not asserted)."""
+    res = harness("dlc", "udp_multicast", "--inject=crc_flood:250@12-12.4")
+    d, v = res["daemon"], res["vehicle"]
+    assert v["injected"]["crc_flood"] >= 39
+    assert d["rejected_frames"]["crc"] >= 0.99 * 250 * v["injected"]["crc_flood"]
+    assert_kept_its_period(res)
+    assert "FAULT" not in d["modes"] and v["max_lateral_error_m"] < 0.15
+    print(f"10,000-frame burst: longest command gap {v['max_command_gap_ms']:.1f} ms at the vehicle, "
+          f"{d['max_command_send_gap_ms']:.1f} ms as sent, deadline misses {d['deadline_misses']}, "
+          f"modes {modes_while_driving(res)}")
+
+
+@pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
 def test_a_100_mb_put_and_a_million_point_path_mid_drive():
     """Issue 12's two largest Zenoh inputs from a peer process on the same host, mid-drive:
     a 100 MB payload and a valid 1,000,000-point path (about 26 MB of JSON) are dropped inside
