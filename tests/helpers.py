@@ -124,3 +124,27 @@ def core(section: str, **overrides):
     daemon/core/params.py), validated by the config with these overrides."""
     from pathtrackd.daemon.config import config_from_dict, tracker_params
     return getattr(tracker_params(config_from_dict({section: overrides} if overrides else {}, environ={})), section)
+
+
+def notify_socket(tmp_path):
+    """A datagram socket for sd_notify (NOTIFY_SOCKET), 0.2 s receive timeout: ``(sock, path)``."""
+    import socket
+    path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(path))
+    sock.settimeout(0.2)
+    return sock, path
+
+
+def notify_messages(sock, done, timeout_s: float, got: list | None = None) -> list:
+    """The first line of each sd_notify message on ``sock`` until ``done(got)`` or the timeout."""
+    import socket
+    import time
+    got = [] if got is None else got
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s and not done(got):
+        try:
+            got.append(sock.recv(4096).decode().split("\n")[0])
+        except socket.timeout:
+            pass
+    return got

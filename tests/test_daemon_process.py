@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from helpers import free_port
+from helpers import free_port, notify_messages, notify_socket
 
 ROOT = Path(__file__).resolve().parents[1]
 EXE = [sys.executable, "-m", "pathtrackd.daemon.cli"]
@@ -26,23 +26,14 @@ def write_config(tmp_path, **sections):
 
 
 def test_ready_watchdog_stopping_and_clean_exit(tmp_path):
-    sock_path = tmp_path / "notify.sock"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(sock_path))
-    sock.settimeout(0.2)
+    sock, sock_path = notify_socket(tmp_path)
     cfg = write_config(tmp_path, can={"interface": "virtual", "channel": "notify-test"},
                        zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast_scouting": False},
                        daemon={"rt_priority": 0, "lock_memory": False})
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path))
     proc = subprocess.Popen(EXE + ["run", "--config", str(cfg)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    got = []
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 8.0 and got.count("WATCHDOG=1") < 5:
-        try:
-            got.append(sock.recv(4096).decode().split("\n")[0])
-        except socket.timeout:
-            pass
+    got = notify_messages(sock, lambda got: got.count("WATCHDOG=1") >= 5, 8.0)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=10)
     try:

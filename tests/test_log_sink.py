@@ -6,7 +6,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -15,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from helpers import free_port
+from helpers import free_port, notify_messages, notify_socket
 from pathtrackd.daemon import log_sink
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,10 +82,7 @@ def test_logging_into_a_full_pipe_never_waits_in_the_caller():
 
 
 def test_daemon_with_a_full_stderr_pipe_runs_and_stops_on_sigterm(tmp_path):
-    sock_path = tmp_path / "notify.sock"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(sock_path))
-    sock.settimeout(0.2)
+    sock, sock_path = notify_socket(tmp_path)
     cfg = tmp_path / "vehicle.toml"
     cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "fullpipe"\n'
                    f'[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\nmulticast_scouting = false\n'
@@ -97,13 +93,7 @@ def test_daemon_with_a_full_stderr_pipe_runs_and_stops_on_sigterm(tmp_path):
                             env=env, stdout=subprocess.PIPE, stderr=w, text=True)
     os.close(w)
     try:
-        got = []
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 30.0 and got.count("WATCHDOG=1") < 3:    # the loop runs
-            try:
-                got.append(sock.recv(4096).decode().split("\n")[0])
-            except socket.timeout:
-                pass
+        got = notify_messages(sock, lambda got: got.count("WATCHDOG=1") >= 3, 30.0)     # the loop runs
         assert got and got[0] == "READY=1" and got.count("WATCHDOG=1") >= 3, got
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=10)                  # before the fix: hung for ever

@@ -267,7 +267,6 @@ def test_the_shipped_acl_files_count_as_access_control_and_none_does_not():
 def _run_daemon(tmp_path, zenoh_toml: str, *extra, wait_ready=False):
     import os
     import signal
-    import socket
     import sys
     from pathlib import Path
     root = Path(__file__).resolve().parents[1]
@@ -277,18 +276,11 @@ def _run_daemon(tmp_path, zenoh_toml: str, *extra, wait_ready=False):
     exe = [sys.executable, "-m", "pathtrackd.daemon.cli", "run", "--config", str(cfg), *extra]
     if not wait_ready:
         return subprocess.run(exe, cwd=root, capture_output=True, text=True, timeout=60)
-    sock_path = tmp_path / "n.sock"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(sock_path))
-    sock.settimeout(0.2)
+    from helpers import notify_messages, notify_socket
+    sock, sock_path = notify_socket(tmp_path)
     proc = subprocess.Popen(exe, cwd=root, env=dict(os.environ, NOTIFY_SOCKET=str(sock_path)),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    t0, got = time.monotonic(), []
-    while time.monotonic() - t0 < 30 and "READY=1" not in got:
-        try:
-            got.append(sock.recv(4096).decode().split("\n")[0])
-        except socket.timeout:
-            pass
+    got = notify_messages(sock, lambda got: "READY=1" in got, 30.0)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=20)
     return subprocess.CompletedProcess(exe, proc.returncode, out, err), got
