@@ -169,7 +169,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                       mu=args.mu, speed_kmh=args.speed, delay_ms=args.delay_ms, seed=args.seed, shape=args.shape,
                       outlier_probability=args.outliers, plant_file=args.plant, plant_scale=scale,
                       sensors=args.sensors, record=args.record, plant_model=args.plant_model,
-                      geometry=args.geometry or "points", constant_speed=args.scenario in ("step", "step0.5", "highway"))
+                      geometry=args.geometry or "points", constant_speed=args.scenario in ("step", "step0.5", "highway"),
+                      grade_pct=args.grade)
     try:
         result = run(opts, base)
     except FileExistsError as err:
@@ -425,6 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plant actuator dead time (default 60); the controller keeps steering.delay_propagation_s "
                         "of the vehicle file")
     p.add_argument("--shape", choices=["iso", "falcone"], default="iso", help="dlc reference path")
+    p.add_argument("--grade", type=_number(float, -15.0, 15.0, what=" %"), default=0.0, metavar="PERCENT",
+                   help="the road's grade, -15..15 %% (uphill positive; the INS pitch reports it; default 0)")
     p.add_argument("--plant-model", choices=["own", "mb"], default="own",
                    help="the plant: own (sim/plant.py, default) or mb (the CommonRoad multi-body model, the sim extra)")
     p.add_argument("--geometry", choices=["points", "exact"], default=None,

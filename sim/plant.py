@@ -179,6 +179,8 @@ PLANT_SCALES = {
     "lag": "actuator lag time constant",
     "rate": "actuator rate limit",
     "mass": "unladen mass (payload comes on top)",
+    "rolling_resistance": "rolling resistance coefficient (the road load the config does not know)",
+    "drag": "aerodynamic drag area C_d A",
 }
 
 
@@ -249,8 +251,9 @@ def plant_params(vehicle, load_kg: float, mu: float, actuator: ActuatorParams | 
         ca_front_npr=v.cornering_stiffness_front_npr * f["front_stiffness"] * f["tyre_stiffness"],
         ca_rear_npr=v.cornering_stiffness_rear_npr * f["rear_stiffness"] * f["tyre_stiffness"],
         mu=mu, wheel_radius_m=v.wheel_radius_m, drive_ratio=drive_ratio, efficiency=v.driveline_efficiency,
-        rot_mass_kg=rot, drag_area_m2=v.drag_coefficient * v.frontal_area_m2, air_density=v.air_density_kgpm3,
-        rolling_resistance=v.rolling_resistance, grade_rad=grade_rad, steering_ratio=v.steering_ratio * f["steering_ratio"],
+        rot_mass_kg=rot, drag_area_m2=v.drag_coefficient * v.frontal_area_m2 * f["drag"],
+        air_density=v.air_density_kgpm3, rolling_resistance=v.rolling_resistance * f["rolling_resistance"],
+        grade_rad=grade_rad, steering_ratio=v.steering_ratio * f["steering_ratio"],
         max_motor_torque_nm=max_motor_torque_nm, actuator=act,
     )
 

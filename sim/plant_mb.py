@@ -39,7 +39,7 @@ from dataclasses import dataclass
 from .plant import G, ActuatorParams, PlantParams, PlantState, SteeringActuator, drive_force, plant_params
 
 MB_SCALES = ("tyre_stiffness", "yaw_inertia", "steering_ratio", "dead_time", "lag", "rate", "mass",
-             "front_stiffness", "rear_stiffness")
+             "front_stiffness", "rear_stiffness", "rolling_resistance", "drag")
 _MAX_SUBSTEP_S = 1e-3
 
 
@@ -227,7 +227,7 @@ class MultiBodyPlant:
 
 
 def multibody_plant(vehicle, load_kg: float, mu: float, actuator: ActuatorParams, scale: dict, period_s: float,
-                    state: PlantState) -> tuple[PlantParams, MultiBodyPlant]:
+                    state: PlantState, grade_rad: float = 0.0) -> tuple[PlantParams, MultiBodyPlant]:
     """Our plant's parameters of the run (the driver's and sensors' view) and the multi-body plant.
 
     ``scale``: factors of :data:`MB_SCALES`; the model has one tyre for all four wheels,
@@ -242,5 +242,5 @@ def multibody_plant(vehicle, load_kg: float, mu: float, actuator: ActuatorParams
         raise ValueError("the multi-body plant has one tyre for all four wheels: front_stiffness and "
                          "rear_stiffness must be equal (or use tyre_stiffness)")
     tyre = scale.pop("tyre_stiffness", 1.0) * front
-    params = plant_params(vehicle, load_kg, mu, actuator, scale=scale)
+    params = plant_params(vehicle, load_kg, mu, actuator, grade_rad=grade_rad, scale=scale)
     return params, MultiBodyPlant(params, vehicle, load_kg, mu, period_s, state, tyre_stiffness=tyre)

@@ -36,27 +36,29 @@ class Rig:
     profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`), drawn from ``seed``, with
     ``outlier_probability`` over the profile's (None: the profile's own); ``truth_window_m``:
     the true projection's search window behind and ahead (m; default the projector's);
-    ``plant_model``: :data:`PLANT_MODELS` (``mb`` needs the ``[sim]`` extra).
+    ``plant_model``: :data:`PLANT_MODELS` (``mb`` needs the ``[sim]`` extra); ``grade_pct``:
+    the road's grade (%, uphill positive), which the INS pitch reports.
     """
 
     def __init__(self, plant_cfg, scenario: Scenario, load_kg: float | None = None, mu: float | None = None,
                  actuator: ActuatorParams | None = None, plant_scale: dict | None = None, sensors: str = "rtk",
                  seed: int = 0, outlier_probability: float | None = None, truth_window_m: tuple[float, float] | None = None,
-                 plant_model: str = "own"):
+                 plant_model: str = "own", grade_pct: float = 0.0):
         self.scenario = scenario
         self.load_kg = scenario.default_load_kg if load_kg is None else load_kg
         self.mu = scenario.default_mu if mu is None else mu
         self.period_s = plant_cfg.control.period_s
         p = scenario.path
         start = PlantState(x=float(p.x[0]), y=float(p.y[0]), psi=float(p.heading[0]), vx=scenario.profile.start_mps)
+        grade = math.atan(grade_pct / 100.0)
         if plant_model == "mb":
             from .plant_mb import multibody_plant
             self.params, self.plant = multibody_plant(plant_cfg.vehicle, self.load_kg, self.mu,
                                                       actuator or ActuatorParams(), dict(plant_scale or {}),
-                                                      self.period_s, start)
+                                                      self.period_s, start, grade_rad=grade)
         elif plant_model == "own":
             self.params = plant_params(plant_cfg.vehicle, self.load_kg, self.mu, actuator or ActuatorParams(),
-                                       scale=dict(plant_scale or {}))
+                                       grade_rad=grade, scale=dict(plant_scale or {}))
             self.plant = VehiclePlant(self.params, self.period_s, state=start)
         else:
             raise ValueError(f"unknown plant model {plant_model!r} ({', '.join(PLANT_MODELS)})")

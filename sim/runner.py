@@ -45,6 +45,7 @@ class RunOptions:
     constant_speed: bool = False       # start at the target speed (no acceleration phase)
     geometry: str = "points"           # sim.scenarios.PATH_GEOMETRY: path heading/curvature derived, or published exactly
     input_age_ticks: int = 0           # the controller sees the sensors this many periods late (the bus's phase)
+    grade_pct: float = 0.0             # the road's grade (%, uphill positive; the INS pitch reports it)
     record: str | None = None          # FILE.mcap: the run in the recorder's layout, truth included
     learned_tyres: tuple | None = None  # (K_us, its variance, J, its variance) restored before the run, as the
     #                                    daemon restores its state file (RunResult.learned_tyres of an earlier drive)
@@ -117,7 +118,7 @@ def rig_for(opts: RunOptions, base: Config, sc: Scenario) -> Rig:
     pc = base.path
     return Rig(plant_cfg, sc, opts.load_kg, opts.mu, act, opts.plant_scale, opts.sensors, opts.seed,
                opts.outlier_probability, truth_window_m=(pc.search_behind_m, pc.search_ahead_m),
-               plant_model=opts.plant_model)
+               plant_model=opts.plant_model, grade_pct=opts.grade_pct)
 
 
 TRUTH_SCHEMA = {"type": "object", "description": "the plant's true state after the cycle's measurement (SI "
@@ -253,6 +254,9 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         "mass_estimate_kg": float(est),
         "mass_error_pct": float(100.0 * (est / true_mass - 1.0)),
         "mass_converged_s": mass_converged_time(tr["t"], tr["mass"], true_mass),
+        # the road load the config does not know: the plant's rolling resistance less the file's
+        # (at the true mass, level road; issue 22)
+        "road_load_unknown_n": float((pp.rolling_resistance - cfg.vehicle.rolling_resistance) * true_mass * G),
         "solver_fallbacks": int(fallbacks),
         "compute_time_p99_ms": float(np.percentile(tr["compute_s"], 99) * 1e3),
         "sim_time_s": float(n * period),

@@ -121,5 +121,5 @@ class Sensors:
             pos_y_m=_q(pos_y, QUANT["pos"]),
             heading_rad=_q(heading, QUANT["heading"]),
             roll_rad=_q(s.roll + p.roll_std * n[10], QUANT["roll"]),
-            pitch_rad=0.0,
+            pitch_rad=_q(-grade, QUANT["pitch"]),     # the road's grade (nose down positive: uphill < 0)
         )

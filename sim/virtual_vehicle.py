@@ -106,12 +106,14 @@ class VirtualVehicle:
     def __init__(self, cfg: Config, bus: can.BusABC, scenario: str = "dlc", load_kg: float | None = None,
                  mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
                  outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk",
-                 plant_model: str = "own"):
+                 plant_model: str = "own", grade_pct: float = 0.0):
         """``cfg`` is the vehicle file of the PLANT (its truth), which need not be the controller's;
         ``plant_scale`` multiplies its parameters (:data:`pathtrackd.sim.plant.PLANT_SCALES`), ``sensors``
         names the sensor profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`), ``plant_model`` the plant
-        (:data:`pathtrackd.sim.rig.PLANT_MODELS`: ours or the CommonRoad multi-body model)."""
+        (:data:`pathtrackd.sim.rig.PLANT_MODELS`: ours or the CommonRoad multi-body model), ``grade_pct``
+        the road's grade (%, uphill positive)."""
         self.cfg = cfg
+        self.grade_pct = grade_pct
         self.plant_scale = dict(plant_scale or {})
         self.sensor_profile = sensors
         self.plant_model = plant_model
@@ -133,7 +135,7 @@ class VirtualVehicle:
         act = ActuatorParams(max_rate_radps=cfg.steering.max_steering_wheel_rate_radps,
                              max_angle_rad=cfg.steering.max_steering_wheel_angle_rad)
         self.rig = Rig(cfg, sc, load_kg, mu, act, self.plant_scale, self.sensor_profile, seed, outlier_probability,
-                       plant_model=self.plant_model)
+                       plant_model=self.plant_model, grade_pct=self.grade_pct)
         self.params, self.plant = self.rig.params, self.rig.plant
         self.last_command = (None, 0.0, False)    # (arrival, angle, request)
         self.errors: list[float] = []
@@ -302,6 +304,7 @@ def main(argv=None) -> int:
     ap.add_argument("--load", type=float)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--inject", action="append", default=[], metavar="FAULT", help=FaultPlan.__doc__.splitlines()[0])
+    ap.add_argument("--grade", type=float, default=0.0, metavar="PERCENT", help="the road's grade (%%, uphill positive)")
     ap.add_argument("--wait-command-s", type=float, default=10.0,
                     help="hold at the start until the first STEER_COMMAND arrives (at most this long)")
     args = ap.parse_args(argv)
@@ -309,7 +312,7 @@ def main(argv=None) -> int:
     bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
     vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed,
                         plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors,
-                        plant_model=args.plant_model)
+                        plant_model=args.plant_model, grade_pct=args.grade)
     vv.faults = FaultPlan(args.inject, args.seed)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

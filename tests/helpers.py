@@ -35,8 +35,10 @@ def chassis(**kw) -> ChassisState:
 
 
 def longitudinal_drive(vehicle, mass_kg, seconds=20.0, seed=0, accel_noise=0.05, torque_noise_nm=5.0,
-                       outlier_fraction=0.0, gear=9.5):
-    """Samples of an accelerating drive (dV/dt = 1.5 + sin(0.5 t) m/s^2 on a level road).
+                       outlier_fraction=0.0, gear=9.5, grade_pct=0.0, report_pitch=True):
+    """Samples of an accelerating drive (dV/dt = 1.5 + sin(0.5 t) m/s^2), on a road of
+    ``grade_pct`` (uphill positive: the accelerometer reads dV/dt + g sin(grade) and the INS
+    pitch -grade, nose down positive; ``report_pitch`` False reports 0).
 
     The true plant includes rotating inertia; measurements carry Gaussian noise and,
     with ``outlier_fraction``, gross outliers (accelerometer spikes of 1..3 m/s^2 or
@@ -46,20 +48,22 @@ def longitudinal_drive(vehicle, mass_kg, seconds=20.0, seed=0, accel_noise=0.05,
     v = vehicle
     r = v.wheel_radius_m
     m_rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * gear * gear) / r ** 2
+    grade = math.atan(grade_pct / 100.0)
     speed = 2.0
     for k in range(int(round(seconds / 0.01))):
         a = 1.5 + math.sin(0.5 * k * 0.01)
-        force = (mass_kg * (a + G * v.rolling_resistance) + m_rot * a
+        force = (mass_kg * (a + G * v.rolling_resistance * math.cos(grade) + G * math.sin(grade)) + m_rot * a
                  + 0.5 * v.drag_coefficient * v.frontal_area_m2 * v.air_density_kgpm3 * speed ** 2)
         torque = force * r / (gear * v.driveline_efficiency)
-        a_meas = a + rng.normal(0.0, accel_noise)
+        a_meas = a + G * math.sin(grade) + rng.normal(0.0, accel_noise)
         t_meas = torque + rng.normal(0.0, torque_noise_nm)
         if outlier_fraction and rng.random() < outlier_fraction:
             if rng.random() < 0.5:
                 a_meas += rng.choice([-1.0, 1.0]) * rng.uniform(1.0, 3.0)
             else:
                 t_meas += rng.choice([-1.0, 1.0]) * rng.uniform(200.0, 600.0)
-        yield chassis(speed_mps=speed, long_accel_mps2=a_meas, motor_torque_nm=t_meas, gear_ratio=gear)
+        yield chassis(speed_mps=speed, long_accel_mps2=a_meas, motor_torque_nm=t_meas, gear_ratio=gear,
+                      pitch_rad=-grade if report_pitch else 0.0)
         speed += a * 0.01
 
 

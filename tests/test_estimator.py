@@ -140,3 +140,22 @@ def test_confidence_and_the_mass_the_tracker_uses():
     for s in longitudinal_drive(VEH, 4030.0, seconds=3.0):
         mpc.observe(s)
     assert mpc.estimator.confident and mpc.mass_used_kg == mpc.cfg.control.nominal_mass_kg
+
+
+@pytest.mark.parametrize("grade_pct", [-4.0, 4.0])
+def test_the_grade_from_the_ins_pitch_leaves_the_mass_alone(grade_pct):
+    """Issue 22: the accelerometer reads dV/dt + g sin(grade); the rotating parts take only
+    m_rot dV/dt. With the INS pitch the grade's effect on the mass is nil (the drive written
+    out by hand, tests/helpers.py); ignoring the pitch it is m_rot g sin(grade) / force."""
+    veh = core("vehicle")
+
+    def error(**kw):
+        est = MassEstimator(veh, core("estimator"), 3030.0)
+        for s in longitudinal_drive(veh, 4030.0, seed=3, **kw):
+            est.update(s)
+        return est.mass_kg / 4030.0 - 1.0
+    level = error()
+    with_pitch = error(grade_pct=grade_pct)
+    without = error(grade_pct=grade_pct, report_pitch=False)
+    assert abs(with_pitch - level) < 0.001                        # 0.1 % (the target: 0.3 %): no trace of it
+    assert abs(without - level) > 0.002                           # it did before: about m_rot g 0.04 / force

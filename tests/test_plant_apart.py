@@ -26,7 +26,8 @@ def test_plant_imports_nothing_of_the_controller():
 def test_each_scale_moves_its_parameter_only():
     base = plant_params(VEH, 500.0, 1.0, ActuatorParams())
     expect = {"front_stiffness": ("ca_front_npr", 1.3), "rear_stiffness": ("ca_rear_npr", 1.3),
-              "steering_ratio": ("steering_ratio", 1.3), "mass": ("mass_unladen_kg", 1.3)}
+              "steering_ratio": ("steering_ratio", 1.3), "mass": ("mass_unladen_kg", 1.3),
+              "rolling_resistance": ("rolling_resistance", 2.0), "drag": ("drag_area_m2", 0.5)}
     for name, (field, factor) in expect.items():
         p = plant_params(VEH, 500.0, 1.0, ActuatorParams(), scale={name: factor})
         assert getattr(p, field) == pytest.approx(getattr(base, field) * factor), name

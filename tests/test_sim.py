@@ -200,3 +200,30 @@ def test_tracking_metrics_judge_only_the_metric_window():
     assert tracking_metrics(sc, stations, e_d, e_phi, from_station_m=lo - 10.0)["max_lateral_error_m"] == 1.0
     assert tracking_metrics(sc, [hi + 10.0], [0.2], [0.1])["max_lateral_error_m"] == pytest.approx(0.2)
     assert tracking_metrics(sc, [], [], [])["max_lateral_error_m"] is None
+
+
+@pytest.mark.parametrize("plant_model", ["own", "mb"])
+def test_a_graded_road_reaches_the_plant_and_the_ins_and_leaves_the_mass_alone(plant_model):
+    """Issue 22: --grade on both plants; the INS pitch reports it and the estimator takes the
+    grade off the accelerometer for the rotating parts: the effect on the mass at +-4 % is
+    within the target's 0.3 % (measured: own 0.011 %, mb 0.18 %; ignoring the pitch 0.35 / 0.54 %)."""
+    if plant_model == "mb":
+        pytest.importorskip("vehiclemodels", reason="the multi-body plant is in the [sim] extra")
+    level = run(RunOptions("mass", plant_model=plant_model, sensors="field")).metrics["mass_error_pct"]
+    for grade in (4.0, -4.0):
+        res = run(RunOptions("mass", plant_model=plant_model, sensors="field", grade_pct=grade))
+        assert abs(res.metrics["mass_error_pct"] - level) <= 0.3, grade
+    rig = runner.rig_for(RunOptions("mass", grade_pct=4.0), runner.Config(), res.scenario)
+    assert rig.measure().pitch_rad == pytest.approx(-math.atan(0.04), abs=1e-4)      # nose up uphill
+
+
+def test_the_plant_road_load_scales_are_the_truths_not_the_configs():
+    """rolling_resistance x2: a road load the config does not know (297 N at 3030 + 1000 kg);
+    today's estimator takes it for mass (issue 22: +3 %), which is what the scale is for."""
+    base = run(RunOptions("mass", sensors="field")).metrics
+    m = run(RunOptions("mass", sensors="field", plant_scale={"rolling_resistance": 2.0})).metrics
+    assert base["road_load_unknown_n"] == 0.0
+    assert m["road_load_unknown_n"] == pytest.approx(Config().vehicle.rolling_resistance * m["mass_true_kg"] * 9.80665)
+    assert m["mass_error_pct"] > base["mass_error_pct"] + 1.5
+    drag = run(RunOptions("mass", sensors="field", plant_scale={"drag": 2.0})).metrics
+    assert drag["mass_error_pct"] != base["mass_error_pct"]

@@ -90,14 +90,19 @@ class MassEstimator:
                 and s.long_accel_mps2 + GRAVITY_MPS2 * v.rolling_resistance >= c.min_excitation_mps2)
 
     def regression_sample(self, s: ChassisState) -> tuple[float, float]:
-        """(y in N, phi in m/s^2) of one sample."""
+        """(y in N, phi in m/s^2) of one sample. The rotating parts take m_rot dV/dt, and the
+        accelerometer reads dV/dt + g sin(grade): the grade from the INS pitch (nose down
+        positive, so uphill is a negative pitch) comes off it there (at +4 % with m_rot 80 kg,
+        31 N, 1 % of the force at 0.8 m/s^2)."""
         v = self.vehicle
         r = v.wheel_radius_m
         g = s.gear_ratio
         m_rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * g * g) / (r * r)
+        pitch = s.pitch_rad if math.isfinite(s.pitch_rad) and abs(s.pitch_rad) <= 0.5 else 0.0
+        dv_dt = s.long_accel_mps2 + GRAVITY_MPS2 * math.sin(pitch)
         y = (s.motor_torque_nm * g * v.driveline_efficiency / r
              - 0.5 * v.drag_coefficient * v.frontal_area_m2 * v.air_density_kgpm3 * s.speed_mps ** 2
-             - m_rot * s.long_accel_mps2)
+             - m_rot * dv_dt)
         phi = s.long_accel_mps2 + GRAVITY_MPS2 * v.rolling_resistance
         return y, phi
 
