@@ -113,7 +113,7 @@ def test_baseline_losses_names_each_case_the_mpc_does_not_win():
         return {"kind": kind, "controller": c, "front": 1.0, "rear": 1.0, "load_kg": 1000.0, "seed": 0,
                 "speed_mps": None, "warm": False, "max_lateral_error_m": e_max, "rms_lateral_error_m": e_rms,
                 "steering_rate_rms": 0.1, "steering_cmd_rate_rms": 0.1, "oscillation": False,
-                "solver_fallbacks": 0}
+                "solver_fallbacks": 0, "monitor": ""}
     rows = [row("dlc", "mffrls-mpc", 0.03, 0.01), row("dlc", "stanley", 0.08, 0.03),
             row("roundabout", "mffrls-mpc", 0.04, 0.02), row("roundabout", "stanley", 0.2, 0.015)]
     losses = rb.baseline_losses(rows)
