@@ -27,6 +27,26 @@ DB = load_dbc()
 
 
 
+class _DeliveredAtPoll:
+    """The harness's bus as the loop sees it: each frame stamped when it is read. The harness
+    runs on its own clock (10 ms of simulated time per step, however long a step takes on
+    the wall): a frame's wall-clock age at the poll says nothing of its simulated age (5 ms by
+    construction), and a slow step on a loaded machine made every input look stale. The bus
+    timestamp rule itself is tested in test_chassis_can.py and across processes in tests/hil."""
+
+    def __init__(self, bus):
+        self.bus = bus
+
+    def recv(self, timeout=None):
+        msg = self.bus.recv(timeout)
+        if msg is not None:
+            msg.timestamp = time.time()
+        return msg
+
+    def __getattr__(self, name):
+        return getattr(self.bus, name)
+
+
 class Harness:
     def __init__(self, scenario="dlc", recorder=None, **cfg_over):
         port = free_port()
@@ -43,7 +63,8 @@ class Harness:
         self.s2 = zenoh.open(zenoh_config("peer", self.cfg.zenoh.listen, [], False))
         self.link = ZenohLink(self.s1, self.cfg.namespace, self.cfg.zenoh.path_max_bytes, 1.0, clock=clock,
                               path_parser=self.cfg.zenoh.path_parser)
-        self.loop = ControlLoop(self.cfg, ChassisCan(self.dbus, DB, self.cfg.can.input_timeout_s), self.link,
+        self.loop = ControlLoop(self.cfg, ChassisCan(_DeliveredAtPoll(self.dbus), DB, self.cfg.can.input_timeout_s),
+                                self.link,
                                 Notifier(""), clock=time.perf_counter, recorder=recorder)
         self.vehicle = VirtualVehicle(self.cfg, self.vbus, scenario, db=DB)
         sc = self.vehicle.scenario
@@ -117,7 +138,8 @@ def modes(h):
 def test_tracks_the_double_lane_change_over_bus_and_zenoh(h):
     h.run(h.vehicle.scenario.duration_s)
     res = h.vehicle.summary()
-    assert modes(h)[:2] == [STANDBY, ACTIVE] and h.loop.modes.mode == ACTIVE
+    why = (h.loop.mode_log, h.loop.can.rejected_counts(), h.loop.can.plausibility.rejected, h.loop.can.drain_cut)
+    assert modes(h)[:2] == [STANDBY, ACTIVE] and h.loop.modes.mode == ACTIVE, why
     assert res["max_lateral_error_m"] < 0.15 and res["max_heading_error_rad"] < 0.1
     assert len(h.commands) == h.loop.cycle_index                # one STEER_COMMAND every cycle
     assert not h.loop.can.codec.rejected and h.loop.can.codec.lost == 0
