@@ -154,7 +154,8 @@ class LogPipeline:
 
     def start(self) -> "LogPipeline":
         root = logging.getLogger()
-        for h in list(root.handlers):
+        self._before = (list(root.handlers), root.level)
+        for h in self._before[0]:
             root.removeHandler(h)
         root.addHandler(self.handler)
         root.setLevel(self.level)
@@ -172,9 +173,16 @@ class LogPipeline:
             self.writer.write(line)
 
     def stop(self, timeout_s: float = 1.0) -> None:
-        """Write what is queued for at most ``timeout_s``; the thread is a daemon, never joined longer."""
+        """Write what is queued for at most ``timeout_s`` (the thread is a daemon, never joined
+        longer), and give the root logger back its handlers and level of before :meth:`start`."""
         self._stop.set()
         self._thread.join(timeout_s)
+        root = logging.getLogger()
+        root.removeHandler(self.handler)
+        handlers, level = getattr(self, "_before", ([], root.level))
+        for h in handlers:
+            root.addHandler(h)
+        root.setLevel(level)
 
     def counts(self) -> dict[str, int]:
         """Log lines lost since start: ``queue_full`` (the writer fell behind), ``not_written``

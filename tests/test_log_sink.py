@@ -76,8 +76,9 @@ def test_logging_into_a_full_pipe_never_waits_in_the_caller():
         assert counts["queue_full"] > 4000                      # lost and counted, not waited for
         assert worst < 0.05, worst                              # a blocking write would be for ever
     finally:
+        before = list(logging.getLogger().handlers)
         pipe.stop(timeout_s=0.5)
-        logging.getLogger().handlers.clear()
+        assert pipe.handler in before and pipe.handler not in logging.getLogger().handlers   # given back
         os.close(r), os.close(w)
 
 
