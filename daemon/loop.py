@@ -188,7 +188,7 @@ class ControlLoop:
         measured = state.steering_wheel_angle_rad if state is not None else self.sw_out
         action = "none"
         if mode in IN_CONTROL and state is not None and err is not None:
-            cmd, self.diag = self.tracker.control(state, err)
+            cmd, self.diag = self.tracker.control(state, err, inputs_fresh=not stale)
             if self.diag.monitor and self.diag.monitor != self._monitor_reported:
                 self._monitor_reported = self.diag.monitor
                 if self.tracker.on_fallback_law and self.diag.monitor not in HANDBACK:

@@ -224,8 +224,8 @@ def test_a_second_steer_command_sender_hands_back_and_blocks_engagement(h):
 def test_output_guard_catches_non_finite_and_faults(h, monkeypatch):
     h.run(6.0)
     real = h.loop.tracker.control
-    def poisoned(state, err):
-        cmd, diag = real(state, err)
+    def poisoned(state, err, **kw):
+        cmd, diag = real(state, err, **kw)
         return type(cmd)(float("nan"), float("nan")), diag
     monkeypatch.setattr(h.loop.tracker, "control", poisoned)
     h.run(0.2)

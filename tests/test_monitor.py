@@ -150,3 +150,16 @@ def test_the_mpc_predicted_lateral_error_is_a_roll_out_of_its_model():
         x = model.pak @ x + model.pbk * du + model.pck * (model.speed_mps * kappa[j])
         assert ctrl.predicted_lateral_error(j + 1) == pytest.approx(x[0], abs=1e-9), j
     assert ctrl.predicted_lateral_error(0) is None and ctrl.predicted_lateral_error(n + 1) is None
+
+
+def test_nothing_is_judged_on_stale_inputs():
+    """DEGRADED on stale inputs steers on the last good values: the measured angle is still by
+    definition. A vcan interface taken down mid-drive made the monitor find the actuator
+    unresponsive (the vcan guest's test_interface_down_*); the windows start again after it."""
+    cmd = [k * T * 1.0 for k in range(300)]
+    mon = monitor()
+    for k in range(300):
+        mon.update(0.0, cmd[k], 0.2, inputs_fresh=False)          # frozen: the last good value
+    assert mon.reason is None
+    meas = live_actuator(cmd)
+    assert feed(mon, [0.0] * 300, cmd, meas) is None               # fresh again, a live actuator

@@ -45,7 +45,9 @@ def test_frames_cross_af_can_with_e2e_and_timestamps():
             fid, data = tx.encode("CHASSIS_MOTION", {"VehicleSpeed": 12.34, "LongAccel": 0.5, "YawRate": -0.01})
             tx_bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         time.sleep(0.5)
-        assert link.poll(now=1.0) == 19 and link.codec.syncing == 1      # the first is the sync candidate
+        # one poll with time for all (the emulated guest's kernel is slow: the default 3 ms budget
+        # leaves some for the next cycle, test_chassis_can.py tests that)
+        assert link.poll(now=1.0, budget_s=1.0) == 19 and link.codec.syncing == 1      # the first is the sync candidate
         assert link.inputs.values["CHASSIS_MOTION"]["VehicleSpeed"] == pytest.approx(12.34)
         assert not link.codec.rejected and link.codec.lost == 0
         # stamped with the kernel's receive time: they waited 0.5 s in the socket, so they are old

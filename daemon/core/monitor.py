@@ -88,11 +88,17 @@ class LoopMonitor:
             self._predicted.append((self.cycle + ahead_cycles, lateral_error_m))
 
     def update(self, lateral_error_m: float, command_rad: float, measured_rad: float,
-               speed_mps: float = math.inf) -> str | None:
+               speed_mps: float = math.inf, inputs_fresh: bool = True) -> str | None:
         """One cycle in control: this cycle's (filtered) lateral error, its steering-wheel command,
-        the measured steering-wheel angle and the speed. Returns :attr:`reason`."""
+        the measured steering-wheel angle and the speed. Returns :attr:`reason`. With
+        ``inputs_fresh`` False (DEGRADED on stale inputs: the last good values stand in) nothing
+        is judged, and the windows start again: a stale angle is still by definition."""
         c = self.cfg
         self.cycle += 1
+        if not inputs_fresh:
+            self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear()
+            self._last_cmd, self._gap_cycles = None, 0
+            return self.reason
         e = lateral_error_m
         # -- the command rate at its bound, and its reversals there (judged above walking pace:
         # creeping away, the MPC swings the wheel over millimetres of position noise, which

@@ -262,8 +262,10 @@ class PathTracker:
         """One control cycle: :meth:`measure` then :meth:`control`. Requires ``set_path`` and ``engage``."""
         return self.control(state, self.measure(state))
 
-    def control(self, state: ChassisState, err: TrackingErrors) -> tuple[SteerCommand, Diagnostics]:
-        """One control cycle from this cycle's state and its tracking errors."""
+    def control(self, state: ChassisState, err: TrackingErrors,
+                inputs_fresh: bool = True) -> tuple[SteerCommand, Diagnostics]:
+        """One control cycle from this cycle's state and its tracking errors; ``inputs_fresh``
+        False when the state is the last good one of stale inputs (the monitor waits)."""
         mark = self._probe
         updated = self.observe(state)
         mark("estimator")
@@ -318,7 +320,7 @@ class PathTracker:
         if self.delay_steps and self.model_based:
             self._pending.append(u)              # on the fallback law too: the MPC resumes with them
         if self.cfg.monitor.enabled:
-            self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad, state.speed_mps)
+            self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad, state.speed_mps, inputs_fresh)
 
         diag = Diagnostics(
             lateral_error=err.lateral_error_m,
