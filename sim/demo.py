@@ -140,6 +140,16 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
         loop.run()
     except KeyboardInterrupt:
         vt.stop.set()
+    except Exception:                    # the loop failed: say so and close everything, never a hang
+        logging.getLogger("pathtrackd").exception("demo: the control loop failed")
+        vt.stop.set()
+        for close in (loop.shutdown, publisher.close, link.close, planner_session.close, can_link.close,
+                      vehicle_bus.shutdown):
+            try:
+                close()
+            except Exception:
+                pass
+        return 1
     loop.shutdown()
     publisher.close()
     vt.stop.set()

@@ -189,3 +189,15 @@ def test_an_arc_that_begins_ahead_keeps_its_start_heading_on_the_extension():
     assert err.station_m == pytest.approx((ux * rx + uy * ry) / norm, abs=1e-9)
     assert err.heading_error_rad == pytest.approx(-path.heading[0], abs=1e-12)   # the start's, not the arc's
     assert err.curvature_1pm == pytest.approx(path.curvature[0])
+
+
+def test_driving_on_past_the_end_keeps_projecting_on_the_last_segment():
+    """With the extension past the end the station exceeds the path's length; the window
+    then still holds the last segment (the demo's drive past a path end raised IndexError)."""
+    x = np.arange(0.0, 20.0, 0.5)
+    proj = PathProjector(ReferencePath(x, np.zeros_like(x)), search_behind_m=3.0)
+    for px in np.arange(0.0, 40.0, 0.25):                 # 20 m beyond the last point
+        err = proj.errors(px, 0.1, 0.0, 10.0, 0.0)
+    lo, hi = proj.window()
+    assert (lo, hi) == (x.size - 2, x.size - 1)
+    assert err.lateral_error_m == pytest.approx(0.1) and err.station_m == pytest.approx(39.75)

@@ -96,7 +96,7 @@ class LoopMonitor:
         c = self.cfg
         self.cycle += 1
         if not inputs_fresh:
-            self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear()
+            self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear(), self._predicted.clear()
             self._last_cmd, self._gap_cycles = None, 0
             return self.reason
         e = lateral_error_m

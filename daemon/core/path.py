@@ -210,7 +210,8 @@ class PathProjector:
             return 0, nseg
         lo = int(p.s.searchsorted(self.station_m - self.search_behind_m, side="right")) - 1
         hi = int(p.s.searchsorted(self.station_m + self.search_ahead_m, side="left")) + 1
-        return max(lo, 0), min(max(hi, lo + 1), nseg)
+        lo = min(max(lo, 0), nseg - 1)            # past the end (the last segment's extension): the last one
+        return lo, min(max(hi, lo + 1), nseg)
 
     def project(self, px: float, py: float, heading: float):
         """Project a pose; returns ``(segment, t, station_m)`` and advances the progress."""
