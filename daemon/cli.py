@@ -111,14 +111,14 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
         if missing:
             raise ConfigError(f"{args.file}: [vehicle] leaves {len(missing)} physical parameters to the built-in "
                               f"defaults: {', '.join(missing)}")
-    from .warmup import measure_cycle, runnable_problem
-    problem = runnable_problem(cfg)               # the checks `run` makes before it opens anything
-    if problem:
-        raise ConfigError(problem)
+    from .warmup import check_runnable
+    found = check_runnable(cfg)                   # the checks `run` makes before it opens anything
+    if found.problem:
+        raise ConfigError(found.problem)
     sys.stdout.write(dump_toml(cfg))
-    m = measure_cycle(cfg)
+    m = found.cycle
     print(f"pathtrackd: control step on this machine: p50 {m['p50_ms']:.2f} ms, p99 {m['p99_ms']:.2f} ms "
-          f"(budget {cfg.control.period_s * 500:.2f} ms)", file=sys.stderr)
+          f"(budget {found.budget_ms:.2f} ms)", file=sys.stderr)
     return 0
 
 

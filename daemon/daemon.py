@@ -21,7 +21,7 @@ from . import log_sink
 from .config import Config, plausibility_params
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
-from .warmup import runnable_problem, warm_up
+from .warmup import check_runnable, warm_up
 
 log = logging.getLogger("pathtrackd")
 
@@ -71,7 +71,7 @@ def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = N
 
 
 def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool = False) -> int:
-    problem = runnable_problem(cfg)                 # before anything is opened or sent
+    problem = check_runnable(cfg).problem           # before anything is opened or sent
     if problem:
         return _fail(f"config error: {problem}")
 

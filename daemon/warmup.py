@@ -1,6 +1,6 @@
 """Before READY: pay the first-use costs of a cycle (lazy imports, caches, solver set-up)
 on synthetic data, so the first real cycles do not; and, before anything is opened, refuse
-a config that cannot run on this machine (:func:`runnable_problem`: the warm-up path must
+a config that cannot run on this machine (:func:`check_runnable`: the warm-up path must
 fit ``zenoh.path_max_bytes``, the measured cycle must fit half the period). A process-layer
 step: it knows the DBC's signal names, which the loop does not need to."""
 
@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -62,9 +63,11 @@ BUDGET_SHARE = 0.5          # the control step's p99 may take at most this share
 def measure_cycle(cfg, cycles: int = 300) -> dict[str, float]:
     """CPU time of the control step (projection, estimator, MPC, limiter) per cycle, in ms
     (p50, p99, max), on a synthetic 3.5 m lane change at 50 km/h tracked with a wandering
-    offset, so that the QP's bounds come into play. Process CPU time (every thread, a solver's
-    too), not wall time: what the config costs, not how loaded this machine happens to be (the
-    RT priority is for that)."""
+    offset, so that the QP's bounds come into play. CPU time of the calling thread, not wall
+    time: what the config costs, not how loaded this machine happens to be (the RT priority is
+    for that). Not the process's CPU time either: that counts every other thread of the process
+    (a logging or Zenoh thread, a test's), and one busy thread beside the measurement raised
+    the default config's p99 from 0.8 to 4.8 ms. The solver runs on the calling thread."""
     v = 13.9
     x = np.arange(0.0, 400.0, 0.5)
     y = np.where(x < 60.0, 0.0, np.where(x > 90.0, 3.5, 1.75 * (1.0 - np.cos(np.pi * (x - 60.0) / 30.0))))
@@ -83,24 +86,44 @@ def measure_cycle(cfg, cycles: int = 300) -> dict[str, float]:
                              heading_rad=0.05 * math.cos(i / 20.0), roll_rad=0.0, pitch_rad=0.0)
         if i == 0:
             tracker.engage(state)
-        t0 = time.process_time_ns()
+        t0 = time.thread_time_ns()
         tracker.control(state, tracker.measure(state))
-        times[i] = (time.process_time_ns() - t0) * 1e-6
+        times[i] = (time.thread_time_ns() - t0) * 1e-6
     return {"p50_ms": float(np.percentile(times, 50)), "p99_ms": float(np.percentile(times, 99)),
             "max_ms": float(times.max())}
 
 
-def runnable_problem(cfg) -> str | None:
-    """Why ``cfg`` cannot run here, as one line naming the key (None: it can). The checks
-    pydantic cannot make: they need the path codec and a measurement."""
+MEASUREMENTS = 3            # a config is refused only when every one of these measurements is over budget
+
+
+@dataclass(frozen=True)
+class Runnability:
+    """What :func:`check_runnable` found: ``problem`` is one line naming the key (None: the config
+    can run here); ``cycle`` is the best measurement taken (ms, see :func:`measure_cycle`), None
+    when a check before the measurement already failed; ``budget_ms`` is the p99 allowed."""
+    problem: str | None
+    cycle: dict[str, float] | None
+    budget_ms: float
+
+
+def check_runnable(cfg) -> Runnability:
+    """The checks pydantic cannot make: they need the path codec and a measurement. A
+    measurement over budget is repeated (up to :data:`MEASUREMENTS` in all) and the best kept:
+    a second job on the machine (cache and core sharing raise CPU time too) may inflate one
+    measurement's p99, a horizon too long for the period inflates every one."""
+    budget = BUDGET_SHARE * cfg.control.period_s * 1e3
     need = len(warmup_path_message())
     if cfg.zenoh.path_max_bytes < need:
-        return (f"zenoh.path_max_bytes = {cfg.zenoh.path_max_bytes}: below the warm-up path's {need} bytes "
-                f"(100 points, 50 m); a planner's path would be refused as too_large")
-    m = measure_cycle(cfg)
-    budget = BUDGET_SHARE * cfg.control.period_s * 1e3
-    if m["p99_ms"] > budget:
-        return (f"mpc.prediction_horizon = {cfg.mpc.prediction_horizon}, control.period_s = {cfg.control.period_s:g}: "
-                f"the control step's measured p99 is {m['p99_ms']:.2f} ms, above {BUDGET_SHARE:.0%} of the period "
-                f"({budget:.2f} ms); shorten the horizon or lengthen the step")
-    return None
+        return Runnability(f"zenoh.path_max_bytes = {cfg.zenoh.path_max_bytes}: below the warm-up path's {need} "
+                           f"bytes (100 points, 50 m); a planner's path would be refused as too_large", None, budget)
+    best = None
+    for _ in range(MEASUREMENTS):
+        m = measure_cycle(cfg)
+        if best is None or m["p99_ms"] < best["p99_ms"]:
+            best = m
+        if best["p99_ms"] <= budget:
+            return Runnability(None, best, budget)
+    return Runnability(f"mpc.prediction_horizon = {cfg.mpc.prediction_horizon}, control.period_s = "
+                       f"{cfg.control.period_s:g}: the control step's measured p99 is {best['p99_ms']:.2f} ms "
+                       f"(best of {MEASUREMENTS}), above {BUDGET_SHARE:.0%} of the period ({budget:.2f} ms); "
+                       f"shorten the horizon or lengthen the step", best, budget)

@@ -5,6 +5,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pathtrackd.daemon.cli import main
@@ -208,16 +209,43 @@ def test_a_path_limit_below_the_warm_up_path_is_refused_by_check_config(tmp_path
 
 
 def test_a_cycle_over_half_the_period_is_refused_by_measurement(tmp_path):
-    from pathtrackd.daemon.warmup import measure_cycle, runnable_problem
+    from pathtrackd.daemon.warmup import check_runnable, measure_cycle
     # 100 steps solved every 2 ms: the control step costs > 1 ms CPU on any machine we know
     slow = config_from_dict({"mpc": {"prediction_horizon": 100, "control_horizon": 100},
                              "control": {"period_s": 0.002}}, environ={})
-    problem = runnable_problem(slow)
-    assert problem is not None and problem.startswith("mpc.prediction_horizon = 100, control.period_s = 0.002")
-    assert runnable_problem(config_from_dict({}, environ={})) is None
+    found = check_runnable(slow)
+    assert found.problem is not None and found.problem.startswith("mpc.prediction_horizon = 100, control.period_s = 0.002")
+    assert found.cycle["p99_ms"] > found.budget_ms == 1.0
+    assert check_runnable(config_from_dict({}, environ={})).problem is None
     fast, big = measure_cycle(config_from_dict({}, environ={})), measure_cycle(slow)
     assert big["p50_ms"] > 1.5 * fast["p50_ms"]          # the measurement sees the horizon's cost
     f = tmp_path / "slow.toml"
     f.write_text("[mpc]\nprediction_horizon = 100\ncontrol_horizon = 100\n[control]\nperiod_s = 0.002\n")
     out = cli("check-config", str(f), env={})
     assert out.returncode == 2 and "measured p99" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_a_busy_thread_beside_the_measurement_does_not_refuse_the_shipped_config():
+    """The measurement is the control step's own CPU time: a second thread of the process
+    burning a core (numpy releases the GIL) is not counted. With the process's CPU time it was:
+    the default config's p99 rose from 0.8 to 4.8 ms, and under a heavy second job the shipped
+    config was refused (p99 5.02 > 5.00 ms)."""
+    import threading
+    from pathtrackd.daemon.warmup import check_runnable, measure_cycle
+    cfg = config_from_dict({}, environ={})
+    stop = threading.Event()
+
+    def burn():
+        a = np.random.default_rng(0).random((300, 300))
+        while not stop.is_set():
+            a @ a
+    hog = threading.Thread(target=burn, daemon=True)
+    hog.start()
+    try:
+        m = measure_cycle(cfg)
+        found = check_runnable(cfg)
+    finally:
+        stop.set()
+        hog.join()
+    assert found.problem is None
+    assert m["p99_ms"] < 0.6 * found.budget_ms, m

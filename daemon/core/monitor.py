@@ -36,7 +36,8 @@ HANDBACK = ("divergence", "actuator_unresponsive")    # the wheel goes back to t
 
 
 class LoopMonitor:
-    """``update`` once per cycle in control; ``reason`` the first finding (None: all well)."""
+    """``update`` once per cycle in control; ``reason`` the first finding (None: all well). With
+    ``cfg.enabled`` False it judges nothing: ``update`` and ``predict`` do nothing."""
 
     def __init__(self, cfg: MonitorParams, period_s: float, max_rate_radps: float):
         self.cfg = cfg
@@ -84,7 +85,7 @@ class LoopMonitor:
 
     def predict(self, ahead_cycles: int, lateral_error_m: float) -> None:
         """This cycle's model predicts ``lateral_error_m`` ``ahead_cycles`` cycles from now."""
-        if ahead_cycles > 0:
+        if ahead_cycles > 0 and self.cfg.enabled:
             self._predicted.append((self.cycle + ahead_cycles, lateral_error_m))
 
     def update(self, lateral_error_m: float, command_rad: float, measured_rad: float,
@@ -94,6 +95,8 @@ class LoopMonitor:
         ``inputs_fresh`` False (DEGRADED on stale inputs: the last good values stand in) nothing
         is judged, and the windows start again: a stale angle is still by definition."""
         c = self.cfg
+        if not c.enabled:
+            return None
         self.cycle += 1
         if not inputs_fresh:
             self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear(), self._predicted.clear()

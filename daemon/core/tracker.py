@@ -86,9 +86,9 @@ class PathTracker:
         self.model_based = cfg.control.controller != "stanley"      # the geometric law: no prediction, no propagation
         # the runtime monitor, and the geometric law it falls back to (daemon/core/monitor.py)
         self.monitor = LoopMonitor(cfg.monitor, self.period_s, cfg.steering.max_steering_wheel_rate_radps)
-        mc = cfg.monitor
-        self.fallback_law = StanleyController(replace(cfg.geometric, yaw_rate_damping_s=mc.fallback_yaw_rate_damping_s,
-                                                      preview_s=mc.fallback_preview_s), vehicle_params, self.period_s)
+        self.fallback_law = StanleyController(
+            replace(cfg.geometric, yaw_rate_damping_s=cfg.monitor.fallback_yaw_rate_damping_s,
+                    preview_s=cfg.monitor.fallback_preview_s), vehicle_params, self.period_s)
         self._fallback_du_max = cfg.monitor.fallback_max_steering_wheel_rate_radps / v.steering_ratio * self.period_s
         self._model_key: tuple | None = None            # (mass, weights, K_us, J) of the cached model
         self._model_params = self.params
@@ -225,7 +225,7 @@ class PathTracker:
     def on_fallback_law(self) -> bool:
         """True while the monitor has the geometric law steer in place of the MPC or LQR (until
         the next :meth:`engage`)."""
-        return self.cfg.monitor.enabled and self.monitor.fallback and self.model_based
+        return self.monitor.fallback and self.model_based
 
     def _tell_monitor_the_prediction(self, step_s: float, delay_ticks: int) -> None:
         """The e_d the MPC's plan predicts ``monitor.prediction_ahead_s`` ahead, to the monitor."""
@@ -296,7 +296,7 @@ class PathTracker:
             res = self.fallback_law.solve(xi, model, ahead, Bounds(-bound, bound, self._fallback_du_max))
         else:
             res = self.controller.solve(xi, model, ahead, Bounds(-bound, bound, self.du_max_rad), step_curvature)
-            if res.ok and self.cfg.monitor.enabled and isinstance(self.controller, MpcController):
+            if res.ok and self.monitor.cfg.enabled and isinstance(self.controller, MpcController):
                 self._tell_monitor_the_prediction(model.prediction_step_s, d)
         fallback = not res.ok
         if fallback:                       # hold the previous decision (Autoware)
@@ -319,8 +319,7 @@ class PathTracker:
         self.sw_prev_rad = sw
         if self.delay_steps and self.model_based:
             self._pending.append(u)              # on the fallback law too: the MPC resumes with them
-        if self.cfg.monitor.enabled:
-            self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad, state.speed_mps, inputs_fresh)
+        self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad, state.speed_mps, inputs_fresh)
 
         diag = Diagnostics(
             lateral_error=err.lateral_error_m,
