@@ -153,6 +153,10 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         return _robustness(args, base)
     if args.scenario == "road":
         return _road(args)
+    if args.scenario == "estimators":
+        return _estimators(args)
+    if args.plant_model == "both":
+        raise ConfigError(f"--plant-model both: only for 'sim estimators' (not '{args.scenario}')")
     if args.scenario == "all":
         from pathtrackd.sim.report import markdown_table, run_all
         results = run_all(args.plot, seed=args.seed, progress=not args.json)
@@ -170,7 +174,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                       outlier_probability=args.outliers, plant_file=args.plant, plant_scale=scale,
                       sensors=args.sensors, record=args.record, plant_model=args.plant_model,
                       geometry=args.geometry or "points", constant_speed=args.scenario in ("step", "step0.5", "highway"),
-                      grade_pct=args.grade)
+                      grade_pct=args.grade, accel_mps2=args.accel)
     try:
         result = run(opts, base)
     except FileExistsError as err:
@@ -208,6 +212,28 @@ def _road(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         sys.stdout.write(markdown(rows))
+    return 0
+
+
+def _estimators(args: argparse.Namespace) -> int:
+    """``sim estimators``: the estimator matrix (issue 22) on ``--plant-model`` (own, mb) or both."""
+    from pathtrackd.sim import estimator_matrix as em
+    models = ("own", "mb") if args.plant_model == "both" else (args.plant_model,)
+    cell_list = [c for m in models for c in em.cells(m, accels=(0.8,) if args.quick else em.ACCELS_MPS2,
+                                                       loads=(1000.0,) if args.quick else em.LOADS_KG)]
+    rows = em.run_cells(cell_list, workers=args.workers, progress=not args.json)
+    summary = em.summarize(rows)
+    if args.plot:
+        from pathlib import Path
+        out = Path(args.plot)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "estimators.md").write_text(em.markdown_table(summary))
+        (out / "estimators.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
+    if args.json:
+        json.dump({"summary": summary, "runs": rows}, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write(em.markdown_table(summary))
     return 0
 
 
@@ -396,11 +422,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sim", help="closed-loop simulation of the paper's experiments; 'robustness' runs the matrix "
                                    "of plants that are not the config")
-    p.add_argument("scenario", choices=["mass", "dlc", "roundabout", "straight", "winding", "highway", "step",
-                                        "step0.5", "all", "robustness", "road"],
+    p.add_argument("scenario", choices=["mass", "drive", "dlc", "roundabout", "straight", "winding", "highway",
+                                        "step", "step0.5", "all", "robustness", "road", "estimators"],
                    help="one experiment (step, step0.5: the planned path steps 1.0 / 0.5 m sideways and back; "
                         "highway: a 3.5 m lane change at 80 km/h); all: the paper's table; robustness: the matrix; "
-                        "road: the robustness issue's cases on both plants against the geometric baseline")
+                        "road: the robustness issue's cases on both plants against the geometric baseline; drive: "
+                        "ordinary driving (pulls at --accel with coasts and cruises); estimators: the estimator "
+                        "matrix (road load x grade x payload x acceleration; --plant-model both for both plants)")
     p.add_argument("--vehicle", metavar="FILE", help="controller's vehicle TOML (default: built-in EV18)")
     p.add_argument("--plant", metavar="FILE", help="the plant's vehicle TOML (default: the controller's)")
     p.add_argument("--plant-scale", metavar="NAME=FACTOR,...",
@@ -409,13 +437,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensors", choices=["rtk", "field"], default=None,
                    help="sensor profile: rtk (smooth, default) or field (cm/mrad white INS noise, position jumps; "
                         "the robustness matrix's)")
-    p.add_argument("--quick", action="store_true", help="robustness: a fast subset (4 plants, +1000 kg, one seed)")
+    p.add_argument("--quick", action="store_true", help="robustness: a fast subset (4 plants, +1000 kg, one seed); "
+                                                             "estimators: 0.8 m/s^2 and +1000 kg only")
     p.add_argument("--workers", type=_number(int, 1, 64), default=2, metavar="N",
                    help="robustness: parallel runs (default 2)")
     p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc", "stanley"], default="mffrls-mpc",
                    help="mffrls-mpc: the paper's (MPC on the estimated mass, default); mpc: nominal mass; lqr")
-    p.add_argument("--estimator", choices=["mffrls", "rls"], default="mffrls",
-                   help="mass estimator: mffrls (forgetting + Huber, default) or plain rls (the paper's baseline)")
+    p.add_argument("--estimator", choices=["joint", "mffrls", "rls"], default="joint",
+                   help="mass estimator: joint (mass and road load, the daemon's default), mffrls (the paper's: "
+                        "forgetting + Huber, the config's road load) or plain rls (the paper's baseline)")
     p.add_argument("--load", type=_number(float, 0.0, 5000.0, what=" kg"), metavar="KG",
                    help="payload, 0..5000 kg (default per scenario)")
     p.add_argument("--mu", type=_number(float, 0.0, 1.2, low_open=True), help="road friction coefficient, (0, 1.2] "
@@ -428,8 +458,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shape", choices=["iso", "falcone"], default="iso", help="dlc reference path")
     p.add_argument("--grade", type=_number(float, -15.0, 15.0, what=" %"), default=0.0, metavar="PERCENT",
                    help="the road's grade, -15..15 %% (uphill positive; the INS pitch reports it; default 0)")
-    p.add_argument("--plant-model", choices=["own", "mb"], default="own",
-                   help="the plant: own (sim/plant.py, default) or mb (the CommonRoad multi-body model, the sim extra)")
+    p.add_argument("--accel", type=_number(float, 0.1, 5.0, what=" m/s^2"), default=None, metavar="MPS2",
+                   help="drive: the pulls' acceleration, 0.1..5 m/s^2 (default 0.8)")
+    p.add_argument("--plant-model", choices=["own", "mb", "both"], default="own",
+                   help="the plant: own (sim/plant.py, default) or mb (the CommonRoad multi-body model, the sim "
+                        "extra); both: estimators only")
     p.add_argument("--geometry", choices=["points", "exact"], default=None,
                    help="the path's heading and curvature: derived from its points (default; road: exact) or "
                         "published exactly per point, as a planner does")

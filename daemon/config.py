@@ -166,10 +166,37 @@ class MpcConfig(_Section):
 class EstimatorConfig(_Section):
     """Online mass estimation (paper 3.1) with the gating the paper leaves out."""
 
-    method: Literal["mffrls", "rls"] = Field(
-        "mffrls", description="'mffrls' = forgetting + Huber M-estimation; 'rls' = plain RLS baseline")
+    method: Literal["joint", "mffrls", "rls"] = Field(
+        "joint", description="'joint' = mass and road load together (beyond the paper: issue 22; Huber weights); "
+                              "'mffrls' = forgetting + Huber M-estimation (the paper's; the road load is the "
+                              "config's); 'rls' = plain RLS baseline")
     forgetting_factor: float = Field(
         0.998, gt=0.5, le=1.0, description="lambda per 10 ms sample (-); 0.998 = 5 s memory = 0.98 per 100 ms")
+    joint_forgetting_factor: float = Field(
+        0.9998, gt=0.5, le=1.0, description="'joint': lambda per accepted 10 ms sample (-), mass and road load alike; "
+                                             "0.9998 = 50 s memory (the samples that separate the two are rare)")
+    road_load_initial_std_n: float = Field(
+        400.0, gt=0, le=1e5, description="'joint': prior std of the road load beyond the config's m g f (N; "
+                                         "f x2 on a 3.5 t van is 343 N)")
+    road_load_confident_std_n: float = Field(
+        60.0, gt=0, le=1e5, description="'joint': the road load is reported confident below this std (N)")
+    road_load_range_n: float = Field(
+        3000.0, gt=0, le=1e5, description="'joint': the learned extra road load is clamped to +- this (N; a 9 % "
+                                          "grade on 3.5 t)")
+    road_load_prefilter_hz: float = Field(
+        2.0, gt=0, le=50, description="'joint': cut-off of the common low-pass on the regression's y and phi (Hz): "
+                                      "the accelerometer's noise in phi would bias the mass low")
+    road_load_group_mps2: float = Field(
+        0.1, gt=0, le=5, description="'joint': a 0.5 s block of samples joins the group whose mean phi (m/s^2) is "
+                                     "nearest its own within this, or starts one; the regression runs over the "
+                                     "groups' means (20 x a block mean's noise, field sensors)")
+    road_load_max_jerk_mps3: float = Field(
+        1.0, gt=0, le=100, description="'joint': no sample while the filtered phi moves faster than this (m/s^3, over "
+                                       "0.1 s): in a transient the drive force and the acceleration part (wheel and "
+                                       "tyre dynamics, the filters' own lag)")
+    road_load_min_group_s: float = Field(
+        0.3, gt=0, le=10, description="'joint': a block cut short by a gap or a transient counts if it holds this "
+                                      "many seconds of samples")
     huber_threshold_n: float = Field(150.0, gt=0, le=1e5, description="h, Huber residual threshold")
     initial_variance_kg2: float = Field(250000.0, gt=0, le=1e8, description="prior variance of the mass")
     residual_std_n: float = Field(300.0, gt=0, le=1e5, description="assumed std of the force residual")

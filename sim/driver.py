@@ -36,6 +36,46 @@ class SpeedProfile:
             return self.target_mps - a * phase, -a
         return self.low_mps + a * (phase - span), a
 
+    def coasting(self, t: float) -> bool:
+        """True while the driver lifts off (no torque, no brake); never on a ramp."""
+        return False
+
+
+@dataclass
+class DriveCycle:
+    """Ordinary driving: from ``start_mps``, ``phases`` of (duration s, acceleration m/s^2, or
+    None to coast: torque 0, no brake, the speed whatever the road load leaves). A phase after
+    a coast continues from the speed the coast left (the driver offsets the reference)."""
+
+    start_mps: float
+    phases: tuple
+
+    @property
+    def target_mps(self) -> float:
+        """The highest reference speed (coasting counted as holding)."""
+        v, top = self.start_mps, self.start_mps
+        for duration, a in self.phases:
+            v += (a or 0.0) * duration
+            top = max(top, v)
+        return top
+
+    def _phase(self, t: float):
+        t0, v = 0.0, self.start_mps
+        for duration, a in self.phases:
+            if t < t0 + duration:
+                return t0, v, a
+            t0, v = t0 + duration, v + (a or 0.0) * duration
+        return t0, v, 0.0                            # after the last phase: hold
+
+    def at(self, t: float) -> tuple[float, float]:
+        t0, v, a = self._phase(t)
+        if a is None:
+            return v, 0.0
+        return v + a * (t - t0), a
+
+    def coasting(self, t: float) -> bool:
+        return self._phase(t)[2] is None
+
 
 class SpeedDriver:
     def __init__(self, params, profile: SpeedProfile, kp: float = 1.0, ki: float = 0.3):
@@ -43,12 +83,16 @@ class SpeedDriver:
         self.profile = profile
         self.kp, self.ki = kp, ki
         self._integral = 0.0
+        self._offset = 0.0                 # m/s added to the reference: where the last coast left the speed
 
     def command(self, t: float, speed_mps: float, period_s: float) -> tuple[float, float, bool]:
         """(motor torque Nm, brake force N, brake active) for this period."""
         p = self.p
         v_ref, a_ref = self.profile.at(t)
-        err = v_ref - speed_mps
+        if self.profile.coasting(t):
+            self._offset = speed_mps - v_ref
+            return 0.0, 0.0, False
+        err = v_ref + self._offset - speed_mps
         self._integral = max(-6.0, min(6.0, self._integral + err * period_s))
         a_cmd = a_ref + self.kp * err + self.ki * self._integral
         resist = (0.5 * p.air_density * p.drag_area_m2 * speed_mps ** 2

@@ -132,6 +132,8 @@ class MultiBodyPlant:
         self.f, _ = _vehiclemodels()
         self.p = params
         self.mb = mb_parameters(params, vehicle, load_kg, mu, tyre_stiffness, setup.drive_axle)
+        mb = self.mb
+        self._wheel_inertia_share = (mb.m + 4.0 * mb.I_y_w / mb.R_w ** 2) / mb.m
         self.period_s = period_s
         s = state or PlantState()
         self.s = s
@@ -178,7 +180,11 @@ class MultiBodyPlant:
         resist = (0.5 * p.air_density * p.drag_area_m2 * vx * vx + (p.rolling_resistance * p.mass_kg * G
                   * math.cos(p.grade_rad) if vx > 0.05 else 0.0) + p.mass_kg * G * math.sin(p.grade_rad))
         brake = max(brake_force_n, 0.0) if vx > 0.05 else 0.0
-        accel = (drive - resist - brake) / (p.mass_kg + p.rot_mass_kg)
+        # the model turns its acceleration input into wheel torques m R_w u and spins up its own
+        # wheels (I_y_w) with them: its realised acceleration is u m / (m + J_w / R_w^2). So u is
+        # scaled for the total to be F / (m + m_rot), the wheels counted once (they were counted
+        # twice, in m_rot and in the model: +57 kg of apparent mass, +1.5 % on the estimator)
+        accel = (drive - resist - brake) / (p.mass_kg + p.rot_mass_kg) * self._wheel_inertia_share
         n = max(1, math.ceil(self.period_s / min(_MAX_SUBSTEP_S, 2.0 * max(vx, 0.5) / self._spin_rate)))
         h = self.period_s / n
         blend, max_step, max_angle = actuator.limits(h)

@@ -69,6 +69,7 @@ class Case:
     warm: bool = False           # dlc: the tyre learner restored from the mixed drive on this plant and load
     learned_tyres: tuple | None = None   # filled in by run_matrix from that drive
     plant_model: str = "own"     # sim.rig.PLANT_MODELS
+    estimator: str = "joint"     # the daemon's; the paper's mass run takes the paper's ("mffrls")
 
     @property
     def nominal(self) -> bool:
@@ -78,7 +79,8 @@ class Case:
         scenario = {"drift": "roundabout", "understeer": "winding"}.get(self.kind, self.kind)
         scale = ({"tyre_stiffness": self.front} if self.plant_model == "mb"
                  else {"front_stiffness": self.front, "rear_stiffness": self.rear})
-        return RunOptions(scenario, controller=self.controller, load_kg=self.load_kg, seed=self.seed,
+        return RunOptions(scenario, controller=self.controller, estimator=self.estimator, load_kg=self.load_kg,
+                          seed=self.seed,
                           speed_kmh=None if self.speed_mps is None else self.speed_mps * 3.6,
                           plant_scale=scale, plant_model=self.plant_model,
                           sensors=SENSORS, constant_speed=self.kind == "drift",
@@ -108,7 +110,8 @@ def _cases(controllers, plants, loads, speeds, nominal_seeds, estimators) -> lis
     if estimators:
         for f, r in plants:
             for load in loads:
-                out += [Case("mass", "mffrls-mpc", f, r, load), Case("drift", "mffrls-mpc", f, r, load),
+                out += [Case("mass", "mffrls-mpc", f, r, load, estimator="mffrls"),
+                        Case("drift", "mffrls-mpc", f, r, load),
                         Case("understeer", "mffrls-mpc", f, r, load)]
     return out
 

@@ -28,7 +28,7 @@ MASS_TOLERANCE = 0.02          # mass_converged_s: first time after which the er
 class RunOptions:
     scenario: str
     controller: str = "mffrls-mpc"
-    estimator: str = "mffrls"
+    estimator: str = "joint"           # the daemon's default; "mffrls" is the paper's
     load_kg: float | None = None
     mu: float | None = None
     speed_kmh: float | None = None
@@ -46,6 +46,7 @@ class RunOptions:
     geometry: str = "points"           # sim.scenarios.PATH_GEOMETRY: path heading/curvature derived, or published exactly
     input_age_ticks: int = 0           # the controller sees the sensors this many periods late (the bus's phase)
     grade_pct: float = 0.0             # the road's grade (%, uphill positive; the INS pitch reports it)
+    accel_mps2: float | None = None    # the drive cycle's pulls (scenario "drive"; None: its default)
     record: str | None = None          # FILE.mcap: the run in the recorder's layout, truth included
     learned_tyres: tuple | None = None  # (K_us, its variance, J, its variance) restored before the run, as the
     #                                    daemon restores its state file (RunResult.learned_tyres of an earlier drive)
@@ -67,6 +68,34 @@ def _config(base: Config, opts: RunOptions) -> Config:
     for section, values in opts.overrides.items():
         data.setdefault(section, {}).update(values)
     return config_from_dict(data, environ={})
+
+
+def estimator_metrics(sc: Scenario, tr: dict, est, true_mass: float, true_road_load_n: float,
+                      period_s: float) -> dict:
+    """The estimator's figures: confidence, the road load (the estimate m g f + dF against the
+    plant's f m g, N), the excited time (s of updates) until the mass stays within 2 %, and
+    the drift over the scenario's unexcited tail (``notes['unexcited_from_s']``, % of the true mass)."""
+    t, mass = tr["t"], tr["mass"]
+    converged = mass_converged_time(t, mass, true_mass)
+    excited_s = None
+    if converged is not None:
+        k = min(int(round(converged / period_s)), t.size - 1)
+        excited_s = float(tr["mass_updates"][k] * period_s)
+    drift = None
+    if "unexcited_from_s" in sc.notes:
+        tail = mass[t >= sc.notes["unexcited_from_s"]]
+        drift = float(100.0 * np.abs(tail - tail[0]).max() / true_mass)
+    return {
+        "mass_confident": bool(est.confident),
+        "mass_std_kg": float(math.sqrt(est.variance_kg2)),
+        "mass_excited_to_2pct_s": excited_s,
+        "mass_unexcited_drift_pct": drift,
+        "road_load_true_n": float(true_road_load_n),
+        "road_load_n": float(est.road_load_n),
+        "road_load_std_n": float(math.sqrt(est.road_load_variance_n2)),
+        "road_load_confident": bool(est.road_load_confident),
+        "road_load_error_pct": float(100.0 * (est.road_load_n / true_road_load_n - 1.0)) if true_road_load_n else None,
+    }
 
 
 def mass_converged_time(t: np.ndarray, estimate: np.ndarray, true_mass: float) -> float | None:
@@ -160,7 +189,7 @@ def _record_step(recorder, k: int, t: float, meas, command: float, tracker, path
 def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     base = base or Config()
     cfg = _config(base, opts)
-    sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape, geometry=opts.geometry)
+    sc = make_scenario(opts.scenario, opts.speed_kmh, opts.shape, geometry=opts.geometry, accel_mps2=opts.accel_mps2)
     if opts.constant_speed:
         sc.profile.start_mps = sc.profile.target_mps
     period = cfg.control.period_s
@@ -176,7 +205,8 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     n = int(round(sc.duration_s / period))
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
                                    "ltr", "speed", "compute_s", "compensation", "limit", "mass_used",
-                                   "e_d_seen", "e_phi_seen", "k_us", "v_y", "k_us_learner", "k_us_learned")}
+                                   "e_d_seen", "e_phi_seen", "k_us", "v_y", "k_us_learner", "k_us_learned",
+                                   "mass_updates", "road_load")}
     recorder = _recorder(opts, cfg, rig, sc) if opts.record else None
     wall0 = time.perf_counter()
     fallbacks = 0
@@ -210,6 +240,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         tr["compensation"][k], tr["limit"][k] = diag.compensation, diag.front_wheel_angle_limit
         tr["mass_used"][k], tr["k_us"][k], tr["v_y"][k] = diag.mass_used, diag.understeer_gradient, s.vy
         tr["e_d_seen"][k], tr["e_phi_seen"][k] = diag.lateral_error, diag.heading_error
+        tr["mass_updates"][k], tr["road_load"][k] = tracker.estimator.updates, tracker.estimator.road_load_n
         tr["k_us_learner"][k], tr["k_us_learned"][k] = tracker.understeer.k_us, diag.understeer_source == "learned"
         if recorder is not None:
             _record_step(recorder, k, t, meas, cmd.steering_wheel_angle_rad, tracker, path, s, err, pp.mass_kg)
@@ -257,6 +288,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         # the road load the config does not know: the plant's rolling resistance less the file's
         # (at the true mass, level road; issue 22)
         "road_load_unknown_n": float((pp.rolling_resistance - cfg.vehicle.rolling_resistance) * true_mass * G),
+        **estimator_metrics(sc, tr, tracker.estimator, true_mass, pp.rolling_resistance * true_mass * G, period),
         "solver_fallbacks": int(fallbacks),
         "compute_time_p99_ms": float(np.percentile(tr["compute_s"], 99) * 1e3),
         "sim_time_s": float(n * period),

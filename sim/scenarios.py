@@ -9,7 +9,7 @@ import numpy as np
 
 from pathtrackd.daemon.core.path import ReferencePath
 
-from .driver import SpeedProfile
+from .driver import DriveCycle, SpeedProfile
 
 KMH = 1.0 / 3.6
 
@@ -105,6 +105,20 @@ def mass_scenario(speed_kmh: float | None = None) -> Scenario:
     x = np.arange(0.0, 12000.0, 4.0)            # 12 km: long enough for a 10-minute soak drive
     target = (speed_kmh * KMH) if speed_kmh else 24.0
     return Scenario("mass", ReferencePath(x, np.zeros_like(x)), SpeedProfile(3.0, target, 3.0, low_mps=8.0), 20.0)
+
+
+def drive_scenario(accel_mps2: float = 0.8) -> Scenario:
+    """Ordinary driving on a straight road (issue 22's estimator matrix): 2 s of cruise at
+    5 m/s, then three pulls at ``accel_mps2`` of 4.8 m/s each (6 s at 0.8 m/s^2, 1.6 s at 3),
+    a 3 s coast after the first two and 2 s of cruise before the next pull, then 10 s of
+    cruise (nothing excites the mass: it must not drift). The plant has one gear, so the
+    gear changes of a van are left out; the coasts stand for the lifts of the throttle."""
+    pull = (4.8 / accel_mps2, accel_mps2)
+    phases = ((2.0, 0.0), pull, (3.0, None), (2.0, 0.0), pull, (3.0, None), (2.0, 0.0), pull, (10.0, 0.0))
+    duration = sum(d for d, _ in phases)
+    x = np.arange(0.0, 12000.0, 4.0)
+    return Scenario("drive", ReferencePath(x, np.zeros_like(x)), DriveCycle(5.0, phases), duration,
+                    notes={"accel_mps2": accel_mps2, "unexcited_from_s": duration - 10.0})
 
 
 def dlc_scenario(speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18,
@@ -204,19 +218,21 @@ def step_scenario(speed_kmh: float | None = None, offset_m: float = 1.0, exact: 
                     path_updates=((STEP_AT_S, shifted), (STEP_AT_S + STEP_HOLD_S, path)))
 
 
-SCENARIOS = ("mass", "dlc", "roundabout", "straight", "winding", "highway", "step", "step0.5")
+SCENARIOS = ("mass", "drive", "dlc", "roundabout", "straight", "winding", "highway", "step", "step0.5")
 PATH_GEOMETRY = ("points", "exact")     # the path's heading and curvature derived from its points, or published
 
 
 def make_scenario(name: str, speed_kmh: float | None = None, shape: str = "iso", vehicle_width_m: float = 2.18,
-                  geometry: str = "points"):
-    """Scenario ``name`` of :data:`SCENARIOS`; ``geometry`` (:data:`PATH_GEOMETRY`): ``exact``
+                  geometry: str = "points", accel_mps2: float | None = None):
+    """Scenario ``name`` of :data:`SCENARIOS` (``accel_mps2``: the ``drive`` cycle's pulls); ``geometry`` (:data:`PATH_GEOMETRY`): ``exact``
     publishes each point's heading and curvature as a planner would."""
     if geometry not in PATH_GEOMETRY:
         raise ValueError(f"unknown path geometry '{geometry}' ({', '.join(PATH_GEOMETRY)})")
     exact = geometry == "exact"
     if name == "mass":
         return mass_scenario(speed_kmh)
+    if name == "drive":
+        return drive_scenario(accel_mps2 or 0.8)
     if name == "dlc":
         return dlc_scenario(speed_kmh, shape, vehicle_width_m, exact)
     if name == "roundabout":

@@ -35,10 +35,12 @@ def chassis(**kw) -> ChassisState:
 
 
 def longitudinal_drive(vehicle, mass_kg, seconds=20.0, seed=0, accel_noise=0.05, torque_noise_nm=5.0,
-                       outlier_fraction=0.0, gear=9.5, grade_pct=0.0, report_pitch=True):
-    """Samples of an accelerating drive (dV/dt = 1.5 + sin(0.5 t) m/s^2), on a road of
-    ``grade_pct`` (uphill positive: the accelerometer reads dV/dt + g sin(grade) and the INS
-    pitch -grade, nose down positive; ``report_pitch`` False reports 0).
+                       outlier_fraction=0.0, gear=9.5, grade_pct=0.0, report_pitch=True, rolling_resistance=None,
+                       accel=None):
+    """Samples of an accelerating drive (dV/dt = 1.5 + sin(0.5 t) m/s^2, or ``accel`` m/s^2
+    constant), on a road of ``grade_pct`` (uphill positive: the accelerometer reads dV/dt +
+    g sin(grade) and the INS pitch -grade, nose down positive; ``report_pitch`` False
+    reports 0) whose rolling resistance is ``rolling_resistance`` (None: the vehicle file's).
 
     The true plant includes rotating inertia; measurements carry Gaussian noise and,
     with ``outlier_fraction``, gross outliers (accelerometer spikes of 1..3 m/s^2 or
@@ -49,10 +51,11 @@ def longitudinal_drive(vehicle, mass_kg, seconds=20.0, seed=0, accel_noise=0.05,
     r = v.wheel_radius_m
     m_rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * gear * gear) / r ** 2
     grade = math.atan(grade_pct / 100.0)
+    f = v.rolling_resistance if rolling_resistance is None else rolling_resistance
     speed = 2.0
     for k in range(int(round(seconds / 0.01))):
-        a = 1.5 + math.sin(0.5 * k * 0.01)
-        force = (mass_kg * (a + G * v.rolling_resistance * math.cos(grade) + G * math.sin(grade)) + m_rot * a
+        a = 1.5 + math.sin(0.5 * k * 0.01) if accel is None else accel
+        force = (mass_kg * (a + G * f * math.cos(grade) + G * math.sin(grade)) + m_rot * a
                  + 0.5 * v.drag_coefficient * v.frontal_area_m2 * v.air_density_kgpm3 * speed ** 2)
         torque = force * r / (gear * v.driveline_efficiency)
         a_meas = a + G * math.sin(grade) + rng.normal(0.0, accel_noise)

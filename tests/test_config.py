@@ -68,7 +68,7 @@ def test_env_overrides_apply_and_are_validated():
     ({"vehicel": {}}, "vehicel: unknown key"),
     ({"mpc": {"prediction_horizon": 10, "control_horizon": 20}}, "mpc: control_horizon must not exceed"),
     ({"vehicle": {"mass_min_kg": 5000.0}}, "vehicle: mass_min_kg must be below mass_max_kg"),
-    ({"estimator": {"method": "kalman"}}, "estimator.method: Input should be 'mffrls' or 'rls'"),
+    ({"estimator": {"method": "kalman"}}, "estimator.method: Input should be 'joint', 'mffrls' or 'rls'"),
     ({"vehicle": {"steering_ratio": "22"}}, None),       # strings that are numbers are accepted by pydantic
 ])
 def test_bad_values_name_the_key(data, message):

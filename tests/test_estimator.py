@@ -125,7 +125,8 @@ def test_one_sample_moves_the_estimate_by_at_most_max_step():
 def test_confidence_and_the_mass_the_tracker_uses():
     from pathtrackd.daemon.config import config_from_dict
     from pathtrackd.daemon.core.tracker import PathTracker
-    t = PathTracker(tracker_params(config_from_dict({}, environ={})))
+    # the paper's estimator: the drive below is not one that separates mass and road load
+    t = PathTracker(tracker_params(config_from_dict({"estimator": {"method": "mffrls"}}, environ={})))
     assert not t.estimator.confident and t.mass_used_kg == t.cfg.control.nominal_mass_kg
     for s in longitudinal_drive(VEH, 4030.0, seconds=0.15):
         t.observe(s)
@@ -136,7 +137,8 @@ def test_confidence_and_the_mass_the_tracker_uses():
     assert t.estimator.confident and t.mass_from_estimate
     assert t.mass_used_kg == t.estimator.mass_kg == pytest.approx(4030.0, rel=0.02)
     # the baselines keep the nominal mass whatever the estimate
-    mpc = PathTracker(tracker_params(config_from_dict({"control": {"controller": "mpc"}}, environ={})))
+    mpc = PathTracker(tracker_params(config_from_dict({"control": {"controller": "mpc"},
+                                                       "estimator": {"method": "mffrls"}}, environ={})))
     for s in longitudinal_drive(VEH, 4030.0, seconds=3.0):
         mpc.observe(s)
     assert mpc.estimator.confident and mpc.mass_used_kg == mpc.cfg.control.nominal_mass_kg
@@ -159,3 +161,81 @@ def test_the_grade_from_the_ins_pitch_leaves_the_mass_alone(grade_pct):
     without = error(grade_pct=grade_pct, report_pitch=False)
     assert abs(with_pitch - level) < 0.001                        # 0.1 % (the target: 0.3 %): no trace of it
     assert abs(without - level) > 0.002                           # it did before: about m_rot g 0.04 / force
+
+
+# --- mass and road load together (method "joint", issue 22) -------------------------------
+
+def joint(**overrides):
+    from pathtrackd.daemon.core.estimator import make_mass_estimator
+    return make_mass_estimator(VEH, core("estimator", method="joint", **overrides), PRIOR)
+
+
+def feed(est, samples):
+    return np.array([(est.update(s), est.mass_kg)[1] for s in samples])
+
+
+def road_load(mass_kg, rolling):
+    return mass_kg * 9.80665 * rolling
+
+
+@pytest.mark.parametrize("factor", [0.5, 2.0])
+@pytest.mark.parametrize("load", [0.0, 1000.0])
+def test_joint_finds_the_mass_under_a_road_load_the_config_does_not_know(factor, load):
+    """The truth's rolling resistance is the file's x0.5 or x2 (tests/helpers.py writes the
+    drive out by hand). The paper's estimator takes the file's and is off by the unknown road
+    load over phi; the joint one finds the mass within 1 % and the road load within 20 % (the
+    issue's target; 12-14 % here at x0.5, where it is 150-200 N)."""
+    f = VEH.rolling_resistance * factor
+    mass = PRIOR + load
+    est = joint()
+    trace = feed(est, longitudinal_drive(VEH, mass, seconds=30.0, seed=2, rolling_resistance=f))
+    assert abs(trace[-1] / mass - 1.0) < 0.01
+    assert est.road_load_n == pytest.approx(road_load(mass, f), rel=0.20) and est.road_load_confident
+    assert est.confident
+    paper = MassEstimator(VEH, core("estimator", method="mffrls"), PRIOR)
+    feed(paper, longitudinal_drive(VEH, mass, seconds=30.0, seed=2, rolling_resistance=f))
+    assert abs(paper.mass_kg / mass - 1.0) > 0.02          # twice the joint bound, at 1.5-2.5 m/s^2
+
+
+def test_joint_at_one_acceleration_keeps_the_prior_line_and_says_it_does_not_know():
+    """A constant 1.5 m/s^2 pull pins only m phi + dF: the mass's marginal variance tends to
+    the prior's conditioned on that line, Pm Pf / (Pm phi^2 + Pf) (hand-derived), far from
+    confident, and the estimate stays near the prior (the truth here) instead of sliding down
+    the line on the accelerometer's noise (fed sample by sample it ran 8 % low in 6 s)."""
+    cfg = core("estimator", method="joint")
+    est = joint()
+    phi = 1.5 + 9.80665 * VEH.rolling_resistance
+    trace = feed(est, longitudinal_drive(VEH, PRIOR, seconds=20.0, seed=4, accel=1.5, accel_noise=0.05))
+    pm, pf = cfg.initial_variance_kg2, cfg.road_load_initial_std_n ** 2
+    assert est.variance_kg2 == pytest.approx(pm * pf / (pm * phi ** 2 + pf), rel=0.05)
+    assert not est.confident
+    assert np.abs(trace / PRIOR - 1.0).max() < 0.02 and abs(trace[-1] / PRIOR - 1.0) < 0.005
+
+
+def test_joint_with_gross_outliers_stays_within_two_percent():
+    f = 2.0 * VEH.rolling_resistance
+    worst = 0.0
+    for seed in range(3):
+        est = joint()
+        trace = feed(est, longitudinal_drive(VEH, 4030.0, seconds=30.0, seed=seed, outlier_fraction=0.05,
+                                             rolling_resistance=f))
+        worst = max(worst, np.abs(trace[2000:] / 4030.0 - 1.0).max())
+    assert worst < 0.02
+
+
+def test_joint_restore_reset_and_the_gate():
+    est = joint()
+    feed(est, longitudinal_drive(VEH, 4030.0, seconds=30.0, rolling_resistance=0.02))
+    assert est.road_load_extra_n > 100.0
+    est.restore(4000.0, 0.0)                   # the state file: the mass with its floor, the road load from its prior
+    assert est.mass_kg == 4000.0 and est.variance_kg2 == pytest.approx(core("estimator").restore_variance_kg2)
+    assert est.road_load_extra_n == 0.0 and not est.road_load_confident
+    est.reset()
+    assert est.mass_kg == PRIOR and est.variance_kg2 == pytest.approx(core("estimator").initial_variance_kg2)
+    braking = chassis(speed_mps=10.0, long_accel_mps2=-3.0, motor_torque_nm=0.0, brake_active=True)
+    coasting = chassis(speed_mps=10.0, long_accel_mps2=-0.3, motor_torque_nm=0.0)
+    assert not est.excited(braking) and est.excited(coasting)      # a coast informs the road load, a brake does not
+    before = est.updates
+    for _ in range(500):
+        assert not est.update(chassis(speed_mps=10.0, long_accel_mps2=float("nan"), motor_torque_nm=100.0))
+    assert est.updates == before and est.mass_kg == PRIOR

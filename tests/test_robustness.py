@@ -19,7 +19,7 @@ def rows():
                      nominal_seeds=1, estimators=False)
     cases = [c for c in cases if c.kind == "straight"]
     cases += [rb.Case("understeer", "mffrls-mpc", f, r, 0.0) for f, r in ((1.2, 0.7), (0.6, 1.4))]
-    cases += [rb.Case("drift", "mffrls-mpc", 1.0, 1.0, 1000.0), rb.Case("mass", "mffrls-mpc", 1.0, 1.0, 1000.0)]
+    cases += [rb.Case("drift", "mffrls-mpc", 1.0, 1.0, 1000.0), rb.Case("mass", "mffrls-mpc", 1.0, 1.0, 1000.0, estimator="mffrls")]
     return rb.run_matrix(cases, workers=2)
 
 

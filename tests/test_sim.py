@@ -206,24 +206,50 @@ def test_tracking_metrics_judge_only_the_metric_window():
 def test_a_graded_road_reaches_the_plant_and_the_ins_and_leaves_the_mass_alone(plant_model):
     """Issue 22: --grade on both plants; the INS pitch reports it and the estimator takes the
     grade off the accelerometer for the rotating parts: the effect on the mass at +-4 % is
-    within the target's 0.3 % (measured: own 0.011 %, mb 0.18 %; ignoring the pitch 0.35 / 0.54 %)."""
+    within the target's 0.3 % for the paper's estimator on its mass run (measured: own 0.011 %,
+    mb 0.18 %; ignoring the pitch 0.35 / 0.54 %). For the daemon's (joint) on ordinary driving
+    the bound is 0.6 %: downhill the cruises need the brake and the pulls' phi is 0.4 m/s^2
+    lower, so the steps of phi that separate mass and road load are half the level road's
+    (measured own 0.10 %, mb 0.49 % at -4 %: over the target on mb)."""
     if plant_model == "mb":
         pytest.importorskip("vehiclemodels", reason="the multi-body plant is in the [sim] extra")
-    level = run(RunOptions("mass", plant_model=plant_model, sensors="field")).metrics["mass_error_pct"]
-    for grade in (4.0, -4.0):
-        res = run(RunOptions("mass", plant_model=plant_model, sensors="field", grade_pct=grade))
-        assert abs(res.metrics["mass_error_pct"] - level) <= 0.3, grade
+    for scenario, estimator in (("mass", "mffrls"), ("drive", "joint")):
+        level = run(RunOptions(scenario, estimator=estimator, plant_model=plant_model,
+                               sensors="field")).metrics["mass_error_pct"]
+        for grade in (4.0, -4.0):
+            res = run(RunOptions(scenario, estimator=estimator, plant_model=plant_model, sensors="field",
+                                 grade_pct=grade))
+            bound = 0.3 if estimator == "mffrls" else 0.6
+            assert abs(res.metrics["mass_error_pct"] - level) <= bound, (scenario, grade)
     rig = runner.rig_for(RunOptions("mass", grade_pct=4.0), runner.Config(), res.scenario)
     assert rig.measure().pitch_rad == pytest.approx(-math.atan(0.04), abs=1e-4)      # nose up uphill
 
 
 def test_the_plant_road_load_scales_are_the_truths_not_the_configs():
     """rolling_resistance x2: a road load the config does not know (297 N at 3030 + 1000 kg);
-    today's estimator takes it for mass (issue 22: +3 %), which is what the scale is for."""
-    base = run(RunOptions("mass", sensors="field")).metrics
-    m = run(RunOptions("mass", sensors="field", plant_scale={"rolling_resistance": 2.0})).metrics
+    the paper's estimator takes it for mass (issue 22: +3 %), which is what the scale is for."""
+    base = run(RunOptions("mass", estimator="mffrls", sensors="field")).metrics
+    m = run(RunOptions("mass", estimator="mffrls", sensors="field", plant_scale={"rolling_resistance": 2.0})).metrics
     assert base["road_load_unknown_n"] == 0.0
     assert m["road_load_unknown_n"] == pytest.approx(Config().vehicle.rolling_resistance * m["mass_true_kg"] * 9.80665)
     assert m["mass_error_pct"] > base["mass_error_pct"] + 1.5
-    drag = run(RunOptions("mass", sensors="field", plant_scale={"drag": 2.0})).metrics
+    drag = run(RunOptions("mass", estimator="mffrls", sensors="field", plant_scale={"drag": 2.0})).metrics
     assert drag["mass_error_pct"] != base["mass_error_pct"]
+
+
+@pytest.mark.parametrize("plant_model", ["own", "mb"])
+def test_ordinary_driving_finds_the_mass_and_the_road_load_nobody_wrote_down(plant_model):
+    """Issue 22 on both plants: pulls at 0.8 m/s^2 with coasts and cruises between, the road's
+    rolling resistance twice the file's, uphill 4 %, +1000 kg. The daemon's estimator (joint)
+    ends within 1 % and confident, with the road load within 20 % of the plant's; the paper's,
+    which takes the file's road load, is off by the unknown 395 N over phi (~10 %)."""
+    if plant_model == "mb":
+        pytest.importorskip("vehiclemodels", reason="the multi-body plant is in the [sim] extra")
+    opts = dict(scenario="drive", load_kg=1000.0, grade_pct=4.0, accel_mps2=0.8, plant_model=plant_model,
+                sensors="field", plant_scale={"rolling_resistance": 2.0}, seed=1)
+    m = run(RunOptions(estimator="joint", **opts)).metrics
+    assert abs(m["mass_error_pct"]) <= 1.0 and m["mass_confident"]
+    assert abs(m["road_load_error_pct"]) <= 20.0 and m["road_load_confident"]
+    assert m["mass_unexcited_drift_pct"] <= 1.0
+    paper = run(RunOptions(estimator="mffrls", **opts)).metrics
+    assert abs(paper["mass_error_pct"]) > 5.0

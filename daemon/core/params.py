@@ -89,8 +89,16 @@ class MpcParams:
 class EstimatorParams:
     """The mass estimator's RLS and gating, and the tyre learner's."""
 
-    method: Literal["mffrls", "rls"]
+    method: Literal["joint", "mffrls", "rls"]
     forgetting_factor: float
+    joint_forgetting_factor: float
+    road_load_initial_std_n: float
+    road_load_confident_std_n: float
+    road_load_range_n: float
+    road_load_prefilter_hz: float
+    road_load_group_mps2: float
+    road_load_max_jerk_mps3: float
+    road_load_min_group_s: float
     huber_threshold_n: float
     initial_variance_kg2: float
     residual_std_n: float

@@ -16,7 +16,7 @@ import numpy as np
 
 from .compensator import SteerCompensator
 from .error_filter import ErrorStateFilter
-from .estimator import MassEstimator
+from .estimator import make_mass_estimator
 from .geometric import StanleyController
 from .gate import OutputGate
 from .limiter import RolloverLimiter
@@ -71,7 +71,7 @@ class PathTracker:
         self.vehicle_params = vehicle_params
         self.params = controller_model_params(cfg.mpc, vehicle_params)
         self.model = ErrorModel(self.params, self.period_s, cfg.mpc.prediction_step_s)
-        self.estimator = MassEstimator(v, cfg.estimator, cfg.control.nominal_mass_kg)
+        self.estimator = make_mass_estimator(v, cfg.estimator, cfg.control.nominal_mass_kg, self.period_s)
         self.controller: LateralController
         if cfg.control.controller == "lqr":
             self.controller = LqrController(self.params, lqr_weights(cfg), self.period_s)
