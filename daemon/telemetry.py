@@ -34,6 +34,9 @@ class Telemetry(BaseModel):
     compensation: float = Field(description="the delay compensator's part (rad, front wheel)")
     mass_estimate: float = Field(description="estimator state (kg)")
     mass_variance: float = Field(description="its variance (kg^2)")
+    road_load: float = Field(description="the rolling-type road load at the estimated mass, m g f plus what the "
+                                         "'joint' estimator learned beyond the config (N)")
+    road_load_variance: float = Field(description="its variance (N^2; 0: the config's, not learned)")
     mass_used: float = Field(description="the mass in the model (kg)")
     mass_source: Literal["estimate", "nominal"]
     understeer_gradient: float = Field(description="learned K_us (rad per m/s^2)")
@@ -96,6 +99,7 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "steering_wheel_angle_meas": _finite(state.steering_wheel_angle_rad if state else None),
         "compensation": _finite(d.compensation if d else 0.0),
         "mass_estimate": _finite(est.mass_kg), "mass_variance": _finite(est.variance_kg2),
+        "road_load": _finite(est.road_load_n), "road_load_variance": _finite(est.road_load_variance_n2),
         "mass_used": _finite(tracker.mass_used_kg), "mass_source": tracker.mass_source,
         "understeer_gradient": _finite(us.k_us), "understeer_variance": _finite(us.variance),
         "understeer_source": tracker.understeer_source,

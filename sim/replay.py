@@ -55,6 +55,10 @@ class ReplayResult:
     mass_variance_kg2: float = math.nan
     mass_confident: bool = False
     mass_prior_kg: float = math.nan
+    estimator_method: str = ""
+    road_load_n: float = math.nan                   # the rolling-type road load at the estimated mass (N)
+    road_load_std_n: float = math.nan               # its std (0: the config's, not learned: mffrls/rls)
+    road_load_confident: bool = False
     understeer_gradient: float = math.nan
     understeer_variance: float = math.nan
     understeer_confident: bool = False
@@ -91,9 +95,11 @@ def replay_config(smap: SignalMap, base: Config | None) -> Config:
 
 
 def load_log_dbc(smap: SignalMap, dbc_path: str | None):
-    path = Path(dbc_path) if dbc_path else None
+    """The log's DBC: ``dbc_path`` (--dbc) if given, else the one the map names, beside it."""
+    path = Path(dbc_path) if dbc_path else smap.dbc_beside
     if path is None:
-        raise MapError(f"map {smap.name} decodes with {smap.dbc or 'a DBC'}: give it with --dbc FILE")
+        raise MapError(f"map {smap.name} decodes with {smap.dbc or 'a DBC'}, which is not beside it: "
+                       f"give it with --dbc FILE")
     kw = {"strict": smap.dbc_strict}
     if smap.frame_id_mask:
         kw["frame_id_mask"] = smap.frame_id_mask
@@ -206,6 +212,9 @@ def replay(log: str, map_name: str, dbc_path: str | None, config: Config | None 
     est, us = tracker.estimator, tracker.understeer
     res.estimator_updates = est.updates
     res.mass_estimate_kg, res.mass_variance_kg2, res.mass_confident = est.mass_kg, est.variance_kg2, est.confident
+    res.estimator_method = cfg.estimator.method
+    res.road_load_n, res.road_load_confident = est.road_load_n, est.road_load_confident
+    res.road_load_std_n = math.sqrt(est.road_load_variance_n2)
     res.understeer_gradient, res.understeer_variance = us.k_us, us.variance
     res.understeer_confident, res.understeer_updates = us.confident, us.updates
     res.steer_per_yaw_accel_s2, res.steer_per_yaw_accel_variance = us.j_s2, us.variance_j
@@ -218,6 +227,12 @@ def replay(log: str, map_name: str, dbc_path: str | None, config: Config | None 
                f"{res.estimator_updates} updates left the variance at {est.variance_kg2:.0f} kg^2, above the "
                f"confidence bound {cfg.estimator.confident_variance_kg2:.0f}")
         res.notes.append(f"mass not confident: {why}")
+    if cfg.estimator.method == "joint" and not res.road_load_confident:
+        res.notes.append(f"road load not confident (std {res.road_load_std_n:.0f} N, bound "
+                         f"{cfg.estimator.road_load_confident_std_n:.0f} N): "
+                         + ("nothing passed the gating" if est.updates == 0 else
+                            "the log's longitudinal acceleration did not vary enough between cruising, pulling "
+                            "and coasting to tell the road load from the mass"))
     res.engaged = False
     res.engaged_reason = ("the log has no map-frame position and no path: the controller cannot engage"
                           if "pos_x_m" in smap.unmapped else "no path given")
@@ -452,6 +467,9 @@ def main_replay(args) -> int:
         print(f"  mass {res.mass_estimate_kg:.0f} kg, sigma {math.sqrt(res.mass_variance_kg2):.0f} kg, "
               f"{res.estimator_updates} updates, {'confident' if res.mass_confident else 'not confident'} "
               f"(prior {res.mass_prior_kg:.0f} kg)")
+        print(f"  road load {res.road_load_n:.0f} N, sigma {res.road_load_std_n:.0f} N, "
+              + ("confident" if res.road_load_confident else "not confident")
+              + ("" if res.estimator_method == "joint" else f" (the config's: estimator {res.estimator_method})"))
         print(f"  understeer gradient {res.understeer_gradient * 1e3:.2f} mrad/(m/s^2), {res.understeer_updates} "
               f"updates; engaged: {res.engaged} ({res.engaged_reason})")
         for note in res.notes:

@@ -88,6 +88,15 @@ class SignalMap:
     vehicle: dict[str, Any]
     rules: dict[str, FieldRule]
     signals: frozenset[tuple[str, str]] = field(default=frozenset())   # (message, signal) the rules read
+    folder: Path | None = None          # where the map file is: its DBC may lie beside it
+
+    @property
+    def dbc_beside(self) -> Path | None:
+        """The map's DBC beside the map file, if it is there."""
+        if not self.dbc or self.folder is None:
+            return None
+        p = self.folder / self.dbc
+        return p if p.is_file() else None
 
     @property
     def unmapped(self) -> list[str]:
@@ -150,7 +159,7 @@ def load_map(name_or_path: str) -> SignalMap:
                      dbc_strict=bool(head.get("dbc_strict", True)), frame_id_mask=int(mask) if mask else None,
                      j1939_not_available=bool(head.get("j1939_not_available", False)),
                      checksum=head.get("checksum"), stale_s=float(head.get("stale_s", 0.5)),
-                     vehicle=dict(data.get("vehicle", {})), rules=rules, signals=sigs)
+                     vehicle=dict(data.get("vehicle", {})), rules=rules, signals=sigs, folder=path.parent)
 
 
 def j1939_not_available(raw: int, length: int) -> bool:

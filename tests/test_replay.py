@@ -118,6 +118,35 @@ def test_shipped_maps_load_and_a_bare_name_finds_them():
     for name in shipped_maps():
         smap = load_map(name)
         assert {"speed_mps", "motor_torque_nm", "gear_ratio"} <= set(smap.rules), name
+        assert smap.dbc_beside is not None and smap.dbc_beside.name == smap.dbc, name   # issue 24: shipped beside it
+
+
+@needs_data
+@pytest.mark.parametrize("log, name", [(RAV4, "rav4_2017"), (TRUCK / "normal_candump-l.log", "j1939_truck")])
+def test_a_shipped_map_decodes_with_its_own_dbc_and_reports_the_road_load(log, name):
+    """Issue 24: --map alone (the map's DBC ships beside it, the same file as the data's);
+    issue 22: the replay reports the road load and whether it is confident."""
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "replay", str(log), "--map", name, "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["decoded"] > 1000 and d["estimator_method"] == "joint"
+    assert math.isfinite(d["road_load_n"]) and d["road_load_std_n"] > 0.0 and isinstance(d["road_load_confident"], bool)
+    shipped = load_map(name).dbc_beside.read_bytes()
+    assert shipped == (DATA / "dbc" / load_map(name).dbc).read_bytes()
+
+
+def test_a_map_whose_dbc_is_not_beside_it_asks_for_dbc(tmp_path):
+    from pathtrackd.sim.replay import load_log_dbc
+    m = tmp_path / "m.toml"
+    m.write_text(resolve_map_text("j1939_truck"))
+    with pytest.raises(MapError, match="j1939_subset_pathtrack.dbc, which is not beside it: give it with --dbc"):
+        load_log_dbc(load_map(str(m)), None)
+
+
+def resolve_map_text(name: str) -> str:
+    from pathtrackd.sim.signal_map import resolve_map
+    return resolve_map(name).read_text()
 
 
 def test_a_bad_map_is_one_clear_error(tmp_path):
