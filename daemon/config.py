@@ -97,6 +97,9 @@ class SteeringConfig(_Section):
         0.14, ge=0, le=0.5,
         description="delay the MPC's initial state is propagated through: the actuator's dead time "
                     "plus its lag time constant (0 = off)")
+    actuator_lag_s: float = Field(
+        0.08, ge=0, le=0.5, description="the actuator's lag time constant, the part of delay_propagation_s that is not "
+                                        "dead time (s): the delay learner's prior")
 
 
 class MpcConfig(_Section):
@@ -194,6 +197,23 @@ class EstimatorConfig(_Section):
         1.0, gt=0, le=100, description="'joint': no sample while the filtered phi moves faster than this (m/s^3, over "
                                        "0.1 s): in a transient the drive force and the acceleration part (wheel and "
                                        "tyre dynamics, the filters' own lag)")
+    learn_delay: bool = Field(True, description="learn the steering actuator's dead time and lag from the command "
+                                                "and the measured angle (daemon/core/delay.py) and, once confident, "
+                                                "propagate the MPC's state through them")
+    delay_max_dead_time_s: float = Field(0.3, gt=0, le=1.0, description="the longest dead time the learner considers (s)")
+    delay_forgetting_factor: float = Field(
+        0.999, gt=0.9, le=1.0, description="lambda per accepted sample of the delay learner (-); 0.999 = 10 s of steering")
+    delay_min_command_rate_radps: float = Field(
+        0.05, ge=0, le=10, description="no delay sample while the steering-wheel command moves slower (rad/s)")
+    delay_max_rate_share: float = Field(
+        0.9, gt=0, le=1.0, description="no delay sample while the measured angle moves faster than this share of "
+                                       "the rate bound (rate-limited: not the lag model)")
+    delay_min_samples: int = Field(300, ge=1, le=100000, description="the delay is confident only after this many samples")
+    delay_confident_std_s: float = Field(0.005, gt=0, le=1.0, description="... and with its std below this (s)")
+    delay_restore_std_s: float = Field(0.01, gt=0, le=1.0, description="a restored dead time gets at least this std (s)")
+    delay_prior_std_s: float = Field(
+        0.03, gt=0, le=1.0, description="the configured propagation's std (s): the learned delay enters by the weight "
+                                        "prior var / (prior var + its var)")
     road_load_min_group_s: float = Field(
         0.3, gt=0, le=10, description="'joint': a block cut short by a gap or a transient counts if it holds this "
                                       "many seconds of samples")

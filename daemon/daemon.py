@@ -143,6 +143,11 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None,
                 log.info("state file %s: restored understeer gradient %.5f rad/(m/s^2) (std %.5f), steer per yaw "
                          "acceleration %.5f s^2 (std %.5f)", cfg.daemon.state_file, us.k_us, us.variance ** 0.5,
                          us.j_s2, us.variance_j ** 0.5)
+            if "actuator_dead_time_s" in rec:
+                dl = loop.tracker.delay_learner
+                dl.restore(rec["actuator_dead_time_s"], rec["actuator_dead_time_std_s"], rec["actuator_lag_s"])
+                log.info("state file %s: restored actuator dead time %.3f s (std %.3f), lag %.3f s",
+                         cfg.daemon.state_file, dl.dead_time_s, dl.dead_time_std_s, dl.lag_s)
         else:
             log.warning("state file %s: %s; starting from the prior %.0f kg", cfg.daemon.state_file, why,
                         loop.tracker.estimator.mass_kg)

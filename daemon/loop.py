@@ -330,10 +330,12 @@ class ControlLoop:
     def save_state(self) -> None:
         """Hand the estimates to the state writer when they have learned something since the last save."""
         est, us = self.tracker.estimator, self.tracker.understeer
-        learned = (est.updates, us.updates)
+        dl = self.tracker.delay_learner
+        learned = (est.updates, us.updates, dl.samples)
         if learned != self._saved_updates and self.state_writer is not None:
             self.state_writer.submit(state_record(self.cfg.vehicle.id, est.mass_kg, est.variance_kg2, est.updates,
-                                                  (us.k_us, us.variance), (us.j_s2, us.variance_j)))
+                                                  (us.k_us, us.variance), (us.j_s2, us.variance_j),
+                                                  (dl.dead_time_s, dl.usable_std_s, dl.lag_s)))
             self._saved_updates = learned
 
     def _collect_in_slack(self) -> None:

@@ -37,6 +37,11 @@ class Telemetry(BaseModel):
     road_load: float = Field(description="the rolling-type road load at the estimated mass, m g f plus what the "
                                          "'joint' estimator learned beyond the config (N)")
     road_load_variance: float = Field(description="its variance (N^2; 0: the config's, not learned)")
+    dead_time: float = Field(description="the steering actuator's dead time, learned or the prior (s)")
+    dead_time_std: float = Field(description="its std (s; 0: not learned yet)")
+    actuator_lag: float = Field(description="the actuator's lag time constant, learned or the prior (s)")
+    delay_propagation: float = Field(description="the delay the MPC's state was propagated through (s)")
+    delay_source: Literal["learned", "config"]
     mass_used: float = Field(description="the mass in the model (kg)")
     mass_source: Literal["estimate", "nominal"]
     understeer_gradient: float = Field(description="learned K_us (rad per m/s^2)")
@@ -100,6 +105,10 @@ def telemetry_record(*, stamp: float, cycle: int, mode: str, tracker, diag, err,
         "compensation": _finite(d.compensation if d else 0.0),
         "mass_estimate": _finite(est.mass_kg), "mass_variance": _finite(est.variance_kg2),
         "road_load": _finite(est.road_load_n), "road_load_variance": _finite(est.road_load_variance_n2),
+        "dead_time": _finite(tracker.delay_learner.dead_time_s),
+        "dead_time_std": _finite(tracker.delay_learner.dead_time_std_s),
+        "actuator_lag": _finite(tracker.delay_learner.lag_s),
+        "delay_propagation": _finite(tracker.delay_steps * tracker.period_s), "delay_source": tracker.delay_source,
         "mass_used": _finite(tracker.mass_used_kg), "mass_source": tracker.mass_source,
         "understeer_gradient": _finite(us.k_us), "understeer_variance": _finite(us.variance),
         "understeer_source": tracker.understeer_source,

@@ -43,6 +43,7 @@ def write_atomic(path: Path, payload: bytes) -> None:
 
 MAX_UNDERSTEER_RADPMPS2 = 0.1        # |K_us| beyond this is no vehicle's (rad per m/s^2)
 MAX_STEER_PER_YAW_ACCEL_S2 = 1.0     # J = I_z / L (1/C_af + 1/C_ar) beyond this is no vehicle's (s^2)
+MAX_DEAD_TIME_S = 1.0                 # s: a dead time or lag beyond is not a steering actuator
 
 
 def remove_stale_temporaries(path: Path) -> int:
@@ -65,16 +66,20 @@ def remove_stale_temporaries(path: Path) -> int:
 
 def state_record(vehicle_id: str, mass_kg: float, variance_kg2: float, updates: int,
                  understeer: tuple[float, float] | None = None,
-                 yaw_term: tuple[float, float] | None = None) -> dict:
+                 yaw_term: tuple[float, float] | None = None,
+                 actuator: tuple[float, float, float] | None = None) -> dict:
     """The file's record; ``understeer`` = (K_us rad per m/s^2, its variance) and ``yaw_term``
     = (J s^2, its variance), optional (a file without them restores the mass alone, or the
-    mass and K_us; the rest starts from the config)."""
+    mass and K_us; the rest starts from the config); ``actuator`` = (dead time s, its std s,
+    lag s) of the steering actuator, optional likewise (only once learned: finite)."""
     rec = {"schema": SCHEMA, "vehicle_id": vehicle_id, "mass_kg": mass_kg, "mass_variance_kg2": variance_kg2,
            "updates": updates, "saved_unix_s": time.time()}
     if understeer is not None:
         rec["understeer_gradient_radpmps2"], rec["understeer_variance"] = understeer
     if yaw_term is not None:
         rec["steer_per_yaw_accel_s2"], rec["steer_per_yaw_accel_variance"] = yaw_term
+    if actuator is not None and all(math.isfinite(v) for v in actuator):
+        rec["actuator_dead_time_s"], rec["actuator_dead_time_std_s"], rec["actuator_lag_s"] = actuator
     return rec
 
 
@@ -118,6 +123,12 @@ def load_state(path: str | Path, vehicle) -> tuple[dict | None, str]:
             return None, "non-finite or missing values (yaw term)"
         if not 0.0 < j <= MAX_STEER_PER_YAW_ACCEL_S2 or j_var < 0:
             return None, f"implausible values (steer per yaw acceleration {j}, variance {j_var})"
+    if any(k in rec for k in ("actuator_dead_time_s", "actuator_dead_time_std_s", "actuator_lag_s")):
+        d, d_std, lag = rec.get("actuator_dead_time_s"), rec.get("actuator_dead_time_std_s"), rec.get("actuator_lag_s")
+        if not all(_number(v) for v in (d, d_std, lag)):
+            return None, "non-finite or missing values (actuator delay)"
+        if not (0.0 <= d <= MAX_DEAD_TIME_S and d_std >= 0.0 and 0.0 <= lag <= MAX_DEAD_TIME_S):
+            return None, f"implausible values (actuator dead time {d}, std {d_std}, lag {lag})"
     return rec, "ok"
 
 

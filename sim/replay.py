@@ -59,6 +59,7 @@ class ReplayResult:
     road_load_n: float = math.nan                   # the rolling-type road load at the estimated mass (N)
     road_load_std_n: float = math.nan               # its std (0: the config's, not learned: mffrls/rls)
     road_load_confident: bool = False
+    delay_learned: bool = False                     # the actuator's dead time: needs the command and the angle
     understeer_gradient: float = math.nan
     understeer_variance: float = math.nan
     understeer_confident: bool = False
@@ -227,6 +228,11 @@ def replay(log: str, map_name: str, dbc_path: str | None, config: Config | None 
                f"{res.estimator_updates} updates left the variance at {est.variance_kg2:.0f} kg^2, above the "
                f"confidence bound {cfg.estimator.confident_variance_kg2:.0f}")
         res.notes.append(f"mass not confident: {why}")
+    if "steering_wheel_angle_cmd" not in smap.rules:
+        res.notes.append("actuator delay not learned: the log carries no steering-wheel angle command beside the "
+                         "measured angle (" + ("the map gives none" if "steering_wheel_angle_rad" in smap.rules else
+                                               "nor a steering angle") +
+                         "; a torque-steered car's lane keeping, as the RAV4's STEERING_LKA, commands torque)")
     if cfg.estimator.method == "joint" and not res.road_load_confident:
         res.notes.append(f"road load not confident (std {res.road_load_std_n:.0f} N, bound "
                          f"{cfg.estimator.road_load_confident_std_n:.0f} N): "

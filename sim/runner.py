@@ -48,6 +48,7 @@ class RunOptions:
     grade_pct: float = 0.0             # the road's grade (%, uphill positive; the INS pitch reports it)
     accel_mps2: float | None = None    # the drive cycle's pulls (scenario "drive"; None: its default)
     record: str | None = None          # FILE.mcap: the run in the recorder's layout, truth included
+    learned_delay: tuple | None = None  # (dead time s, its std s, lag s) restored before the run (RunResult.learned_delay)
     learned_tyres: tuple | None = None  # (K_us, its variance, J, its variance) restored before the run, as the
     #                                    daemon restores its state file (RunResult.learned_tyres of an earlier drive)
 
@@ -58,6 +59,7 @@ class RunResult:
     traces: dict
     scenario: Scenario
     learned_tyres: tuple = ()          # the tyre learner at the end: (K_us, its variance, J, its variance)
+    learned_delay: tuple = ()          # the delay learner at the end: (dead time s, its usable std s, lag s)
 
 
 def _config(base: Config, opts: RunOptions) -> Config:
@@ -201,6 +203,9 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     if opts.learned_tyres:
         k_us, var, j, var_j = opts.learned_tyres
         tracker.understeer.restore(k_us, var, j_s2=j, variance_j=var_j)      # the state file's floors
+    if opts.learned_delay:
+        tracker.delay_learner.restore(*opts.learned_delay)
+        tracker.adopt_learned_delay()
 
     n = int(round(sc.duration_s / period))
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
@@ -289,6 +294,15 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         # (at the true mass, level road; issue 22)
         "road_load_unknown_n": float((pp.rolling_resistance - cfg.vehicle.rolling_resistance) * true_mass * G),
         **estimator_metrics(sc, tr, tracker.estimator, true_mass, pp.rolling_resistance * true_mass * G, period),
+        # the steering actuator's delay: the plant's against the learner's (issue 22)
+        "delay_plant_dead_time_s": float(pp.actuator.dead_time_s),
+        "delay_plant_lag_s": float(pp.actuator.lag_s),
+        "delay_dead_time_s": float(tracker.delay_learner.dead_time_s),
+        "delay_dead_time_std_s": float(tracker.delay_learner.dead_time_std_s),
+        "delay_lag_s": float(tracker.delay_learner.lag_s),
+        "delay_confident": bool(tracker.delay_learner.confident),
+        "delay_samples": int(tracker.delay_learner.samples),
+        "delay_propagation_s": float(tracker.delay_steps * period),
         "solver_fallbacks": int(fallbacks),
         "compute_time_p99_ms": float(np.percentile(tr["compute_s"], 99) * 1e3),
         "sim_time_s": float(n * period),
@@ -298,4 +312,6 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     if not math.isfinite(metrics["max_lateral_error_m"]):
         raise ArithmeticError("simulation produced a non-finite lateral error")
     us = tracker.understeer
-    return RunResult(metrics, tr, sc, (us.k_us, us.variance, us.j_s2, us.variance_j))
+    dl = tracker.delay_learner
+    return RunResult(metrics, tr, sc, (us.k_us, us.variance, us.j_s2, us.variance_j),
+                     (dl.dead_time_s, dl.usable_std_s, dl.lag_s))

@@ -253,3 +253,21 @@ def test_ordinary_driving_finds_the_mass_and_the_road_load_nobody_wrote_down(pla
     assert m["mass_unexcited_drift_pct"] <= 1.0
     paper = run(RunOptions(estimator="mffrls", **opts)).metrics
     assert abs(paper["mass_error_pct"]) > 5.0
+
+
+def test_the_learned_delay_keeps_the_lane_change_with_a_slower_actuator():
+    """Issue 22: the plant's dead time x2 (120 ms). 60 s of mixed driving teach the delay
+    learner the plant's dead time (within 10 ms) and lag; the lane change warm (the learned
+    delay and tyres restored, as the state file does) stays within the target's 0.06 m, where
+    the same with the delay learning off swings out further (measured 0.023 against 0.068 m;
+    x1.5: 0.024 against 0.036 m)."""
+    mixed = run(RunOptions("winding", delay_ms=120.0, sensors="field", load_kg=1000.0, seed=0))
+    m = mixed.metrics
+    assert m["delay_confident"] and abs(m["delay_dead_time_s"] - 0.12) <= 0.01
+    assert m["delay_lag_s"] == pytest.approx(m["delay_plant_lag_s"], rel=0.1)
+    warm = run(RunOptions("dlc", delay_ms=120.0, sensors="field", seed=0, learned_delay=mixed.learned_delay,
+                          learned_tyres=mixed.learned_tyres)).metrics
+    off = run(RunOptions("dlc", delay_ms=120.0, sensors="field", seed=0, learned_tyres=mixed.learned_tyres,
+                         overrides={"estimator": {"learn_delay": False}})).metrics
+    assert warm["max_lateral_error_m"] <= 0.06 and warm["delay_propagation_s"] == pytest.approx(0.20)
+    assert off["max_lateral_error_m"] > warm["max_lateral_error_m"] + 0.02

@@ -119,6 +119,24 @@ def test_yaw_term_round_trips_and_is_checked(tmp_path):
         assert rec is None and why.startswith(reason), (j, var, why)
 
 
+def test_actuator_delay_round_trips_is_checked_and_only_written_once_learned(tmp_path):
+    """Issue 22: the learned dead time (s), its std and the lag persist beside the mass; a
+    delay never learned (std inf) is not written; a bad one refuses the whole file."""
+    f = tmp_path / "state.json"
+    f.write_text(json.dumps(state_record("ev18", 4000.0, 10.0, 5, actuator=(0.09, 0.002, 0.08))))
+    rec, why = load_state(f, VEH)
+    assert why == "ok" and (rec["actuator_dead_time_s"], rec["actuator_dead_time_std_s"], rec["actuator_lag_s"]) == \
+        (0.09, 0.002, 0.08)
+    assert "actuator_dead_time_s" not in state_record("ev18", 4000.0, 10.0, 5, actuator=(0.06, float("inf"), 0.08))
+    for d, std, lag, reason in ((-0.01, 0.002, 0.08, "implausible"), (2.0, 0.002, 0.08, "implausible"),
+                                (0.09, -1.0, 0.08, "implausible"), (0.09, None, 0.08, "non-finite")):
+        rec = state_record("ev18", 4000.0, 10.0, 5)
+        rec.update(actuator_dead_time_s=d, actuator_dead_time_std_s=std, actuator_lag_s=lag)
+        f.write_text(json.dumps(rec))
+        got, why = load_state(f, VEH)
+        assert got is None and why.startswith(reason), (d, std, lag, why)
+
+
 @pytest.mark.parametrize("kind", ["fifo", "device"])
 def test_state_file_that_is_not_a_regular_file_falls_back_at_once(tmp_path, kind):
     if kind == "fifo":

@@ -99,6 +99,15 @@ class EstimatorParams:
     road_load_group_mps2: float
     road_load_max_jerk_mps3: float
     road_load_min_group_s: float
+    learn_delay: bool
+    delay_max_dead_time_s: float
+    delay_forgetting_factor: float
+    delay_min_command_rate_radps: float
+    delay_max_rate_share: float
+    delay_min_samples: int
+    delay_confident_std_s: float
+    delay_restore_std_s: float
+    delay_prior_std_s: float
     huber_threshold_n: float
     initial_variance_kg2: float
     residual_std_n: float
@@ -158,6 +167,7 @@ class SteeringParams:
     compensator_kd: float
     compensation_max_rad: float
     delay_propagation_s: float
+    actuator_lag_s: float
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,6 +16,7 @@ import numpy as np
 
 from .compensator import SteerCompensator
 from .error_filter import ErrorStateFilter
+from .delay import ActuatorDelayEstimator
 from .estimator import make_mass_estimator
 from .geometric import StanleyController
 from .gate import OutputGate
@@ -104,6 +105,10 @@ class PathTracker:
         self.actuator_bound_rad = st.max_steering_wheel_angle_rad / self.ratio
         self.du_max_rad = st.max_steering_wheel_rate_radps / self.ratio * self.period_s
         self.delay_steps = int(round(st.delay_propagation_s / self.period_s))
+        lag = min(st.actuator_lag_s, st.delay_propagation_s)
+        self.delay_learner = ActuatorDelayEstimator(cfg.estimator, self.period_s, st.delay_propagation_s - lag, lag,
+                                                    st.max_steering_wheel_rate_radps)
+        self.learns_delay = cfg.estimator.learn_delay and self.delay_steps > 0
         # wheel-angle decisions sent but not yet applied by the actuator (oldest first)
         self._pending: deque[float] = deque(maxlen=max(self.delay_steps, 1))
         self._xi = np.zeros(NXI)
@@ -222,6 +227,43 @@ class PathTracker:
         return around, np.diff(k_edges) / ds
 
     @property
+    def delay_propagation_s(self) -> float:
+        """The delay (s) the MPC's state is propagated through now: the configured one, moved
+        towards the learned (or restored) dead time + lag by the weight prior var / (prior var +
+        its var) (:mod:`daemon.core.delay`; before ``delay_min_samples`` the configured one)."""
+        cfg = self.cfg.steering
+        learner = self.delay_learner
+        std = learner.usable_std_s
+        if not (self.learns_delay and math.isfinite(std)):
+            return cfg.delay_propagation_s
+        prior = self.cfg.estimator.delay_prior_std_s ** 2
+        w = prior / (prior + std ** 2)
+        return (1.0 - w) * cfg.delay_propagation_s + w * (learner.dead_time_s + learner.lag_s)
+
+    @property
+    def delay_source(self) -> str:
+        return "learned" if self.learns_delay and math.isfinite(self.delay_learner.usable_std_s) else "config"
+
+    def adopt_learned_delay(self) -> None:
+        """Whole periods of propagation; moved only when the target is 0.75 period away (no
+        flapping at a half)."""
+        target = min(self.delay_propagation_s, 0.5) / self.period_s
+        if abs(target - self.delay_steps) > 0.75:
+            self._set_delay_steps(int(round(target)))
+
+    def _set_delay_steps(self, n: int) -> None:
+        """Resize the propagation to ``n`` periods, keeping the newest decisions pending."""
+        old = list(self._pending)
+        self.delay_steps = n
+        self._pending = deque(maxlen=max(n, 1))
+        if n:
+            fill = old[0] if old else self.u_prev_rad
+            self._pending.extend(([fill] * max(n - len(old), 0) + old)[-n:])
+        self._tick_index = np.arange(n + 1, dtype=float)
+        self._stations = np.zeros(n + 1 + 3 * (self.cfg.mpc.prediction_horizon + 1))
+        self._delay_curvature = np.zeros(n)
+
+    @property
     def on_fallback_law(self) -> bool:
         """True while the monitor has the geometric law steer in place of the MPC or LQR (until
         the next :meth:`engage`)."""
@@ -320,6 +362,9 @@ class PathTracker:
         if self.delay_steps and self.model_based:
             self._pending.append(u)              # on the fallback law too: the MPC resumes with them
         self.monitor.update(err.lateral_error_m, sw, state.steering_wheel_angle_rad, state.speed_mps, inputs_fresh)
+        if self.learns_delay:
+            self.delay_learner.update(sw, state.steering_wheel_angle_rad, inputs_fresh)
+            self.adopt_learned_delay()
 
         diag = Diagnostics(
             lateral_error=err.lateral_error_m,
@@ -342,6 +387,11 @@ class PathTracker:
             estimator_updated=updated,
             gate_activations=acted,
             monitor=self.monitor.reason or "",
+            dead_time=self.delay_learner.dead_time_s,
+            dead_time_std=self.delay_learner.dead_time_std_s,
+            actuator_lag=self.delay_learner.lag_s,
+            delay_propagation=self.delay_steps * self.period_s,
+            delay_source=self.delay_source,
         )
         mark("compensator_limiter")
         return SteerCommand(sw, front), diag

@@ -7,6 +7,7 @@ east, counter-clockwise positive.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, Protocol
 
@@ -126,3 +127,8 @@ class Diagnostics:
     estimator_updated: bool = False
     gate_activations: tuple[str, ...] = field(default_factory=tuple)
     monitor: str = ""                     # the runtime monitor's finding ("" = none; daemon/core/monitor.py)
+    dead_time: float = 0.0                # s, the steering actuator's dead time (learned, or the prior)
+    dead_time_std: float = math.inf       # s, its std (inf: not learned)
+    actuator_lag: float = 0.0             # s, its lag time constant (learned, or the prior)
+    delay_propagation: float = 0.0        # s, the propagation the MPC used this cycle (whole periods)
+    delay_source: str = "config"          # "learned" once the delay learner is confident, else "config"
