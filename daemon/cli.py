@@ -250,7 +250,8 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
         plants = (rb.NOMINAL, (1.4, 0.6), (0.6, 1.4), (1.2, 0.7)) if quick else rb.PLANTS
     case_list = rb.cases(plants=plants, loads=(1000.0,) if quick else rb.LOADS_KG,
                          speeds=(29.0,) if quick else rb.STRAIGHT_SPEEDS_MPS,
-                         nominal_seeds=1 if quick else rb.NOMINAL_SEEDS, plant_model=args.plant_model)
+                         nominal_seeds=1 if quick else rb.NOMINAL_SEEDS, plant_model=args.plant_model,
+                         actuators=((2.0, 1.0),) if quick else rb.ACTUATOR_PLANTS)
     rows = rb.run_matrix(case_list, workers=args.workers, progress=not args.json)
     summary = rb.summarize(rows)
     if args.plot:

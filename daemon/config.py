@@ -214,6 +214,9 @@ class EstimatorConfig(_Section):
     delay_prior_std_s: float = Field(
         0.03, gt=0, le=1.0, description="the configured propagation's std (s): the learned delay enters by the weight "
                                         "prior var / (prior var + its var)")
+    delay_equivalent_hz: float = Field(
+        1.0, gt=0, le=20, description="the learned lag enters the propagation as the delay of its phase at this "
+                                      "frequency (Hz, about the lateral loop's crossover): atan(2 pi f tau) / (2 pi f)")
     road_load_min_group_s: float = Field(
         0.3, gt=0, le=10, description="'joint': a block cut short by a gap or a transient counts if it holds this "
                                       "many seconds of samples")

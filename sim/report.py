@@ -19,19 +19,27 @@ DLC_ABLATION = {
 }
 
 
+PAPER = {"estimator": {"learn_delay": False}}      # the paper's method: its estimator, the configured delay
+
+
 def matrix(seed: int = 0) -> list[tuple[str, RunOptions]]:
-    """(group, options) of every run of the paper's matrix plus the delay-compensation ablation."""
+    """(group, options) of every run of the paper's matrix plus the delay-compensation ablation,
+    with the paper's method (MFFRLS on the file's road load, the configured delay): what the
+    daemon learns beyond it is issue 22's (``sim estimators``, README)."""
     runs: list[tuple[str, RunOptions]] = []
     for load in (0.0, 500.0, 1000.0):
         for est in ("mffrls", "rls"):
-            runs.append(("mass", RunOptions("mass", estimator=est, load_kg=load, seed=seed)))
+            runs.append(("mass", RunOptions("mass", estimator=est, load_kg=load, seed=seed, overrides=PAPER)))
     for shape, group in (("iso", "dlc"), ("falcone", "dlc-falcone")):
         for ctrl in CONTROLLERS:
-            runs.append((group, RunOptions("dlc", controller=ctrl, shape=shape, seed=seed)))
+            runs.append((group, RunOptions("dlc", controller=ctrl, estimator="mffrls", shape=shape, seed=seed,
+                                           overrides=PAPER)))
     for ctrl in CONTROLLERS:
-        runs.append(("roundabout", RunOptions("roundabout", controller=ctrl, seed=seed)))
+        runs.append(("roundabout", RunOptions("roundabout", controller=ctrl, estimator="mffrls", seed=seed,
+                                              overrides=PAPER)))
     for name, steering in DLC_ABLATION.items():
-        runs.append((f"delay:{name}", RunOptions("dlc", overrides={"steering": steering}, seed=seed)))
+        runs.append((f"delay:{name}", RunOptions("dlc", estimator="mffrls", overrides={"steering": steering, **PAPER},
+                                                 seed=seed)))
     return runs
 
 

@@ -52,7 +52,13 @@ TARGETS = {
     "mass_final_error_pct": 0.5,
     "mass_converged_s": 1.0,
     "understeer_error_mradpmps2": 1.0,
+    "actuator_dlc_warm_x1.5_m": 0.04,                   # issue 22: the lane change with the dead time x1.5, warm
+    "actuator_dlc_warm_x2_m": 0.06,                     # ... and x2
+    "actuator_delay_error_ms": 10.0,                    # the learned dead time against the plant's, 60 s mixed driving
 }
+# the steering actuator's plants (dead time factor, lag factor; issue 22), nominal tyres, +1000 kg
+ACTUATOR_PLANTS = ((0.5, 1.0), (1.5, 1.0), (2.0, 1.0), (1.0, 0.5), (1.0, 2.0))
+NOMINAL_ACTUATOR = (1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,8 @@ class Case:
     learned_tyres: tuple | None = None   # filled in by run_matrix from that drive
     plant_model: str = "own"     # sim.rig.PLANT_MODELS
     estimator: str = "joint"     # the daemon's; the paper's mass run takes the paper's ("mffrls")
+    actuator: tuple = NOMINAL_ACTUATOR   # (dead time, lag) factors of the plant's steering actuator
+    learned_delay: tuple | None = None   # dlc warm: the delay learner's state from the mixed drive
 
     @property
     def nominal(self) -> bool:
@@ -79,24 +87,27 @@ class Case:
         scenario = {"drift": "roundabout", "understeer": "winding"}.get(self.kind, self.kind)
         scale = ({"tyre_stiffness": self.front} if self.plant_model == "mb"
                  else {"front_stiffness": self.front, "rear_stiffness": self.rear})
+        if self.actuator != NOMINAL_ACTUATOR:
+            scale = {**scale, "dead_time": self.actuator[0], "lag": self.actuator[1]}
         return RunOptions(scenario, controller=self.controller, estimator=self.estimator, load_kg=self.load_kg,
                           seed=self.seed,
                           speed_kmh=None if self.speed_mps is None else self.speed_mps * 3.6,
                           plant_scale=scale, plant_model=self.plant_model,
                           sensors=SENSORS, constant_speed=self.kind == "drift",
                           outlier_probability=0.05 if self.kind == "drift" else 0.01,
-                          learned_tyres=self.learned_tyres)
+                          learned_tyres=self.learned_tyres, learned_delay=self.learned_delay)
 
 
 def cases(controllers=CONTROLLERS, plants=PLANTS, loads=LOADS_KG, speeds=STRAIGHT_SPEEDS_MPS,
-          nominal_seeds: int = NOMINAL_SEEDS, estimators: bool = True, plant_model: str = "own") -> list[Case]:
+          nominal_seeds: int = NOMINAL_SEEDS, estimators: bool = True, plant_model: str = "own",
+          actuators=ACTUATOR_PLANTS) -> list[Case]:
     """Every simulation of the matrix (a subset with smaller arguments), on ``plant_model``
     (``mb``: the multi-body model, its box the tyre factors of :data:`MB_PLANTS`)."""
     return [replace(c, plant_model=plant_model) for c in _cases(controllers, plants, loads, speeds, nominal_seeds,
-                                                                 estimators)]
+                                                                 estimators, actuators)]
 
 
-def _cases(controllers, plants, loads, speeds, nominal_seeds, estimators) -> list[Case]:
+def _cases(controllers, plants, loads, speeds, nominal_seeds, estimators, actuators=ACTUATOR_PLANTS) -> list[Case]:
     out: list[Case] = []
     for c in controllers:
         for f, r in plants:
@@ -107,6 +118,13 @@ def _cases(controllers, plants, loads, speeds, nominal_seeds, estimators) -> lis
                     out += [Case("dlc", c, f, r, load, seed), Case("roundabout", c, f, r, load, seed)]
                     if estimators:
                         out.append(Case("dlc", c, f, r, load, seed, warm=True))
+    if estimators and NOMINAL in plants:                  # the actuator's plants: nominal tyres, +1000 kg
+        for c in controllers:
+            for act in actuators:
+                out += [Case("straight", c, *NOMINAL, 1000.0, 0, 29.0, actuator=act),
+                        Case("dlc", c, *NOMINAL, 1000.0, 0, actuator=act),
+                        Case("dlc", c, *NOMINAL, 1000.0, 0, warm=True, actuator=act)]
+        out += [Case("understeer", "mffrls-mpc", *NOMINAL, 1000.0, actuator=act) for act in actuators]
     if estimators:
         for f, r in plants:
             for load in loads:
@@ -127,7 +145,9 @@ def run_case(case: Case) -> dict:
            "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
            "oscillation": bool(m["oscillation"]), "mass_error_pct": m["mass_error_pct"],
            "mass_converged_s": m["mass_converged_s"], "solver_fallbacks": m["solver_fallbacks"],
-           "monitor": m["monitor"]}
+           "monitor": m["monitor"], "actuator": list(case.actuator),
+           "delay_dead_time_s": m["delay_dead_time_s"], "delay_plant_dead_time_s": m["delay_plant_dead_time_s"],
+           "delay_confident": m["delay_confident"]}
     if case.kind == "drift":
         mass = tr["mass"]
         row["mass_drift_pct"] = float(100.0 * np.abs(mass / mass[0] - 1.0).max())
@@ -137,6 +157,7 @@ def run_case(case: Case) -> dict:
         row["understeer_error_mradpmps2"] = 1e3 * abs(m["understeer_gradient"] - m["plant_understeer_gradient"])
         row["understeer_confident"] = bool(tr["k_us_learned"][-1])
         row["learned_tyres"] = list(res.learned_tyres)
+        row["learned_delay"] = list(res.learned_delay)
     return row
 
 
@@ -152,16 +173,23 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
     # first everything that needs no earlier drive, then the warm lane changes with the tyre
     # learner's state from the mixed drive on their plant and load (run for them if not listed)
     first = [c for c in case_list if not c.warm]
-    keys = {(c.front, c.rear, c.load_kg) for c in case_list if c.warm}
-    listed = {(c.front, c.rear, c.load_kg) for c in first if c.kind == "understeer"}
+    keys = {(c.front, c.rear, c.load_kg, c.actuator) for c in case_list if c.warm}
+    listed = {(c.front, c.rear, c.load_kg, c.actuator) for c in first if c.kind == "understeer"}
     model = case_list[0].plant_model if case_list else "own"
-    extra = [Case("understeer", "mffrls-mpc", f, r, load, plant_model=model) for f, r, load in sorted(keys - listed)]
+    extra = [Case("understeer", "mffrls-mpc", f, r, load, plant_model=model, actuator=act)
+             for f, r, load, act in sorted(keys - listed)]
     if bar and extra:
         bar.total += len(extra)
     rows = _run_all(first + extra, workers, bar)
-    learned = {(r["front"], r["rear"], r["load_kg"]): tuple(r["learned_tyres"]) for r in rows if r["kind"] == "understeer"}
+    learned = {(r["front"], r["rear"], r["load_kg"], tuple(r["actuator"])): (tuple(r["learned_tyres"]),
+                                                                           tuple(r["learned_delay"]))
+               for r in rows if r["kind"] == "understeer"}
     rows = rows[:len(first)]
-    warm = [replace(c, learned_tyres=learned[(c.front, c.rear, c.load_kg)]) for c in case_list if c.warm]
+    warm = []
+    for c in case_list:
+        if c.warm:
+            tyres, delay = learned[(c.front, c.rear, c.load_kg, c.actuator)]
+            warm.append(replace(c, learned_tyres=tyres, learned_delay=delay))
     rows += _run_all(warm, workers, bar)
     if bar:
         bar.close()
@@ -193,8 +221,10 @@ def summarize(rows: list[dict]) -> dict:
     """Per controller: the worst figure over the box and over the nominal plant's seeds;
     for the estimators their worst figures; and which targets are met."""
     out: dict = {"controllers": {}, "estimators": {}, "targets": TARGETS}
-    for c in sorted({r["controller"] for r in rows if r["kind"] in ("straight", "dlc", "roundabout")}):
-        mine = [r for r in rows if r["controller"] == c]
+    tyre_rows = [r for r in rows if tuple(r.get("actuator", NOMINAL_ACTUATOR)) == NOMINAL_ACTUATOR]
+    act_rows = [r for r in rows if tuple(r.get("actuator", NOMINAL_ACTUATOR)) != NOMINAL_ACTUATOR]
+    for c in sorted({r["controller"] for r in tyre_rows if r["kind"] in ("straight", "dlc", "roundabout")}):
+        mine = [r for r in tyre_rows if r["controller"] == c]
         nom = [r for r in mine if (r["front"], r["rear"]) == NOMINAL]
         s = {
             "straight_oscillations": sum(r["oscillation"] for r in mine if r["kind"] == "straight"),
@@ -222,6 +252,28 @@ def summarize(rows: list[dict]) -> dict:
         est["mass_converged_s"] = None if any(v is None for v in conv) else max(conv)
     est["understeer_error_mradpmps2"] = _worst(rows, "understeer_error_mradpmps2", kind="understeer")
     est["understeer_unconfident"] = sum(1 for r in rows if r["kind"] == "understeer" and not r["understeer_confident"])
+    if act_rows:
+        act = out["actuator"] = {}
+        for a in sorted({tuple(r["actuator"]) for r in act_rows}):
+            mine = [r for r in act_rows if tuple(r["actuator"]) == a]
+            act[f"dead x{a[0]:g} lag x{a[1]:g}"] = {
+                c: {"dlc_cold_m": _worst(mine, "max_lateral_error_m", kind="dlc", warm=False, controller=c),
+                    "dlc_warm_m": _worst(mine, "max_lateral_error_m", kind="dlc", warm=True, controller=c),
+                    "straight_m": _worst(mine, "max_lateral_error_m", kind="straight", controller=c),
+                    "straight_oscillations": sum(r["oscillation"] for r in mine
+                                                 if r["kind"] == "straight" and r["controller"] == c)}
+                for c in sorted({r["controller"] for r in mine if r["kind"] != "understeer"})}
+            drive = [r for r in mine if r["kind"] == "understeer"]
+            if drive:
+                act[f"dead x{a[0]:g} lag x{a[1]:g}"]["delay_error_ms"] = 1e3 * max(
+                    abs(r["delay_dead_time_s"] - r["delay_plant_dead_time_s"]) for r in drive)
+                act[f"dead x{a[0]:g} lag x{a[1]:g}"]["delay_confident"] = all(r["delay_confident"] for r in drive)
+        for k, key in (("dead x1.5 lag x1", "actuator_dlc_warm_x1.5_m"), ("dead x2 lag x1", "actuator_dlc_warm_x2_m")):
+            if k in act and "mffrls-mpc" in act[k]:
+                est[key] = act[k]["mffrls-mpc"]["dlc_warm_m"]
+        errs = [v["delay_error_ms"] for v in act.values() if "delay_error_ms" in v]
+        if errs:
+            est["actuator_delay_error_ms"] = max(errs)
     if any(r["controller"] == "stanley" for r in rows):
         out["baseline_losses"] = baseline_losses(rows)
     out["met"] = _targets_met(out)
@@ -232,7 +284,8 @@ def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: 
     """The cases (kind, plant, load, seed, speed, warm) where ``controller`` is not better than
     the geometric ``baseline`` on max or on rms lateral error."""
     def key(r):
-        return (r["kind"], r["front"], r["rear"], r["load_kg"], r["seed"], r["speed_mps"], r["warm"])
+        return (r["kind"], r["front"], r["rear"], r["load_kg"], r["seed"], r["speed_mps"], r["warm"],
+                tuple(r.get("actuator", NOMINAL_ACTUATOR)))
     base = {key(r): r for r in rows if r["controller"] == baseline}
     out = []
     for r in rows:
@@ -243,6 +296,7 @@ def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: 
             k = key(r)
             out.append(f"{k[0]} front {k[1]:g} rear {k[2]:g} +{k[3]:.0f} kg seed {k[4]}"
                        + (f" {k[5]:g} m/s" if k[5] else "") + (" warm" if k[6] else "")
+                       + (f" dead time x{k[7][0]:g} lag x{k[7][1]:g}" if k[7] != NOMINAL_ACTUATOR else "")
                        + f": {r['max_lateral_error_m']:.3f}/{r['rms_lateral_error_m']:.3f} vs "
                          f"{b['max_lateral_error_m']:.3f}/{b['rms_lateral_error_m']:.3f} m")
     return out
@@ -259,7 +313,8 @@ def _targets_met(summary: dict) -> dict:
             if s.get(key) is not None:
                 met[f"{c}:{key}"] = s[key] <= TARGETS[key]
     est = summary["estimators"]
-    for key in ("mass_drift_pct_unexcited", "mass_final_error_pct", "mass_converged_s", "understeer_error_mradpmps2"):
+    for key in ("mass_drift_pct_unexcited", "mass_final_error_pct", "mass_converged_s", "understeer_error_mradpmps2",
+                "actuator_dlc_warm_x1.5_m", "actuator_dlc_warm_x2_m", "actuator_delay_error_ms"):
         if key in est:
             met[key] = est[key] is not None and est[key] <= TARGETS[key]
     if "baseline_losses" in summary:
@@ -316,9 +371,24 @@ def markdown_table(summary: dict) -> str:
                            ("mass_final_error_pct", "mass run: final error, %"),
                            ("mass_converged_s", "mass run: within 2 % after, s of excitation"),
                            ("understeer_error_mradpmps2", "learned K_us after 60 s mixed driving (every load): error, mrad/(m/s^2)"),
-                           ("understeer_unconfident", "learner not confident after 60 s (plants)")):
+                           ("understeer_unconfident", "learner not confident after 60 s (plants)"),
+                           ("actuator_dlc_warm_x1.5_m", "lane change warm, dead time x1.5 (MFFRLS+MPC), m"),
+                           ("actuator_dlc_warm_x2_m", "lane change warm, dead time x2 (MFFRLS+MPC), m"),
+                           ("actuator_delay_error_ms", "learned dead time against the plant's, worst, ms")):
             if key in est:
                 lines.append(f"| {label} | {'<= ' + str(TARGETS[key]) if key in TARGETS else '0'} | {_fmt(est[key])} |")
+    act = summary.get("actuator")
+    if act:
+        cs_a = sorted({c for v in act.values() for c in v if isinstance(v[c], dict)})
+        lines += ["", "| steering actuator (nominal tyres, +1000 kg): lane change cold / warm, straight 29 m/s; max error, m "
+                      "| " + " | ".join(cs_a) + " | dead time learned (60 s mixed), error ms |",
+                  "|---|" + "---|" * (len(cs_a) + 1)]
+        for name, v in act.items():
+            cells = [(f"{_fmt(v[c]['dlc_cold_m'])} / {_fmt(v[c]['dlc_warm_m'])} / {_fmt(v[c]['straight_m'])}"
+                      + (f" ({v[c]['straight_oscillations']} osc.)" if v[c]["straight_oscillations"] else ""))
+                     if c in v else "-" for c in cs_a]
+            d = _fmt(v.get("delay_error_ms"), 1) + ("" if v.get("delay_confident", True) else " (not confident)")
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {d} |")
     losses = summary.get("baseline_losses")
     if losses is not None:
         lines += ["", f"MFFRLS+MPC against the geometric baseline (Stanley): better on max and rms lateral error in "

@@ -259,8 +259,8 @@ def test_the_learned_delay_keeps_the_lane_change_with_a_slower_actuator():
     """Issue 22: the plant's dead time x2 (120 ms). 60 s of mixed driving teach the delay
     learner the plant's dead time (within 10 ms) and lag; the lane change warm (the learned
     delay and tyres restored, as the state file does) stays within the target's 0.06 m, where
-    the same with the delay learning off swings out further (measured 0.023 against 0.068 m;
-    x1.5: 0.024 against 0.036 m)."""
+    the same with the delay learning off swings out further (measured 0.021 against 0.068 m;
+    x1.5: 0.023 against 0.036 m). The propagation: 120 ms + the 80 ms lag's delay at 1 Hz."""
     mixed = run(RunOptions("winding", delay_ms=120.0, sensors="field", load_kg=1000.0, seed=0))
     m = mixed.metrics
     assert m["delay_confident"] and abs(m["delay_dead_time_s"] - 0.12) <= 0.01
@@ -269,5 +269,5 @@ def test_the_learned_delay_keeps_the_lane_change_with_a_slower_actuator():
                           learned_tyres=mixed.learned_tyres)).metrics
     off = run(RunOptions("dlc", delay_ms=120.0, sensors="field", seed=0, learned_tyres=mixed.learned_tyres,
                          overrides={"estimator": {"learn_delay": False}})).metrics
-    assert warm["max_lateral_error_m"] <= 0.06 and warm["delay_propagation_s"] == pytest.approx(0.20)
+    assert warm["max_lateral_error_m"] <= 0.06 and warm["delay_propagation_s"] == pytest.approx(0.19)
     assert off["max_lateral_error_m"] > warm["max_lateral_error_m"] + 0.02

@@ -108,6 +108,7 @@ class EstimatorParams:
     delay_confident_std_s: float
     delay_restore_std_s: float
     delay_prior_std_s: float
+    delay_equivalent_hz: float
     huber_threshold_n: float
     initial_variance_kg2: float
     residual_std_n: float

@@ -229,8 +229,11 @@ class PathTracker:
     @property
     def delay_propagation_s(self) -> float:
         """The delay (s) the MPC's state is propagated through now: the configured one, moved
-        towards the learned (or restored) dead time + lag by the weight prior var / (prior var +
-        its var) (:mod:`daemon.core.delay`; before ``delay_min_samples`` the configured one)."""
+        towards the learned (or restored) dead time + the lag as a delay by the weight prior
+        var / (prior var + its var) (:mod:`daemon.core.delay`; before ``delay_min_samples`` the
+        configured one). The lag enters as the delay of its phase at ``delay_equivalent_hz``,
+        atan(omega tau) / omega: the whole tau overshot a slow actuator (lag 160 ms: propagating
+        0.22 s gave 0.146 m in the lane change, 0.18 s 0.034 m, the configured 0.14 s 0.074 m)."""
         cfg = self.cfg.steering
         learner = self.delay_learner
         std = learner.usable_std_s
@@ -238,7 +241,9 @@ class PathTracker:
             return cfg.delay_propagation_s
         prior = self.cfg.estimator.delay_prior_std_s ** 2
         w = prior / (prior + std ** 2)
-        return (1.0 - w) * cfg.delay_propagation_s + w * (learner.dead_time_s + learner.lag_s)
+        omega = 2.0 * math.pi * self.cfg.estimator.delay_equivalent_hz
+        lag_as_delay = math.atan(omega * learner.lag_s) / omega
+        return (1.0 - w) * cfg.delay_propagation_s + w * (learner.dead_time_s + lag_as_delay)
 
     @property
     def delay_source(self) -> str:
