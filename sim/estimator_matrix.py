@@ -10,9 +10,9 @@ our plant and the multi-body one; the daemon's estimator (``joint``) and the pap
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
+from .robustness import run_pool
 from .runner import RunOptions, run
 
 ROLLING_FACTORS = (0.5, 1.0, 2.0)
@@ -70,18 +70,7 @@ def run_cells(cell_list: list[Cell], workers: int = 2, progress: bool = False) -
             bar = tqdm(total=len(cell_list), unit="run", desc="estimators")
         except ImportError:
             bar = None
-    rows = []
-    if workers <= 1:
-        for c in cell_list:
-            rows.append(run_cell(c))
-            if bar:
-                bar.update()
-    else:
-        with ProcessPoolExecutor(workers) as ex:
-            for row in ex.map(run_cell, cell_list, chunksize=1):
-                rows.append(row)
-                if bar:
-                    bar.update()
+    rows = run_pool(run_cell, cell_list, workers, bar)
     if bar:
         bar.close()
     return rows

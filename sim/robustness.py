@@ -197,15 +197,21 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
 
 
 def _run_all(case_list: list[Case], workers: int, bar) -> list[dict]:
+    return run_pool(run_case, case_list, workers, bar)
+
+
+def run_pool(fn, items: list, workers: int, bar=None) -> list:
+    """``[fn(item) for item in items]``, ``workers`` processes at a time (in order), advancing
+    the progress ``bar`` (or None) per item."""
     rows = []
     if workers <= 1:
-        for c in case_list:
-            rows.append(run_case(c))
+        for item in items:
+            rows.append(fn(item))
             if bar:
                 bar.update()
     else:
         with ProcessPoolExecutor(workers) as ex:
-            for row in ex.map(run_case, case_list, chunksize=1):
+            for row in ex.map(fn, items, chunksize=1):
                 rows.append(row)
                 if bar:
                     bar.update()
