@@ -89,3 +89,16 @@ def test_the_telemetry_table_lists_every_field_the_loop_sends():
     from pathtrackd.daemon.telemetry import Telemetry
     Telemetry.model_validate(record)
     assert set(Telemetry.model_fields) - {"schema_"} == set(record) - {"schema"}
+
+
+def test_the_configuration_page_lists_every_key_of_every_section():
+    """Issue 24: docs/configuration.md, generated from the config model, is in step, and
+    every key of every section is in it with its default."""
+    text = (DOCS / "configuration.md").read_text()
+    assert generator().render_config(text) == text, "run: python docs/generate.py"
+    cfg = Config()
+    for section, model in cfg:
+        assert f"### [{section}]" in text, section
+        for key in type(model).model_fields:
+            assert f"| `{key}` |" in text, (section, key)
+    assert "| `method` | `\"joint\"` | 'joint', 'mffrls', 'rls' |" in text
