@@ -402,8 +402,25 @@ def write_recording_report(out: dict, traces: dict, out_dir: str) -> list[Path]:
     return paths
 
 
+def report_panels(res: ReplayResult) -> tuple[list[str], list[str]]:
+    """The report's panels that carry information for this log (``mass`` always; the
+    understeer gradient if the learner took a sample; the dropped frames if any were), and
+    one line for each that does not, saying why."""
+    panels, absent = ["mass"], []
+    if res.understeer_updates:
+        panels.append("understeer")
+    else:
+        absent.append("the understeer gradient (no cornering sample in the log: the learner kept its prior)")
+    if sum(res.rejected.values()):
+        panels.append("dropped")
+    else:
+        absent.append(f"dropped frames (none of {res.frames} was dropped)")
+    return panels, absent
+
+
 def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
-    """``replay.json`` and ``replay.png`` (mass +- sigma, the understeer gradient, the rejects)."""
+    """``replay.json`` and ``replay.png``: only the panels that carry information for this log
+    (:func:`report_panels`), and a line saying what is absent and why."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / "replay.json"]
@@ -414,28 +431,33 @@ def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
     except ImportError:
         return paths
     tr = res.trace
-    fig, ax = plt.subplots(3, 1, figsize=(8, 8), constrained_layout=True)
+    panels, absent = report_panels(res)
+    fig, axes = plt.subplots(len(panels), 1, figsize=(8, 2.7 * len(panels) + 0.5), constrained_layout=True,
+                             squeeze=False)
+    ax = dict(zip(panels, axes[:, 0]))
+    t = tr["t"] - tr["t"][0] if tr["t"].size else tr["t"]
+    a = ax["mass"]
     if tr["t"].size:
-        t = tr["t"] - tr["t"][0]
         sd = np.sqrt(tr["variance"])
-        ax[0].plot(t, tr["mass"], label="estimate")
-        ax[0].fill_between(t, tr["mass"] - sd, tr["mass"] + sd, alpha=0.3, label="+- 1 sigma")
-        ax[1].plot(t, tr["k_us"] * 1e3)
-    ax[0].set_ylabel("mass (kg)")
-    ax[0].legend(loc="best")
-    ax[0].set_title(f"{Path(res.log).name} with map {res.map}: {res.estimator_updates} updates, "
-                    f"{'confident' if res.mass_confident else 'not confident'}")
-    ax[1].set_ylabel("K_us (mrad per m/s^2)")
-    ax[1].set_title("understeer gradient" + ("" if res.understeer_updates else " (no cornering in the log)"))
-    ax[1].set_xlabel("log time (s)")
-    reasons = dict(res.rejected)
-    if reasons:
-        ax[2].barh(list(reasons), list(reasons.values()))
-    else:
-        ax[2].text(0.5, 0.5, "none dropped", ha="center", va="center", transform=ax[2].transAxes)
-        ax[2].set_axis_off()
-    ax[2].set_title(f"frames dropped by reason, of {res.frames} ({res.decoded} decoded, "
-                    f"{res.checksums_verified} checksums verified)")
+        a.plot(t, tr["mass"], label="estimate")
+        a.fill_between(t, tr["mass"] - sd, tr["mass"] + sd, alpha=0.3, label="+- 1 sigma")
+        a.legend(loc="best")
+    a.set_ylabel("mass (kg)")
+    a.set_title(f"{Path(res.log).name} with map {res.map}: {res.estimator_updates} updates, "
+                f"{'confident' if res.mass_confident else 'not confident'}\nroad load {res.road_load_n:.0f} N "
+                f"({'confident' if res.road_load_confident else 'not confident'})")
+    if "understeer" in ax:
+        ax["understeer"].plot(t, tr["k_us"] * 1e3)
+        ax["understeer"].set_ylabel("K_us (mrad per m/s^2)")
+        ax["understeer"].set_title(f"understeer gradient ({res.understeer_updates} updates)")
+    if "dropped" in ax:
+        reasons = dict(res.rejected)
+        ax["dropped"].barh(list(reasons), list(reasons.values()))
+        ax["dropped"].set_title(f"frames dropped by reason, of {res.frames} ({res.decoded} decoded, "
+                                f"{res.checksums_verified} checksums verified)")
+    axes[-1, 0].set_xlabel("log time (s)" if panels[-1] != "dropped" else "frames")
+    if absent:
+        fig.suptitle("not shown: " + "; ".join(absent), fontsize=8)
     paths.append(out / "replay.png")
     fig.savefig(paths[-1], dpi=100)
     plt.close(fig)

@@ -136,6 +136,22 @@ def test_a_shipped_map_decodes_with_its_own_dbc_and_reports_the_road_load(log, n
     assert shipped == (DATA / "dbc" / load_map(name).dbc).read_bytes()
 
 
+@needs_data
+def test_the_report_shows_only_what_the_log_informs(tmp_path):
+    """Issue 24: the truck's normal.log has no cornering sample and drops J1939 'not
+    available' values; the RAV4 minute drops nothing: each report says what it leaves out."""
+    from pathtrackd.sim.replay import report_panels, write_report
+    truck = replay(str(TRUCK / "normal_candump-l.log"), "j1939_truck", None)
+    panels, absent = report_panels(truck)
+    assert panels == ["mass", "dropped"] and "understeer gradient" in absent[0]
+    rav4 = replay(str(RAV4), "rav4_2017", None)
+    panels, absent = report_panels(rav4)
+    assert panels == ["mass", "understeer"] and absent == ["dropped frames (none of 53800 was dropped)"]
+    pytest.importorskip("matplotlib")
+    paths = write_report(rav4, tmp_path / "r")
+    assert [p.name for p in paths] == ["replay.json", "replay.png"] and paths[1].stat().st_size > 10000
+
+
 def test_a_map_whose_dbc_is_not_beside_it_asks_for_dbc(tmp_path):
     from pathtrackd.sim.replay import load_log_dbc
     m = tmp_path / "m.toml"
