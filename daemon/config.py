@@ -259,7 +259,7 @@ class EstimatorConfig(_Section):
                                        "settle)")
     understeer_filter_hz: float = Field(
         2.0, gt=0, le=20, description="cut-off of the learner's low-pass on every signal (Hz): 4 Hz lets the "
-                                      "yaw-acceleration noise bias J low (README \"Robustness\")")
+                                      "yaw-acceleration noise bias J low (docs/robustness.md)")
     understeer_range_radpmps2: float = Field(
         0.01, gt=0, le=0.1, description="learned K_us clamped to the config's value +- this (rad per m/s^2)")
     understeer_residual_std_rad: float = Field(

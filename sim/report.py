@@ -25,7 +25,7 @@ PAPER = {"estimator": {"learn_delay": False}}      # the paper's method: its est
 def matrix(seed: int = 0) -> list[tuple[str, RunOptions]]:
     """(group, options) of every run of the paper's matrix plus the delay-compensation ablation,
     with the paper's method (MFFRLS on the file's road load, the configured delay): what the
-    daemon learns beyond it is issue 22's (``sim estimators``, README)."""
+    daemon learns beyond it is issue 22's (``sim estimators``, docs/learning.md)."""
     runs: list[tuple[str, RunOptions]] = []
     for load in (0.0, 500.0, 1000.0):
         for est in ("mffrls", "rls"):

@@ -346,7 +346,7 @@ def _fmt(v, digits=3):
 
 
 def markdown_table(summary: dict) -> str:
-    """The README's robustness table."""
+    """The robustness table (docs/robustness.md)."""
     cs = list(summary["controllers"])
     lines = ["| figure (field sensors) | target | " + " | ".join(cs) + " |",
              "|---|---|" + "---|" * len(cs)]

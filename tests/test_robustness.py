@@ -3,7 +3,7 @@
 The plants are not the controller's config: tyre stiffness front and rear apart from the
 file (the issue's near-neutral van at front x1.2 / rear x0.7, and the box corner
 x1.4 / x0.6), field-grade INS noise with position jumps. The bounds are the issue's
-targets; the full matrix and its table are in the README.
+targets; the full matrix and its table are in docs/robustness.md.
 """
 
 import pytest

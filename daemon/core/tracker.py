@@ -82,7 +82,7 @@ class PathTracker:
             self.controller = MpcController(cfg.mpc, probe)
         self.uses_estimate = cfg.control.controller == "mffrls-mpc"
         # the learned tyres go to the MPCs; LQR, the paper's fixed baseline, keeps the config's (its gain on
-        # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, README "Robustness")
+        # the learned soft-front model lost the wet lane change: box 0.14 -> 0.29 m, docs/robustness.md)
         self.uses_learned_tyres = cfg.estimator.learn_understeer and cfg.control.controller not in ("lqr", "stanley")
         self.model_based = cfg.control.controller != "stanley"      # the geometric law: no prediction, no propagation
         # the runtime monitor, and the geometric law it falls back to (daemon/core/monitor.py)

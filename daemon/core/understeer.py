@@ -37,7 +37,7 @@ says how far each of K_us and J has come, by its variance, from the prior toward
 confidence bound (0 at the prior, 1 once below the bound), and the tracker moves its model
 from its own tyres towards the learned ones by that much. No step in the model when the
 learner turns confident, and a soft front is in the model by the middle of the first
-transition, not at its end (README "Robustness").
+transition, not at its end (docs/robustness.md).
 """
 
 from __future__ import annotations
