@@ -41,6 +41,7 @@ MEDIAN_WINDOW = 5           # samples of the joint estimator's spike filter
 JERK_WINDOW_S = 0.1         # s over which the joint estimator judges phi's rate
 MAX_GROUPS = 24             # groups of phi the joint estimator keeps
 BLOCK_S = 0.5               # s of consecutive samples the joint estimator averages into one block
+GAP_SAMPLES = 3             # refused samples in a row that make a gap for the joint estimator (fewer: skipped)
 
 
 class MassEstimator:
@@ -180,7 +181,9 @@ class MassRoadLoadEstimator(MassEstimator):
     off with the same y, and the mass ran to its bound at constant speed).
 
     - y and phi pass a median of 5 samples (spikes) and a common low-pass
-      (``road_load_prefilter_hz``), both restarted after a gap; no sample while the filtered
+      (``road_load_prefilter_hz``), both restarted after a gap (:data:`GAP_SAMPLES` refused
+      samples in a row: a lone refused one, a torque spike below -min_drive_torque_nm, is
+      skipped; with 1 % spikes every one of them cut the cruise's blocks short); no sample while the filtered
       phi moves faster than ``road_load_max_jerk_mps3`` (a transient: the wheels, the tyres
       and the filters are not quasi-static);
     - consecutive samples make a block of :data:`BLOCK_S` (sums of w, w phi, w y; w Huber's
@@ -226,6 +229,7 @@ class MassRoadLoadEstimator(MassEstimator):
         self._raw.clear()
         self._recent_phi.clear()
         self._excited_run = 0
+        self._refused_run = 0
         self.mass_kg, self.road_load_extra_n = mass_kg, 0.0
         self._solve(move=False)
 
@@ -299,11 +303,15 @@ class MassRoadLoadEstimator(MassEstimator):
         if not (math.isfinite(s.motor_torque_nm) and math.isfinite(s.long_accel_mps2)
                 and math.isfinite(s.speed_mps) and math.isfinite(s.gear_ratio) and math.isfinite(s.pitch_rad)
                 and math.isfinite(s.lat_accel_mps2) and math.isfinite(s.yaw_rate_radps)) or not self.excited(s):
+            self._refused_run += 1
+            if self._refused_run < GAP_SAMPLES:
+                return False                  # one refused sample (a torque spike) is skipped, not a gap
             self._close_block()
             self._excited_run, self._filtered = 0, None
             self._raw.clear()
             self._recent_phi.clear()
             return False
+        self._refused_run = 0
         y, phi = self.regression_sample(s)
         self._raw.append((y, phi))
         if len(self._raw) < self._raw.maxlen:
