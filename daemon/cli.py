@@ -222,19 +222,28 @@ def _estimators(args: argparse.Namespace) -> int:
     cell_list = [c for m in models for c in em.cells(m, accels=(0.8,) if args.quick else em.ACCELS_MPS2,
                                                        loads=(1000.0,) if args.quick else em.LOADS_KG)]
     rows = em.run_cells(cell_list, workers=args.workers, progress=not args.json)
-    summary = em.summarize(rows)
+    _matrix_out(args, "estimators", em.summarize(rows), rows, em.markdown_table)
+    return 0
+
+
+def _matrix_out(args: argparse.Namespace, name: str, summary: dict, rows: list, table, figure=None) -> None:
+    """A matrix's table, summary and runs: to ``--plot DIR`` (NAME.md, NAME.json, NAME.png
+    when ``figure`` draws one) and to stdout (the table, or with ``--json`` one object)."""
     if args.plot:
         from pathlib import Path
         out = Path(args.plot)
         out.mkdir(parents=True, exist_ok=True)
-        (out / "estimators.md").write_text(em.markdown_table(summary))
-        (out / "estimators.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
+        if figure is not None:
+            figure(rows, out / f"{name}.png")
+        (out / f"{name}.md").write_text(table(summary))
+        (out / f"{name}.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
     if args.json:
         json.dump({"summary": summary, "runs": rows}, sys.stdout)
         sys.stdout.write("\n")
     else:
-        sys.stdout.write(em.markdown_table(summary))
-    return 0
+        sys.stdout.write(table(summary))
+        if args.plot:
+            print(f"table, runs{' and figure' if figure else ''} written to {args.plot}/")
 
 
 def _robustness(args: argparse.Namespace, base: Config) -> int:
@@ -253,21 +262,7 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
                          nominal_seeds=1 if quick else rb.NOMINAL_SEEDS, plant_model=args.plant_model,
                          actuators=((2.0, 1.0),) if quick else rb.ACTUATOR_PLANTS)
     rows = rb.run_matrix(case_list, workers=args.workers, progress=not args.json)
-    summary = rb.summarize(rows)
-    if args.plot:
-        from pathlib import Path
-        out = Path(args.plot)
-        out.mkdir(parents=True, exist_ok=True)
-        rb.plot_matrix(rows, out / "robustness.png")
-        (out / "robustness.md").write_text(rb.markdown_table(summary))
-        (out / "robustness.json").write_text(json.dumps({"summary": summary, "runs": rows}, indent=1))
-    if args.json:
-        json.dump({"summary": summary, "runs": rows}, sys.stdout)
-        sys.stdout.write("\n")
-    else:
-        sys.stdout.write(rb.markdown_table(summary))
-        if args.plot:
-            print(f"table, figure and runs written to {args.plot}/")
+    _matrix_out(args, "robustness", rb.summarize(rows), rows, rb.markdown_table, rb.plot_matrix)
     return 0
 
 
