@@ -59,7 +59,6 @@ class ReplayResult:
     road_load_n: float = math.nan                   # the rolling-type road load at the estimated mass (N)
     road_load_std_n: float = math.nan               # its std (0: the config's, not learned: mffrls/rls)
     road_load_confident: bool = False
-    delay_learned: bool = False                     # the actuator's dead time: needs the command and the angle
     understeer_gradient: float = math.nan
     understeer_variance: float = math.nan
     understeer_confident: bool = False

@@ -181,8 +181,8 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
     if bar and extra:
         bar.total += len(extra)
     rows = _run_all(first + extra, workers, bar)
-    learned = {(r["front"], r["rear"], r["load_kg"], tuple(r["actuator"])): (tuple(r["learned_tyres"]),
-                                                                           tuple(r["learned_delay"]))
+    learned = {(r["front"], r["rear"], r["load_kg"], _actuator(r)): (tuple(r["learned_tyres"]),
+                                                                    tuple(r["learned_delay"]))
                for r in rows if r["kind"] == "understeer"}
     rows = rows[:len(first)]
     warm = []
@@ -218,6 +218,11 @@ def run_pool(fn, items: list, workers: int, bar=None) -> list:
     return rows
 
 
+def _actuator(row: dict) -> tuple:
+    """A row's (dead time, lag) factors of the plant's actuator (rows of older runs: nominal)."""
+    return tuple(row.get("actuator", NOMINAL_ACTUATOR))
+
+
 def _worst(rows, key, **match):
     vals = [r[key] for r in rows if all(r[k] == v for k, v in match.items()) and r.get(key) is not None]
     return max(vals) if vals else None
@@ -227,8 +232,8 @@ def summarize(rows: list[dict]) -> dict:
     """Per controller: the worst figure over the box and over the nominal plant's seeds;
     for the estimators their worst figures; and which targets are met."""
     out: dict = {"controllers": {}, "estimators": {}, "targets": TARGETS}
-    tyre_rows = [r for r in rows if tuple(r.get("actuator", NOMINAL_ACTUATOR)) == NOMINAL_ACTUATOR]
-    act_rows = [r for r in rows if tuple(r.get("actuator", NOMINAL_ACTUATOR)) != NOMINAL_ACTUATOR]
+    tyre_rows = [r for r in rows if _actuator(r) == NOMINAL_ACTUATOR]
+    act_rows = [r for r in rows if _actuator(r) != NOMINAL_ACTUATOR]
     for c in sorted({r["controller"] for r in tyre_rows if r["kind"] in ("straight", "dlc", "roundabout")}):
         mine = [r for r in tyre_rows if r["controller"] == c]
         nom = [r for r in mine if (r["front"], r["rear"]) == NOMINAL]
@@ -260,9 +265,9 @@ def summarize(rows: list[dict]) -> dict:
     est["understeer_unconfident"] = sum(1 for r in rows if r["kind"] == "understeer" and not r["understeer_confident"])
     if act_rows:
         act = out["actuator"] = {}
-        for a in sorted({tuple(r["actuator"]) for r in act_rows}):
-            mine = [r for r in act_rows if tuple(r["actuator"]) == a]
-            act[f"dead x{a[0]:g} lag x{a[1]:g}"] = {
+        for a in sorted({_actuator(r) for r in act_rows}):
+            mine = [r for r in act_rows if _actuator(r) == a]
+            plant = act[f"dead x{a[0]:g} lag x{a[1]:g}"] = {
                 c: {"dlc_cold_m": _worst(mine, "max_lateral_error_m", kind="dlc", warm=False, controller=c),
                     "dlc_warm_m": _worst(mine, "max_lateral_error_m", kind="dlc", warm=True, controller=c),
                     "straight_m": _worst(mine, "max_lateral_error_m", kind="straight", controller=c),
@@ -271,9 +276,9 @@ def summarize(rows: list[dict]) -> dict:
                 for c in sorted({r["controller"] for r in mine if r["kind"] != "understeer"})}
             drive = [r for r in mine if r["kind"] == "understeer"]
             if drive:
-                act[f"dead x{a[0]:g} lag x{a[1]:g}"]["delay_error_ms"] = 1e3 * max(
-                    abs(r["delay_dead_time_s"] - r["delay_plant_dead_time_s"]) for r in drive)
-                act[f"dead x{a[0]:g} lag x{a[1]:g}"]["delay_confident"] = all(r["delay_confident"] for r in drive)
+                plant["delay_error_ms"] = 1e3 * max(abs(r["delay_dead_time_s"] - r["delay_plant_dead_time_s"])
+                                                    for r in drive)
+                plant["delay_confident"] = all(r["delay_confident"] for r in drive)
         for k, key in (("dead x1.5 lag x1", "actuator_dlc_warm_x1.5_m"), ("dead x2 lag x1", "actuator_dlc_warm_x2_m")):
             if k in act and "mffrls-mpc" in act[k]:
                 est[key] = act[k]["mffrls-mpc"]["dlc_warm_m"]
@@ -290,8 +295,7 @@ def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: 
     """The cases (kind, plant, load, seed, speed, warm) where ``controller`` is not better than
     the geometric ``baseline`` on max or on rms lateral error."""
     def key(r):
-        return (r["kind"], r["front"], r["rear"], r["load_kg"], r["seed"], r["speed_mps"], r["warm"],
-                tuple(r.get("actuator", NOMINAL_ACTUATOR)))
+        return (r["kind"], r["front"], r["rear"], r["load_kg"], r["seed"], r["speed_mps"], r["warm"], _actuator(r))
     base = {key(r): r for r in rows if r["controller"] == baseline}
     out = []
     for r in rows:

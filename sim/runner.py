@@ -211,7 +211,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
     tr = {k: np.zeros(n) for k in ("t", "x", "y", "station", "e_d", "e_phi", "sw_cmd", "sw_meas", "mass",
                                    "ltr", "speed", "compute_s", "compensation", "limit", "mass_used",
                                    "e_d_seen", "e_phi_seen", "k_us", "v_y", "k_us_learner", "k_us_learned",
-                                   "mass_updates", "road_load")}
+                                   "mass_updates")}
     recorder = _recorder(opts, cfg, rig, sc) if opts.record else None
     wall0 = time.perf_counter()
     fallbacks = 0
@@ -245,7 +245,7 @@ def run(opts: RunOptions, base: Config | None = None) -> RunResult:
         tr["compensation"][k], tr["limit"][k] = diag.compensation, diag.front_wheel_angle_limit
         tr["mass_used"][k], tr["k_us"][k], tr["v_y"][k] = diag.mass_used, diag.understeer_gradient, s.vy
         tr["e_d_seen"][k], tr["e_phi_seen"][k] = diag.lateral_error, diag.heading_error
-        tr["mass_updates"][k], tr["road_load"][k] = tracker.estimator.updates, tracker.estimator.road_load_n
+        tr["mass_updates"][k] = tracker.estimator.updates
         tr["k_us_learner"][k], tr["k_us_learned"][k] = tracker.understeer.k_us, diag.understeer_source == "learned"
         if recorder is not None:
             _record_step(recorder, k, t, meas, cmd.steering_wheel_angle_rad, tracker, path, s, err, pp.mass_kg)

@@ -92,17 +92,30 @@ class MassEstimator:
         """The rolling-type road load at the estimated mass (N): m g f + the learned extra."""
         return self.mass_kg * GRAVITY_MPS2 * self.vehicle.rolling_resistance + self.road_load_extra_n
 
-    def excited(self, s: ChassisState) -> bool:
-        """True when this sample may enter the regression (the model holds and is excited)."""
-        c, v = self.cfg, self.vehicle
+    @staticmethod
+    def inputs_finite(s: ChassisState) -> bool:
+        """True when every signal the regression and its gates read is finite."""
+        return (math.isfinite(s.motor_torque_nm) and math.isfinite(s.long_accel_mps2)
+                and math.isfinite(s.speed_mps) and math.isfinite(s.gear_ratio)
+                and math.isfinite(s.lat_accel_mps2) and math.isfinite(s.yaw_rate_radps))
+
+    def longitudinal_model_holds(self, s: ChassisState) -> bool:
+        """The gates every method shares: no brake, a gear, moving, straight enough (steering,
+        lateral acceleration, yaw rate), a plausible longitudinal acceleration."""
+        c = self.cfg
         return (not s.brake_active
                 and s.gear_ratio > 0.0
                 and s.speed_mps >= c.min_speed_mps
-                and s.motor_torque_nm >= c.min_drive_torque_nm
                 and abs(s.steering_wheel_angle_rad) <= c.max_steering_wheel_angle_rad
                 and abs(s.lat_accel_mps2) <= c.max_lat_accel_mps2
                 and abs(s.yaw_rate_radps) <= c.max_yaw_rate_radps
-                and abs(s.long_accel_mps2) <= c.max_long_accel_mps2
+                and abs(s.long_accel_mps2) <= c.max_long_accel_mps2)
+
+    def excited(self, s: ChassisState) -> bool:
+        """True when this sample may enter the regression (the model holds and is excited)."""
+        c, v = self.cfg, self.vehicle
+        return (self.longitudinal_model_holds(s)
+                and s.motor_torque_nm >= c.min_drive_torque_nm
                 and s.long_accel_mps2 + GRAVITY_MPS2 * v.rolling_resistance >= c.min_excitation_mps2)
 
     def regression_sample(self, s: ChassisState) -> tuple[float, float]:
@@ -124,9 +137,7 @@ class MassEstimator:
 
     def update(self, s: ChassisState) -> bool:
         """Feed one cycle; returns True when an RLS update was made."""
-        if not (math.isfinite(s.motor_torque_nm) and math.isfinite(s.long_accel_mps2)
-                and math.isfinite(s.speed_mps) and math.isfinite(s.gear_ratio)
-                and math.isfinite(s.lat_accel_mps2) and math.isfinite(s.yaw_rate_radps)):
+        if not self.inputs_finite(s):
             self._excited_run = 0
             return False
         if not self.excited(s):
@@ -225,6 +236,7 @@ class MassRoadLoadEstimator(MassEstimator):
         self._theta0 = (mass_kg, 0.0)
         self._groups: list[list[float]] = []     # [sum w, sum w phi, sum w y] per group of phi
         self._block = [0.0, 0.0, 0.0, 0]         # the open block: sum w, sum w phi, sum w y, samples
+        self._undecayed = 0                      # samples learned since the groups last decayed
         self._filtered: tuple[float, float] | None = None
         self._raw.clear()
         self._recent_phi.clear()
@@ -235,7 +247,8 @@ class MassRoadLoadEstimator(MassEstimator):
 
     @property
     def groups(self) -> list[tuple[float, float, float]]:
-        """(weight, mean phi m/s^2, mean y N) of each group: what the regression sees."""
+        """(weight, mean phi m/s^2, mean y N) of each group: what the regression saw at the last
+        block's end (the weights decay there, by every sample learned since)."""
         return [(g[0], g[1] / g[0], g[2] / g[0]) for g in self._groups if g[0] > 0.0]
 
     def _solve(self, move: bool = True) -> None:
@@ -289,20 +302,10 @@ class MassRoadLoadEstimator(MassEstimator):
     def excited(self, s: ChassisState) -> bool:
         """The scalar gate without its drive-torque and excitation floors: pulling, cruising
         and coasting all inform theta; braking (and regeneration) does not."""
-        c = self.cfg
-        return (not s.brake_active
-                and s.gear_ratio > 0.0
-                and s.speed_mps >= c.min_speed_mps
-                and s.motor_torque_nm >= -c.min_drive_torque_nm
-                and abs(s.steering_wheel_angle_rad) <= c.max_steering_wheel_angle_rad
-                and abs(s.lat_accel_mps2) <= c.max_lat_accel_mps2
-                and abs(s.yaw_rate_radps) <= c.max_yaw_rate_radps
-                and abs(s.long_accel_mps2) <= c.max_long_accel_mps2)
+        return self.longitudinal_model_holds(s) and s.motor_torque_nm >= -self.cfg.min_drive_torque_nm
 
     def update(self, s: ChassisState) -> bool:
-        if not (math.isfinite(s.motor_torque_nm) and math.isfinite(s.long_accel_mps2)
-                and math.isfinite(s.speed_mps) and math.isfinite(s.gear_ratio) and math.isfinite(s.pitch_rad)
-                and math.isfinite(s.lat_accel_mps2) and math.isfinite(s.yaw_rate_radps)) or not self.excited(s):
+        if not (self.inputs_finite(s) and math.isfinite(s.pitch_rad) and self.excited(s)):
             self._refused_run += 1
             if self._refused_run < GAP_SAMPLES:
                 return False                  # one refused sample (a torque spike) is skipped, not a gap
@@ -339,11 +342,7 @@ class MassRoadLoadEstimator(MassEstimator):
         gamma = y - phi * self.mass_kg - self.road_load_extra_n
         h = c.huber_threshold_n
         w = 1.0 if abs(gamma) <= h else h / abs(gamma)
-        lam = c.joint_forgetting_factor                    # the data's weight decays, the prior's does not
-        for g in self._groups:
-            g[0] *= lam
-            g[1] *= lam
-            g[2] *= lam
+        self._undecayed += 1                               # the groups' decay, applied at the block's end
         blk = self._block
         blk[0] += w
         blk[1] += w * phi
@@ -360,6 +359,13 @@ class MassRoadLoadEstimator(MassEstimator):
         and the estimate is solved again."""
         sw, swphi, swy, n = self._block
         self._block = [0.0, 0.0, 0.0, 0]
+        if self._undecayed:                                # every learned sample since: lambda each
+            f = self.cfg.joint_forgetting_factor ** self._undecayed
+            for g in self._groups:
+                g[0] *= f
+                g[1] *= f
+                g[2] *= f
+            self._undecayed = 0
         if n < self._min_group or sw <= 0.0:
             return
         phi = swphi / sw

@@ -236,9 +236,9 @@ class PathTracker:
         0.22 s gave 0.146 m in the lane change, 0.18 s 0.034 m, the configured 0.14 s 0.074 m)."""
         cfg = self.cfg.steering
         learner = self.delay_learner
-        std = learner.usable_std_s
-        if not (self.learns_delay and math.isfinite(std)):
+        if self.delay_source == "config":
             return cfg.delay_propagation_s
+        std = learner.usable_std_s
         prior = self.cfg.estimator.delay_prior_std_s ** 2
         w = prior / (prior + std ** 2)
         omega = 2.0 * math.pi * self.cfg.estimator.delay_equivalent_hz
@@ -247,6 +247,8 @@ class PathTracker:
 
     @property
     def delay_source(self) -> str:
+        """``learned`` when the learner's estimate enters the propagation (learning on, and a
+        learned or restored std), else ``config``."""
         return "learned" if self.learns_delay and math.isfinite(self.delay_learner.usable_std_s) else "config"
 
     def adopt_learned_delay(self) -> None:
