@@ -27,6 +27,9 @@ from dataclasses import dataclass
 
 INIT, STANDBY, ACTIVE, DEGRADED, FAULT = "INIT", "STANDBY", "ACTIVE", "DEGRADED", "FAULT"
 IN_CONTROL = (ACTIVE, DEGRADED)
+# why STANDBY did not engage in a cycle (the first condition unmet, in this order)
+ENGAGE_BLOCKERS = ("autonomy_disabled", "driver_override", "foreign_sender", "monitor_blocked", "inputs_stale",
+                   "no_path", "path_stale", "no_projection", "lateral_error", "heading_error", "engage_hold")
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +59,8 @@ class ModeMachine:
         self.transitions = 0
         self.handbacks = 0                     # ACTIVE/DEGRADED -> STANDBY or FAULT, since start
         self.engagements = 0                   # STANDBY -> ACTIVE, since start
+        # STANDBY cycles by the first engage condition unmet (the daemon's summary: why it waited)
+        self.waiting: dict[str, int] = {k: 0 for k in ENGAGE_BLOCKERS}
 
     def _go(self, mode: str, reason: str) -> None:
         if mode != self.mode:
@@ -107,19 +112,42 @@ class ModeMachine:
                 if i.now - self._degraded_since >= limit - 1e-9:
                     self._go(STANDBY, cause)
         elif self.mode == STANDBY:
-            if (i.autonomy_enabled and not i.driver_override and not i.foreign_sender and not i.monitor_blocked
-                    and i.inputs_fresh and path_fresh
-                    and i.lateral_error_m is not None and abs(i.lateral_error_m) <= c.engage_max_lateral_error_m
-                    and i.heading_error_rad is not None
-                    and abs(i.heading_error_rad) <= c.engage_max_heading_error_rad):
+            blocker = self._engage_blocker(i, path_fresh)
+            if blocker is None:
                 if self._engage_ok_since is None:
                     self._engage_ok_since = i.now
                 if not self._handed_back or i.now - self._engage_ok_since >= c.engage_hold_s - 1e-9:
                     self._engage_ok_since = None
                     self._go(ACTIVE, "engaged")
+                else:
+                    self.waiting["engage_hold"] += 1
             else:
+                self.waiting[blocker] += 1
                 self._engage_ok_since = None          # a break: the hold starts again
         return self.mode
+
+    def _engage_blocker(self, i: ModeInputs, path_fresh: bool) -> str | None:
+        """The first engage condition unmet (one of ENGAGE_BLOCKERS), or None."""
+        c = self.cfg
+        if not i.autonomy_enabled:
+            return "autonomy_disabled"
+        if i.driver_override:
+            return "driver_override"
+        if i.foreign_sender:
+            return "foreign_sender"
+        if i.monitor_blocked:
+            return "monitor_blocked"
+        if not i.inputs_fresh:
+            return "inputs_stale"
+        if not path_fresh:
+            return "no_path" if i.path_age_s is None else "path_stale"
+        if i.lateral_error_m is None or i.heading_error_rad is None:
+            return "no_projection"
+        if abs(i.lateral_error_m) > c.engage_max_lateral_error_m:
+            return "lateral_error"
+        if abs(i.heading_error_rad) > c.engage_max_heading_error_rad:
+            return "heading_error"
+        return None
 
     @staticmethod
     def _degraded_cause(i: ModeInputs, path_fresh: bool) -> str | None:

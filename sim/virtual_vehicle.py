@@ -121,6 +121,7 @@ class VirtualVehicle:
         db = db or load_dbc(cfg.can.dbc_file)
         self.codec = E2ECodec(db, rx=("STEER_COMMAND",), tx=INPUT_FRAMES)
         self._command_id = db.get_message_by_name("STEER_COMMAND").frame_id
+        self._ins_ids = {db.get_message_by_name(n).frame_id for n in ("INS_POSITION", "INS_ATTITUDE")}
         self.reset(scenario, load_kg, mu, seed, outlier_probability)
         self.autonomy_after_s = autonomy_after_s
         self.autonomy = True
@@ -147,6 +148,11 @@ class VirtualVehicle:
         self.in_control_cycles = 0
         self.command_stamps: list[float] = []   # receive timestamps of valid commands (s)
         self.step_gaps: list[tuple[float, float]] = []   # (from, to) of periods this process overslept (s)
+        # INS frames sent more than the plausibility's timing tolerance behind this process's schedule
+        # (it overslept and catches up): content older than its arrival, which a real INS never sends;
+        # the daemon may rightly refuse them as ``implausible``
+        self.late_ins_frames = 0
+        self._late_after_s = cfg.plausibility.timing_tolerance_s
         self._last_step: float | None = None
 
     @property
@@ -175,8 +181,8 @@ class VirtualVehicle:
 
     STEP_GAP_S = 0.04           # a step this much after the last: the vehicle itself was starved
 
-    def step(self, now: float) -> None:
-        """One 10 ms period at time ``now`` (s, the caller's clock)."""
+    def step(self, now: float, behind_s: float = 0.0) -> None:
+        """One 10 ms period at time ``now`` (s, the caller's clock), ``behind_s`` after its slot."""
         if self._last_step is not None and now - self._last_step > self.STEP_GAP_S and len(self.step_gaps) < 1000:
             self.step_gaps.append((self._last_step, now))     # its frames came late: not the controller's doing
         self._last_step = now
@@ -192,9 +198,12 @@ class VirtualVehicle:
         self.heading_errors.append(err.heading_error_rad)
         self.stations.append(err.station_m)
         self.xy.append((s.x, s.y))
-        self._send()
+        sent = self._send()
+        if behind_s > self._late_after_s:
+            self.late_ins_frames += sum(m.arbitration_id in self._ins_ids for m in sent)
 
-    def _send(self) -> None:
+    def _send(self) -> list[can.Message]:
+        """Send this period's frames (with the injected faults); returns what went on the bus."""
         m = self.rig.measure()
         autonomy = self.autonomy and self.t >= self.autonomy_after_s
         frames = chassis_frames(m, self.driver_override, autonomy)
@@ -265,13 +274,14 @@ class VirtualVehicle:
         if f.active("delay", t):
             f.held.extend(out)                     # the bus stalls: frames pile up
             f.count("delay")
-            return
+            return []
         out, f.held = f.held + out, []
         for m in out:
             try:
                 self.bus.send(m, timeout=0.002)
             except can.CanError:
                 pass
+        return out
 
     def summary(self, from_station_m: float | None = None) -> dict:
         st = np.array(self.stations)
@@ -286,7 +296,7 @@ class VirtualVehicle:
                 "max_command_gap_ends_s": (float(self.command_stamps[int(np.argmax(np.diff(self.command_stamps))) + 1]
                                                  - self.command_stamps[0]) if len(self.command_stamps) > 1 else None),
                 "injected": dict(self.faults.injected),
-                "step_gaps_s": [list(g) for g in self.step_gaps]}
+                "step_gaps_s": [list(g) for g in self.step_gaps], "late_ins_frames": self.late_ins_frames}
 
 
 def main(argv=None) -> int:
@@ -325,7 +335,8 @@ def main(argv=None) -> int:
     duration = args.duration or vv.scenario.duration_s
     next_t = time.monotonic()
     while vv.t < duration and not stop:
-        vv.step(time.monotonic())
+        now = time.monotonic()
+        vv.step(now, behind_s=now - next_t)
         next_t += period
         time.sleep(max(0.0, next_t - time.monotonic()))
     # when its last frames went out, on the monotonic clock every process shares: the

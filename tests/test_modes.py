@@ -26,13 +26,20 @@ def test_init_waits_for_every_input():
     assert m.update(good(0.0)) == STANDBY
 
 
-@pytest.mark.parametrize("bad", [dict(autonomy_enabled=False), dict(driver_override=True), dict(inputs_fresh=False),
-                                 dict(path_age_s=None), dict(path_age_s=1.5), dict(lateral_error_m=1.2),
-                                 dict(heading_error_rad=-0.6), dict(lateral_error_m=None)])
-def test_standby_engages_only_when_all_conditions_hold(bad):
+@pytest.mark.parametrize("bad,blocker", [(dict(autonomy_enabled=False), "autonomy_disabled"),
+                                         (dict(driver_override=True), "driver_override"),
+                                         (dict(inputs_fresh=False), "inputs_stale"),
+                                         (dict(path_age_s=None), "no_path"), (dict(path_age_s=1.5), "path_stale"),
+                                         (dict(lateral_error_m=1.2), "lateral_error"),
+                                         (dict(heading_error_rad=-0.6), "heading_error"),
+                                         (dict(lateral_error_m=None), "no_projection")])
+def test_standby_engages_only_when_all_conditions_hold(bad, blocker):
     m = ModeMachine(ModesConfig())
     m.update(good(0.0))
     assert m.update(good(0.01, **bad)) == STANDBY
+    assert m.update(good(0.02, **bad)) == STANDBY
+    # the summary says why it waited: each cycle under the first condition unmet
+    assert {k: n for k, n in m.waiting.items() if n} == {blocker: 2}
 
 
 @pytest.mark.parametrize("cause,limit", [(dict(inputs_fresh=False), 0.2), (dict(path_age_s=1.2), 3.0),

@@ -54,7 +54,12 @@ def test_double_lane_change_tracked_across_processes(interface):
     assert d["modes"][:2] == ["STANDBY", "ACTIVE"] and "FAULT" not in d["modes"]
     assert v["in_control_cycles"] > 0.9 * v["cycles"]
     assert v["max_lateral_error_m"] < 0.15 and v["max_heading_error_rad"] < 0.1     # the simulator's bounds
-    assert not d["rejected_frames"] and d["lost_frames"] < 0.01 * 5 * v["cycles"]
+    # nothing refused, except INS frames the vehicle sent late: a vehicle process that overslept
+    # (a loaded machine) catches up with frames whose content is older than their arrival, which
+    # the plausibility check rightly refuses; judged against the vehicle's own schedule
+    rejected = dict(d["rejected_frames"])
+    assert rejected.pop("implausible", 0) <= v["late_ins_frames"], (d["rejected_frames"], v["late_ins_frames"])
+    assert not rejected and d["lost_frames"] < 0.01 * 5 * v["cycles"]
     assert abs(d["mass_estimate_kg"] / v["mass_true_kg"] - 1) < 0.02
     assert res["daemon_rc"] == 0
 
@@ -81,17 +86,21 @@ def test_sigterm_and_sighup_stop_cleanly_within_one_second(interface, case):
 
 @pytest.mark.parametrize("interface", BUSES)
 def test_sigkill_then_restart_restores_the_estimate_and_resumes(interface):
-    res = harness("kill_restart", interface)
+    # on the straight of the mass run (extended to 30 s): the kill comes 12 s after the start on the
+    # harness's clock, and the drive's phase at that moment moves with the machine's load; in the
+    # lane change an unsteered vehicle left the path by up to 4 m and a restarted daemon rightly
+    # waited (lateral_error), so the case could not judge the restart
+    res = harness("kill_restart", interface, "--scenario", "mass", "--duration", "30")
     d, v = res["daemon"], res["vehicle"]                 # d: the restarted daemon
     saved = res["state_before_kill"]["mass_kg"]
-    # learned before the kill (prior 3030 kg, truth 4030): the joint estimator separates mass and
-    # road load at the run-up's end (~9 s into the drive, the first step of a_x), and the state
-    # file is the one of the last save, up to 1 s older than the kill at 12 s; on a loaded
-    # machine it was 4.8 % short of the truth, so: more than half of the way from the prior
+    # learned before the kill (prior 3030 kg, truth 4030); the state file is the one of the last
+    # save, up to 1 s older than the kill: more than half of the way from the prior
     prior = 3030.0
     assert abs(saved - prior) > 0.5 * abs(v["mass_true_kg"] - prior), saved
     assert d["restored_mass_kg"] == pytest.approx(saved, abs=1.0)
-    assert d["modes"][:2] == ["STANDBY", "ACTIVE"]       # resumed after fresh inputs, through STANDBY
+    # resumed after fresh inputs, through STANDBY (on failure: why the restarted daemon waited)
+    assert d["modes"][:2] == ["STANDBY", "ACTIVE"], (d["standby_waiting_cycles"], d["mode_times_monotonic_s"],
+                                                     v["ended_monotonic_s"], res["restarted_after_s"])
     assert any("restored mass" in line for line in res["daemon_log"])
     # the understeer gradient persists beside the mass and comes back the same way
     k_us = res["state_before_kill"]["understeer_gradient_radpmps2"]
