@@ -186,7 +186,7 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
 
 
 def _plot(path: str, vt: VehicleThread) -> None:
-    from pathtrackd.sim.report import pyplot
+    from .plotting import pyplot
     plt = pyplot()
     fig, ax = plt.subplots(2, len(vt.traces), figsize=(6 * len(vt.traces), 7))
     for j, (tr, res) in enumerate(zip(vt.traces, vt.results)):

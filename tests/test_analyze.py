@@ -7,7 +7,7 @@ import scipy.linalg
 import scipy.signal
 
 from pathtrackd.daemon.config import Config, config_from_dict
-from pathtrackd.sim.analyze import ClosedLoop, discretise, expm, plant_matrices
+from pathtrackd.tools.analyze import ClosedLoop, discretise, expm, plant_matrices
 from pathtrackd.sim.plant import ActuatorParams, linear_understeer_gradient, plant_params
 from pathtrackd.sim.runner import RunOptions, run
 
@@ -80,7 +80,7 @@ def test_critical_speed_falls_towards_oversteer():
 def test_analyze_command_prints_one_json_object(capsys):
     import json
 
-    from pathtrackd.daemon.cli import main
+    from pathtrackd.cli import main
     assert main(["analyze", "--json", "--speed", "29", "--plant-scale", "front_stiffness=1.2,rear_stiffness=0.7",
                  "--max-speed", "50"]) == 0
     out = json.loads(capsys.readouterr().out)

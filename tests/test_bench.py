@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_bench_json_shape():
-    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "bench", "--json", "--cycles", "150", "--no-sim",
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.cli", "bench", "--json", "--cycles", "150", "--no-sim",
                           "--no-scaling"], capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout)

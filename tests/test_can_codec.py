@@ -163,7 +163,7 @@ def test_table_crc_equals_cantools_profile2(payload, data_id):
     (lambda t: t.replace("BO_ 272 CHASSIS_MOTION: 8", "BO_ 272 CHASSIS_MOTION: 4"), "CHASSIS_MOTION"),
 ])
 def test_a_bad_dbc_is_one_line_and_exit_2(tmp_path, edit, reason):
-    from pathtrackd.daemon.cli import main
+    from pathtrackd.cli import main
     from pathtrackd.drivers.can_codec import load_dbc, shipped_dbc
     bad = tmp_path / "bad.dbc"
     bad.write_text(edit(shipped_dbc().read_text()))

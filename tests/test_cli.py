@@ -12,9 +12,9 @@ import sys
 import pytest
 
 import pathtrackd
-from pathtrackd.daemon.cli import build_parser, main
+from pathtrackd.cli import build_parser, main
 
-EXE = [sys.executable, "-m", "pathtrackd.daemon.cli"]
+EXE = [sys.executable, "-m", "pathtrackd.cli"]
 
 
 def test_version_names_the_installed_package(capsys):

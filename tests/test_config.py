@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pathtrackd.daemon.cli import main
+from pathtrackd.cli import main
 from pathtrackd.daemon.config import Config, ConfigError, config_from_dict, dump_toml, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -82,7 +82,7 @@ def test_bad_values_name_the_key(data, message):
 
 
 def cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "pathtrackd.cli", *args], capture_output=True, text=True,
                           cwd=ROOT, env=env, timeout=60)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from helpers import free_port, notify_messages, notify_socket
 
 ROOT = Path(__file__).resolve().parents[1]
-EXE = [sys.executable, "-m", "pathtrackd.daemon.cli"]
+EXE = [sys.executable, "-m", "pathtrackd.cli"]
 
 
 def write_config(tmp_path, **sections):

@@ -3,10 +3,12 @@ the packages, a core that imports only numpy, piqp and itself, and production co
 never imports the simulator, the benchmarks or the tests.
 
 The graph's nodes are the packages: ``daemon.core`` (the pure core), ``daemon`` (the loop
-and the process), ``drivers`` (I/O), ``config`` (shipped data), ``sim`` and ``bench``.
-An import inside ``if TYPE_CHECKING:`` is an annotation, not a runtime dependency. The one
-allowed exception to the production rule is ``daemon/cli.py`` importing ``sim`` and
-``bench`` inside the functions that run their subcommands (lazy dispatch).
+and the process), ``drivers`` (I/O), ``config`` (shipped data), ``sim`` (the world),
+``tools`` (replay, view, analysis, reports: off the vehicle) and ``bench``, and the command
+line ``cli`` at the package's root, the one floor above them all (issue 24): it imports
+``sim``, ``tools`` and ``bench`` only inside the functions that run their subcommands, so
+``pathtrackd run`` loads none of them. An import inside ``if TYPE_CHECKING:`` is an
+annotation, not a runtime dependency.
 """
 
 from __future__ import annotations
@@ -19,8 +21,10 @@ import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ["daemon/core", "daemon", "drivers", "config", "sim", "bench"]
+PACKAGES = ["daemon/core", "daemon", "drivers", "config", "sim", "tools", "bench"]
 PRODUCTION = {"daemon.core", "daemon", "drivers", "config"}
+OFF_VEHICLE = {"sim", "tools", "bench"}
+CLI = ROOT / "cli.py"
 
 
 def node_of(module: str) -> str | None:
@@ -72,15 +76,15 @@ def source_files(pkg: str) -> list[Path]:
     return sorted((ROOT / pkg).glob("*.py"))
 
 
-def graph() -> dict[str, set[str]]:
-    edges: dict[str, set[str]] = {n.replace("/", "."): set() for n in PACKAGES}
-    for pkg in PACKAGES:
-        me = pkg.replace("/", ".")
-        for f in source_files(pkg):
-            lazy_ok = f == ROOT / "daemon" / "cli.py"
+def graph(lazy_cli: bool = True) -> dict[str, set[str]]:
+    """node -> the nodes it imports; with ``lazy_cli`` the command line's imports inside
+    functions (its subcommands' dispatch) count too."""
+    edges: dict[str, set[str]] = {n.replace("/", "."): set() for n in PACKAGES} | {"cli": set()}
+    for me, files in [(pkg.replace("/", "."), source_files(pkg)) for pkg in PACKAGES] + [("cli", [CLI])]:
+        for f in files:
             for mod, in_fn in imports_of(f):
                 other = node_of(mod)
-                if other is None or other == me or (lazy_ok and in_fn and other in ("sim", "bench")):
+                if other is None or other == me or (me == "cli" and in_fn and not lazy_cli):
                     continue
                 edges[me].add(other)
     return edges
@@ -123,9 +127,23 @@ def test_production_never_imports_the_simulator_the_benchmarks_or_the_tests():
     edges = graph()
     bad = [(n, m) for n in PRODUCTION for m in edges[n] if m not in PRODUCTION]
     assert not bad, bad
+    # the command line is the top floor; what it loads at import time is production only
+    assert graph(lazy_cli=False)["cli"] <= PRODUCTION, graph(lazy_cli=False)["cli"]
+    assert not [n for n, to in edges.items() if "cli" in to], "nothing imports the command line"
     for pkg in ("daemon", "drivers", "daemon/core"):
         for f in source_files(pkg):
             assert not [m for m, _ in imports_of(f) if m.split(".")[0] in ("tests", "helpers", "conftest")], f
+
+
+def test_the_floors_point_down():
+    """daemon never imports sim, bench or tools; drivers import nothing of ours but the core's
+    types (they are I/O: the loop composes them); the simulator never imports the tools
+    (they use it); the core imports only itself."""
+    edges = graph()
+    assert not edges["daemon"] & OFF_VEHICLE, edges["daemon"]
+    assert edges["drivers"] <= {"daemon.core"}, edges["drivers"]
+    assert not edges["sim"] & {"tools", "bench"}, edges["sim"]
+    assert edges["daemon.core"] == set(), edges["daemon.core"]
 
 
 def test_the_rules_catch_what_they_guard():
@@ -135,6 +153,9 @@ def test_the_rules_catch_what_they_guard():
     f = ROOT / "daemon" / "core" / "tracker.py"
     assert ("pathtrackd.daemon.core.mpc", False) in imports_of(f)          # relative, resolved
     assert not [m for m, _ in imports_of(f) if m.startswith("pathtrackd.daemon.config")]   # it takes TrackerParams
+    # the command line's subcommands are imported lazily: only the lazy graph sees the tools
+    assert "tools" in graph()["cli"] and "tools" not in graph(lazy_cli=False)["cli"]
+    assert ("pathtrackd.tools.replay", True) in imports_of(CLI)
 
 
 def test_the_wheel_installs_one_top_level_name(tmp_path):
@@ -164,7 +185,7 @@ def test_the_wheel_installs_one_top_level_name(tmp_path):
 def test_it_lives_beside_python_daemon():
     """python-daemon (module ``daemon``, in the [test] extra) and pathtrackd in one environment:
     each imports its own code (the old layout installed a ``daemon`` package over it)."""
-    code = ("import daemon, pathtrackd, pathtrackd.daemon.cli as cli\n"
+    code = ("import daemon, pathtrackd, pathtrackd.cli as cli\n"
             "assert hasattr(daemon, 'DaemonContext'), daemon.__file__\n"
             "assert cli.main is not None and pathtrackd.__version__\n"
             "print(daemon.__file__)")
@@ -187,9 +208,12 @@ def test_production_imports_only_the_runtime_and_loads_the_extras_lazily():
                 top = mod.split(".")[0]
                 if top in RUNTIME or top in sys.stdlib_module_names or top == "pathtrackd":
                     continue
-                if in_fn and top in ("mcap", "daqp") and f.name != "cli.py":
+                if in_fn and top in ("mcap", "daqp"):
                     continue
                 bad.append(f"{f.relative_to(ROOT)}: {mod}{' (lazy)' if in_fn else ''}")
+    # the command line, as `pathtrackd run` loads it: its subcommands' extras come lazily
+    bad += [f"cli.py: {mod}" for mod, in_fn in imports_of(CLI)
+            if not in_fn and mod.split(".")[0] not in RUNTIME | set(sys.stdlib_module_names) | {"pathtrackd"}]
     assert not bad, bad
     import re
     import tomllib

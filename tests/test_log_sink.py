@@ -90,7 +90,7 @@ def test_daemon_with_a_full_stderr_pipe_runs_and_stops_on_sigterm(tmp_path):
                    f'[daemon]\nrt_priority = 0\nlock_memory = false\n')
     r, w = full_pipe()
     env = dict(os.environ, NOTIFY_SOCKET=str(sock_path))
-    proc = subprocess.Popen([sys.executable, "-m", "pathtrackd.daemon.cli", "run", "--config", str(cfg)], cwd=ROOT,
+    proc = subprocess.Popen([sys.executable, "-m", "pathtrackd.cli", "run", "--config", str(cfg)], cwd=ROOT,
                             env=env, stdout=subprocess.PIPE, stderr=w, text=True)
     os.close(w)
     try:

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from pathtrackd.daemon.config import Config
-from pathtrackd.daemon.cli import main
+from pathtrackd.cli import main
 from pathtrackd.sim.plant import PLANT_SCALES, ActuatorParams, linear_understeer_gradient, parse_plant_scale, plant_params
 from pathtrackd.sim.runner import RunOptions, rig_for
 from pathtrackd.sim.scenarios import make_scenario

@@ -16,7 +16,7 @@ def test_the_main_job_runs_to_its_end(tmp_path):
     and Zenoh, rc 0 (a drive past a path's end once raised in the loop and the demo hung)."""
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "demo", "--quiet", "--plot",
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.cli", "demo", "--quiet", "--plot",
                           str(tmp_path / "demo.png")], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     summary = out.stdout[out.stdout.index("summary"):]

@@ -11,7 +11,7 @@ from pathtrackd.daemon.daemon import make_recorder
 from pathtrackd.daemon.telemetry import Telemetry
 from pathtrackd.drivers import recorder as rec_mod
 from pathtrackd.drivers.recorder import McapRecorder, read_records, recording_metadata
-from pathtrackd.sim.replay import replay_recording
+from pathtrackd.tools.replay import replay_recording
 from test_loop import Harness
 
 
@@ -81,7 +81,7 @@ def test_a_full_disk_loses_records_counted_and_never_blocks(tmp_path):
 
 def test_record_without_the_mcap_package_is_one_line_exit_2(tmp_path, monkeypatch, capsys):
     """The package's absence is stood in for (a mock, said so: it is installed here)."""
-    from pathtrackd.daemon.cli import main
+    from pathtrackd.cli import main
     from helpers import free_port
 
     def missing():
@@ -140,7 +140,7 @@ def test_a_simulated_run_recorded_replays_bit_for_bit_and_against_another_path(t
 
     import numpy as np
 
-    from pathtrackd.daemon.cli import main
+    from pathtrackd.cli import main
     from pathtrackd.drivers.path_message import path_to_message
     from pathtrackd.sim.scenarios import make_scenario
     rec = tmp_path / "dlc.mcap"

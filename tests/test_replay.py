@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from pathtrackd.sim.replay import replay
-from pathtrackd.sim.signal_map import MapError, MapState, j1939_not_available, load_map, shipped_maps, \
+from pathtrackd.tools.replay import replay
+from pathtrackd.tools.signal_map import MapError, MapState, j1939_not_available, load_map, shipped_maps, \
     toyota_checksum_ok
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -50,7 +50,7 @@ def test_rav4_sign_conventions_yaw_lateral_acceleration_and_longitudinal():
     derivative of the speed (the bus's ACCEL_X and ACCEL_Y point the other way)."""
     import numpy as np
 
-    from pathtrackd.sim.replay import load_log_dbc, read_frames
+    from pathtrackd.tools.replay import load_log_dbc, read_frames
     smap = load_map("rav4_2017")
     db = load_log_dbc(smap, str(TOYOTA_DBC))
     by_id = {m.frame_id: m for m in db.messages if m.name in {n for n, _ in smap.signals}}
@@ -102,7 +102,7 @@ def test_parked_mf4_no_update_no_engagement():
 
 @needs_data
 def test_replay_json_has_the_issues_fields():
-    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "replay", str(TRUCK / "normal_candump-l.log"),
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.cli", "replay", str(TRUCK / "normal_candump-l.log"),
                           "--map", "j1939_truck", "--dbc", str(J1939_DBC), "--json"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
@@ -126,7 +126,7 @@ def test_shipped_maps_load_and_a_bare_name_finds_them():
 def test_a_shipped_map_decodes_with_its_own_dbc_and_reports_the_road_load(log, name):
     """Issue 24: --map alone (the map's DBC ships beside it, the same file as the data's);
     issue 22: the replay reports the road load and whether it is confident."""
-    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "replay", str(log), "--map", name, "--json"],
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.cli", "replay", str(log), "--map", name, "--json"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
@@ -140,7 +140,7 @@ def test_a_shipped_map_decodes_with_its_own_dbc_and_reports_the_road_load(log, n
 def test_the_report_shows_only_what_the_log_informs(tmp_path):
     """Issue 24: the truck's normal.log has no cornering sample and drops J1939 'not
     available' values; the RAV4 minute drops nothing: each report says what it leaves out."""
-    from pathtrackd.sim.replay import report_panels, write_report
+    from pathtrackd.tools.replay import report_panels, write_report
     truck = replay(str(TRUCK / "normal_candump-l.log"), "j1939_truck", None)
     panels, absent = report_panels(truck)
     assert panels == ["mass", "dropped"] and "understeer gradient" in absent[0]
@@ -153,7 +153,7 @@ def test_the_report_shows_only_what_the_log_informs(tmp_path):
 
 
 def test_a_map_whose_dbc_is_not_beside_it_asks_for_dbc(tmp_path):
-    from pathtrackd.sim.replay import load_log_dbc
+    from pathtrackd.tools.replay import load_log_dbc
     m = tmp_path / "m.toml"
     m.write_text(resolve_map_text("j1939_truck"))
     with pytest.raises(MapError, match="j1939_subset_pathtrack.dbc, which is not beside it: give it with --dbc"):
@@ -161,7 +161,7 @@ def test_a_map_whose_dbc_is_not_beside_it_asks_for_dbc(tmp_path):
 
 
 def resolve_map_text(name: str) -> str:
-    from pathtrackd.sim.signal_map import resolve_map
+    from pathtrackd.tools.signal_map import resolve_map
     return resolve_map(name).read_text()
 
 

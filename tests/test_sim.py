@@ -173,7 +173,7 @@ def test_mass_scenario_mffrls_beats_rls_with_outliers():
 
 
 def test_cli_sim_json_prints_only_json():
-    out = subprocess.run([sys.executable, "-m", "pathtrackd.daemon.cli", "sim", "roundabout", "--json", "--controller", "lqr",
+    out = subprocess.run([sys.executable, "-m", "pathtrackd.cli", "sim", "roundabout", "--json", "--controller", "lqr",
                           "--load", "500", "--speed", "15"], capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr
     data = json.loads(out.stdout)

@@ -29,7 +29,7 @@ from pathtrackd.daemon.telemetry import Telemetry  # noqa: E402
 from pathtrackd.drivers.can_codec import load_dbc  # noqa: E402
 from pathtrackd.drivers.chassis_can import ChassisCan  # noqa: E402
 from pathtrackd.drivers.path_message import path_to_message  # noqa: E402
-from pathtrackd.sim import view as view_mod  # noqa: E402
+from pathtrackd.tools import view as view_mod  # noqa: E402
 
 
 def loop_record() -> dict:
@@ -152,7 +152,7 @@ def test_the_view_of_a_live_demo_serves_every_channel_with_its_schema_and_teleme
     WebSocket client speaking foxglove.sdk.v1 to it."""
     from websockets.sync.client import connect
 
-    cli = [sys.executable, "-m", "pathtrackd.daemon.cli"]
+    cli = [sys.executable, "-m", "pathtrackd.cli"]
     demo = subprocess.Popen(cli + ["demo", "--quiet", "--plot", str(tmp_path / "demo.png")], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, text=True)
     view = None

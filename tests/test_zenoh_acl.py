@@ -273,7 +273,7 @@ def _run_daemon(tmp_path, zenoh_toml: str, *extra, wait_ready=False):
     cfg = tmp_path / "v.toml"
     cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "sec-{free_port()}"\n[zenoh]\n{zenoh_toml}\n'
                    f'[daemon]\nrt_priority = 0\nlock_memory = false\n')
-    exe = [sys.executable, "-m", "pathtrackd.daemon.cli", "run", "--config", str(cfg), *extra]
+    exe = [sys.executable, "-m", "pathtrackd.cli", "run", "--config", str(cfg), *extra]
     if not wait_ready:
         return subprocess.run(exe, cwd=root, capture_output=True, text=True, timeout=60)
     from helpers import notify_messages, notify_socket

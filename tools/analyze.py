@@ -36,7 +36,7 @@ from pathtrackd.daemon.core.tracker import PathTracker, lqr_weights
 from pathtrackd.daemon.core.types import Bounds
 from pathtrackd.daemon.core.types import TrackingErrors
 
-from .plant import PlantParams, axle_stiffness
+from pathtrackd.sim.plant import PlantParams, axle_stiffness
 
 MODE_BAND_HZ = 10.0
 

@@ -2,7 +2,7 @@
 the daemon uses, faster than real time.
 
 Any log python-can reads (candump -l, ASC, BLF, TRC; MF4 with the ``replay`` extra's
-asammdf). The log's own DBC decodes it and a signal map (``sim/signal_map.py``,
+asammdf). The log's own DBC decodes it and a signal map (``tools/signal_map.py``,
 shipped ones in ``config/maps/``) turns its signals into our ChassisState. Every 10 ms
 of log time with all mapped fields fresh, the state goes to ``PathTracker.observe``:
 the mass estimator and the tyre learner (understeer gradient, yaw term), with the daemon's gating.
@@ -368,7 +368,7 @@ def write_recording_report(out: dict, traces: dict, out_dir: str) -> list[Path]:
     paths = [dest / "replay.json"]
     paths[0].write_text(json.dumps(out, indent=1))
     try:
-        from .report import pyplot
+        from pathtrackd.sim.plotting import pyplot
         plt = pyplot()
     except ImportError:
         return paths
@@ -425,7 +425,7 @@ def write_report(res: ReplayResult, out_dir: str) -> list[Path]:
     paths = [out / "replay.json"]
     paths[0].write_text(json.dumps(res.summary(), indent=1))
     try:
-        from .report import pyplot
+        from pathtrackd.sim.plotting import pyplot
         plt = pyplot()
     except ImportError:
         return paths

@@ -11,7 +11,7 @@ import sys
 
 from pathtrackd.drivers.chassis_can import parse_can_options
 
-from .config import (Config, ConfigError, config_from_dict, config_json_schema, dump_toml, load_config,
+from pathtrackd.daemon.config import (Config, ConfigError, config_from_dict, config_json_schema, dump_toml, load_config,
                      vehicle_keys_left_to_defaults)
 
 EXIT_CONFIG = 2
@@ -85,7 +85,7 @@ def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .daemon import run_daemon
+    from pathtrackd.daemon.daemon import run_daemon
     cfg = _with_overrides(load_config(args.config), args)
     missing = vehicle_keys_left_to_defaults(args.config)
     warnings = [f"{args.config} leaves {len(missing)} vehicle parameters to the built-in EV18 defaults "
@@ -111,7 +111,7 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
         if missing:
             raise ConfigError(f"{args.file}: [vehicle] leaves {len(missing)} physical parameters to the built-in "
                               f"defaults: {', '.join(missing)}")
-    from .warmup import check_runnable
+    from pathtrackd.daemon.warmup import check_runnable
     found = check_runnable(cfg)                   # the checks `run` makes before it opens anything
     if found.problem:
         raise ConfigError(found.problem)
@@ -158,7 +158,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.plant_model == "both":
         raise ConfigError(f"--plant-model both: only for 'sim estimators' (not '{args.scenario}')")
     if args.scenario == "all":
-        from pathtrackd.sim.report import markdown_table, run_all
+        from pathtrackd.tools.report import markdown_table, run_all
         results = run_all(args.plot, seed=args.seed, progress=not args.json)
         if args.json:
             json.dump({"runs": [m for _, m in results]}, sys.stdout)
@@ -184,7 +184,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     if args.plot:
         from pathlib import Path
 
-        from pathtrackd.sim.report import plot_tracking
+        from pathtrackd.tools.report import plot_tracking
         Path(args.plot).mkdir(parents=True, exist_ok=True)
         plot_tracking([(args.controller, result.traces)], result.scenario.name,
                        (result.scenario.path.x, result.scenario.path.y), Path(args.plot) / f"{result.scenario.name}.png")
@@ -267,7 +267,7 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
-    from pathtrackd.sim.analyze import ClosedLoop
+    from pathtrackd.tools.analyze import ClosedLoop
     from pathtrackd.sim.plant import ActuatorParams, plant_params
     cfg = load_config(args.config)
     scale = _plant_scale(args.plant_scale)
@@ -310,8 +310,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from pathtrackd.sim.replay import main_replay
-    from pathtrackd.sim.signal_map import MapError
+    from pathtrackd.tools.replay import main_replay
+    from pathtrackd.tools.signal_map import MapError
     try:
         return main_replay(args)
     except MapError as err:
@@ -320,7 +320,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 def _cmd_view(args: argparse.Namespace) -> int:
     from pathtrackd.drivers.zenoh_link import ZenohUnavailable
-    from pathtrackd.sim.view import main_view
+    from pathtrackd.tools.view import main_view
     cfg = load_config(args.config)
     try:
         return main_view(args, cfg)

@@ -9,7 +9,8 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from .runner import CONTROLLERS, RunOptions, run
+from pathtrackd.sim.plotting import pyplot
+from pathtrackd.sim.runner import CONTROLLERS, RunOptions, run
 
 DLC_ABLATION = {
     "none": {"compensator_kp": 0.0, "compensator_kd": 0.0, "delay_propagation_s": 0.0},
@@ -73,14 +74,6 @@ def markdown_table(results: list[tuple[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def pyplot():
-    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
 def plot_tracking(runs, title, path_xy, file):
     plt = pyplot()
     fig, ax = plt.subplots(4, 1, figsize=(9, 11))
@@ -137,7 +130,7 @@ def run_all(out_dir: str | None, seed: int = 0, workers: int = 2, progress: bool
         bar.close()
     results = [(group, metrics) for (group, _), (metrics, _) in zip(runs, outputs)]
     if out_dir:
-        from .scenarios import make_scenario
+        from pathtrackd.sim.scenarios import make_scenario
         d = Path(out_dir)
         d.mkdir(parents=True, exist_ok=True)
         (d / "results.md").write_text(markdown_table(results))
