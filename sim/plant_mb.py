@@ -27,7 +27,8 @@ stiffness (K_ts) scales with the sprung mass; the tyres' lateral slip stiffness 
 the file's total cornering stiffness per total static load (so each tyre's stiffness
 follows its load: the model steers about neutrally at small lateral acceleration, where
 the file's equal per-tyre values understeer); friction p_dy1 = mu, p_dx1 in the set's
-ratio to it.
+ratio to it; no ply steer or conicity (p_hy1 = p_vy1 = 0: the package multiplies them by
+sign(camber), a limit cycle on the straight, see :func:`mb_parameters`).
 """
 
 from __future__ import annotations
@@ -109,6 +110,13 @@ def mb_parameters(base: PlantParams, vehicle, load_kg: float, mu: float, tyre_st
     p.tire.p_ky1 = -tyre_stiffness * total_stiffness / (vehicle.mass_unladen_kg * G)
     p.tire.p_dx1 = van.tire.p_dx1 / van.tire.p_dy1 * mu
     p.tire.p_dy1 = mu
+    # [A] a tyre without ply steer and conicity: the package's lateral formula multiplies these
+    # two offsets by sign(camber), so they switch sides wherever the camber crosses zero, which
+    # on a straight under a light longitudinal force it does all the time: a +-0.3 m/s^2 limit
+    # cycle of lateral acceleration at ~2 Hz (open loop, wheel straight, 10 m/s, torque
+    # <= 60 Nm; 0.0005 m/s^2 without them). The camber terms (p_hy3, p_vy3) are continuous and stay
+    p.tire.p_hy1 = 0.0
+    p.tire.p_vy1 = 0.0
     return p
 
 

@@ -100,6 +100,21 @@ def test_multibody_plant_is_independent_and_iso_signed():
         multibody_plant(cfg.vehicle, 0.0, 1.0, ActuatorParams(), {"front_stiffness": 0.6}, 0.01, PlantState(vx=5.0))
 
 
+@pytest.mark.parametrize("torque_nm,brake_n", [(30.0, 0.0), (0.0, 0.0), (0.0, 500.0)])
+def test_multibody_plant_rolls_straight_under_a_light_longitudinal_force(torque_nm, brake_n):
+    """Wheel straight at 10 m/s, a light pull, a coast, a light brake: no lateral acceleration
+    beyond a few mm/s^2. With the tyre set's ply steer and conicity, which the package's formula
+    switches by sign(camber), it swung at +-0.3 m/s^2 and ~2 Hz for as long as it rolled."""
+    from pathtrackd.sim.plant_mb import multibody_plant
+    cfg = load_config(None, environ={})
+    _, plant = multibody_plant(cfg.vehicle, 1000.0, 0.5, ActuatorParams(), {}, 0.01, PlantState(vx=10.0))
+    ay = []
+    for _ in range(300):
+        plant.step(0.0, torque_nm, brake_n)
+        ay.append(abs(plant.s.ay))
+    assert max(ay[100:]) < 0.01, max(ay[100:])
+
+
 def test_mpc_beats_the_geometric_baseline_on_the_multibody_lane_change():
     """The lane change on the multi-body plant, the planner's exact curvature: MFFRLS+MPC within
     the issue's box target and better than Stanley on max and rms lateral error."""
