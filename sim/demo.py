@@ -109,7 +109,10 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     daemon_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
     vehicle_bus = can.Bus(interface="virtual", channel=cfg.can.channel)
     daemon_session = zenoh.open(zenoh_config("peer", [], cfg.zenoh.listen, False))
-    planner_session = zenoh.open(zenoh_config("peer", cfg.zenoh.listen, [], False))
+    # the planner listens on loopback too: a view that connects to the daemon learns of it
+    # (gossip) and takes the path from it. With Zenoh's default listener only, a view in a
+    # network namespace with loopback alone never got /path (it found no way to the planner)
+    planner_session = zenoh.open(zenoh_config("peer", cfg.zenoh.listen, ["tcp/127.0.0.1:0"], False))
     can_link = ChassisCan(daemon_bus, db, cfg.can.input_timeout_s, plausibility=plausibility_params(cfg))
     link = ZenohLink(daemon_session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
@@ -165,7 +168,12 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     print(f"  loop: {stats.get('cycles', 0)} cycles, compute p50 {stats.get('compute_p50_ms', 0):.2f} ms, "
           f"p99 {stats.get('compute_p99_ms', 0):.2f} ms, max {stats.get('compute_max_ms', 0):.2f} ms, "
           f"lateness p99 {stats.get('lateness_p99_ms', 0):.2f} ms, deadline misses {loop.deadline_misses}")
-    print(f"  frames rejected {can_link.rejected_counts() or 0}, paths rejected {link.rejected_counts() or 0}")
+    rejected = can_link.rejected_counts()
+    print(f"  frames rejected {rejected or 0}, paths rejected {link.rejected_counts() or 0}")
+    if rejected.get("implausible") and len(EPISODES) > 1:
+        print(f"  (implausible: between the episodes the vehicle is moved to the next start, so its INS "
+              f"position jumps; the daemon refuses that as it would on a real vehicle, and takes the new "
+              f"position after plausibility.reanchor_s = {cfg.plausibility.reanchor_s:g} s)")
     if plot_path and vt.traces:
         try:
             _plot(plot_path, vt)

@@ -64,12 +64,27 @@ def test_double_lane_change_tracked_across_processes(interface):
     assert res["daemon_rc"] == 0
 
 
+def unexplained_degradations(changes, vehicle, margin_s: float = 0.1) -> list:
+    """The daemon's DEGRADED entries (mode, reason, monotonic time) that the vehicle process's
+    own oversleeping does not explain: any reason but ``input_timeout``, or an input timeout
+    that began outside every step gap of the vehicle (from, to) plus ``margin_s`` (the
+    daemon's timeout after the gap ends). Both processes read the one monotonic clock."""
+    gaps = vehicle["step_gaps_s"]
+    return [c for c in changes if c[0] == "DEGRADED"
+            and (c[1] != "input_timeout" or not any(a <= c[2] <= b + margin_s for a, b in gaps))]
+
+
 @pytest.mark.parametrize("interface", BUSES)
 def test_publisher_killed_degrades_then_hands_back(interface):
     res = harness("publisher_killed", interface)
     d, v = res["daemon"], res["vehicle"]
-    i = d["modes"].index("ACTIVE")
-    assert d["modes"][i + 1:i + 3] == ["DEGRADED", "STANDBY"]
+    changes = list(zip(d["modes"], d["mode_reasons"], d["mode_times_monotonic_s"]))
+    i = [c[:2] for c in changes].index(("DEGRADED", "path_stale"))
+    assert changes[i + 1][:2] == ("STANDBY", "path_stale")
+    # before it, in control throughout: a loaded machine may starve the vehicle's process, and
+    # the daemon then rightly degrades on stale inputs and recovers; nothing else
+    assert [m for m, _, _ in changes[:i]].count("STANDBY") == 1, changes
+    assert not unexplained_degradations(changes[:i], v), (changes, v["step_gaps_s"])
     assert v["last_steer_request"] is False
     assert any("ACTIVE -> DEGRADED (path_stale)" in line for line in res["daemon_log"])
     assert any("DEGRADED -> STANDBY (path_stale)" in line for line in res["daemon_log"])
