@@ -85,12 +85,14 @@ def _with_overrides(cfg: Config, args: argparse.Namespace) -> Config:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from pathtrackd.daemon.stop import StopRequest
+    stop = StopRequest().install()             # before the heavy imports: a stop now is a clean exit
     from pathtrackd.daemon.daemon import run_daemon
     cfg = _with_overrides(load_config(args.config), args)
     missing = vehicle_keys_left_to_defaults(args.config)
     warnings = [f"{args.config} leaves {len(missing)} vehicle parameters to the built-in EV18 defaults "
                 f"({', '.join(missing)}); `pathtrackd check-config --complete` lists them"] if missing else []
-    return run_daemon(cfg, warnings, record_dir=args.record, insecure=args.insecure)
+    return run_daemon(cfg, warnings, record_dir=args.record, insecure=args.insecure, stop=stop)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 
 from pathtrackd.drivers.can_codec import load_dbc
@@ -21,6 +20,7 @@ from . import log_sink
 from .config import Config, plausibility_params
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
+from .stop import StopRequest
 from .warmup import check_runnable, warm_up
 
 log = logging.getLogger("pathtrackd")
@@ -59,21 +59,40 @@ def make_recorder(cfg: Config, directory: str, first_name: str | None = None, ex
                         first_name=first_name)
 
 
-def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None, insecure: bool = False) -> int:
+def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None, insecure: bool = False,
+               stop: StopRequest | None = None) -> int:
     """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line).
     A Zenoh session others can reach needs access control (``zenoh.config_file`` with an ACL)
-    unless ``insecure``."""
+    unless ``insecure``. ``stop``: the stop signals' handler, installed as early as the caller
+    could (installed here when not given)."""
+    stop = stop or StopRequest().install()
     pipeline = log_sink.start(sys.stderr)     # logging never blocks the loop, nor the exit
     try:
-        return _open_and_run(cfg, warnings, record_dir, pipeline, insecure)
+        return _open_and_run(cfg, warnings, record_dir, pipeline, insecure, stop)
     finally:
         pipeline.stop()
 
 
-def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool = False) -> int:
+def _stopped_in_start_up(stop: StopRequest, *close) -> bool:
+    """True (the resources closed, one line logged) when a stop came during start-up: exit 0,
+    nothing was sent."""
+    if not stop.requested:
+        return False
+    for fn in close:
+        try:
+            fn()
+        except Exception:
+            pass
+    log.info("stopped during start-up (signal %s): nothing was sent", stop.signum)
+    return True
+
+
+def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool, stop: StopRequest) -> int:
     problem = check_runnable(cfg).problem           # before anything is opened or sent
     if problem:
         return _fail(f"config error: {problem}")
+    if _stopped_in_start_up(stop):
+        return 0
 
     try:
         db = load_dbc(cfg.can.dbc_file)
@@ -95,6 +114,8 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool = 
     except ZenohUnavailable as err:
         bus.shutdown()
         return _fail(str(err))
+    if _stopped_in_start_up(stop, bus.shutdown, session.close):
+        return 0
     recorder = None
     if record_dir:
         from pathtrackd.drivers.recorder import RecorderUnavailable
@@ -106,7 +127,7 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool = 
             return _fail(f"--record {record_dir}: {err}")
     ready = []
     try:
-        return _run(cfg, db, bus, session, ready, warnings, recorder, pipeline)
+        return _run(cfg, db, bus, session, ready, stop, warnings, recorder, pipeline)
     except Exception as err:                  # past the resources: close them, never a hang
         log.exception("%s", "internal error" if ready else "start-up failed")
         for close in (bus.shutdown, session.close):
@@ -121,7 +142,8 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool = 
         return _fail(f"start-up failed: {what}")
 
 
-def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None, pipeline=None) -> int:
+def _run(cfg: Config, db, bus, session, ready: list, stop: StopRequest, warnings=(), recorder=None,
+         pipeline=None) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s, plausibility=plausibility_params(cfg))
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
@@ -152,12 +174,14 @@ def _run(cfg: Config, db, bus, session, ready: list, warnings=(), recorder=None,
             log.warning("state file %s: %s; starting from the prior %.0f kg", cfg.daemon.state_file, why,
                         loop.tracker.estimator.mass_kg)
 
-    def stop(signum, _frame):
+    # from here a stop (SIGHUP too: no reload) ends the loop, which hands the wheel back and
+    # saves the state, never the default death with SteerRequest = 1; one during the warm-up
+    # ends it at its first cycle
+    def request_stop():
         loop.stop_requested = True
-    # SIGHUP too (a closed terminal, a stray `kill -HUP`; there is no reload): a clean stop that
-    # hands the wheel back and saves the state, never the default death with SteerRequest = 1
-    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
-        signal.signal(sig, stop)
+    stop.then = request_stop
+    if stop.requested:
+        request_stop()
     warm_up(loop)
     apply_realtime(cfg.daemon.rt_priority, cfg.daemon.cpu_affinity, cfg.daemon.lock_memory)
     log.info("ready: can %s/%s, zenoh %s %s, namespace %s, zenoh config file %s", cfg.can.interface,

@@ -34,6 +34,8 @@ from .path_message import PathRejected, parse_path
 
 log = logging.getLogger("pathtrackd")
 
+CLOSE_GRACE_S = 0.2     # close(): the child's own exit first, for this long (s)
+
 
 def validate(payload: bytes, max_bytes: int, smoothing_m: float) -> tuple:
     """``("ok", seq, path)`` or ``("rejected", reason)``; never raises (an unexpected error is
@@ -193,8 +195,14 @@ class PathWorker:
             self._conn.close()
         except OSError:
             pass
-        self._proc.join(timeout=2.0)
-        if self._proc.is_alive():
-            self._proc.terminate()
-            self._proc.join(timeout=1.0)
+        # the pipe's end lets the child return; it holds nothing worth waiting for beyond a
+        # short grace: on a loaded machine a starved child took over 2 s to wind its interpreter
+        # down, and the daemon's stop with it (measured). Then SIGTERM, then SIGKILL (which
+        # also ends a stopped one)
+        self._proc.join(timeout=CLOSE_GRACE_S)
+        for end in (self._proc.terminate, self._proc.kill):
+            if not self._proc.is_alive():
+                break
+            end()
+            self._proc.join(timeout=0.5)
         self._reader.join(timeout=1.0)

@@ -50,6 +50,33 @@ def test_ready_watchdog_stopping_and_clean_exit(tmp_path):
     assert len(warned) == 1 and "cornering_stiffness_front_npr" in warned[0]
 
 
+def test_a_stop_during_start_up_is_a_clean_exit_with_nothing_sent(tmp_path, capsys):
+    """A real SIGHUP to this process while the daemon has not started (on a loaded machine the
+    imports and the warm-up take seconds, and the HIL harness's signal came before the handler:
+    the daemon died of it, rc -1). `pathtrackd run` installs the handler before its heavy
+    imports; then the start-up ends at the next step: exit 0, one line that says so, no READY."""
+    import pathtrackd.daemon.daemon as d
+    from pathtrackd.daemon.config import load_config
+    from pathtrackd.daemon.stop import STOP_SIGNALS, StopRequest
+    cfg = load_config(write_config(tmp_path, can={"interface": "virtual", "channel": f"early-{free_port()}"},
+                                   zenoh={"listen": [f"tcp/127.0.0.1:{free_port()}"], "multicast_scouting": False},
+                                   daemon={"rt_priority": 0, "lock_memory": False}), environ={})
+    handlers = {s: signal.getsignal(s) for s in STOP_SIGNALS}
+    sock, sock_path = notify_socket(tmp_path)
+    os.environ["NOTIFY_SOCKET"] = str(sock_path)
+    try:
+        stop = StopRequest().install()
+        os.kill(os.getpid(), signal.SIGHUP)     # the default action would end this test process
+        assert stop.requested and stop.signum == signal.SIGHUP
+        assert d.run_daemon(cfg, stop=stop) == 0
+    finally:
+        del os.environ["NOTIFY_SOCKET"]
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert "stopped during start-up (signal 1): nothing was sent" in capsys.readouterr().err
+    assert "READY=1" not in notify_messages(sock, lambda got: False, 0.3)
+
+
 def test_unusable_can_interface_exits_2_before_any_frame(tmp_path):
     cfg = write_config(tmp_path, can={"interface": "socketcan", "channel": "nonexistent0"})
     out = subprocess.run(EXE + ["run", "--config", str(cfg)], cwd=ROOT, capture_output=True, text=True, timeout=60)

@@ -106,7 +106,24 @@ def test_close_ends_the_child():
     w = PathWorker(2 * 1024 * 1024, 1.0, Collector())
     proc = w._proc
     w.close()
-    assert not proc.is_alive() and proc.exitcode == 0            # left on its own, not terminated
+    # on its own, or after its grace terminated (a loaded machine)
+    assert not proc.is_alive() and proc.exitcode in (0, -signal.SIGTERM)
+
+
+def test_close_does_not_wait_for_a_starved_child():
+    """A child that cannot run (stopped here, as starved on a loaded machine, where closing
+    waited out two 2 s joins and left it behind) is ended within about a second."""
+    w = PathWorker(2 * 1024 * 1024, 1.0, Collector())
+    proc = w._proc
+    collector = w._on_result
+    w.submit(path_to_message(X, Y, 1, 0.0), 0.5)
+    collector.wait(1)                          # the child is up and serving
+    os.kill(proc.pid, signal.SIGSTOP)
+    t0 = time.monotonic()
+    w.close()
+    took = time.monotonic() - t0
+    assert not proc.is_alive() and proc.exitcode == -signal.SIGKILL
+    assert took < 2.0, took
 
 
 def test_a_message_in_flight_when_the_child_dies_is_counted_as_parser_crash(answered_once):
