@@ -61,6 +61,34 @@ def test_an_error_that_swings_through_the_path_is_an_oscillation():
     assert feed(monitor(), small, [0.0] * len(small)) is None
 
 
+def test_a_path_step_and_its_step_back_are_re_plans_not_a_swing():
+    """The road table's 0.5 m re-plan: the path steps aside (the error jumps to -0.5 m with the
+    new path), the loop settles, the path steps back (+0.5 m). The step back used to read as a
+    swing through the path from the first step's arming, and the geometric law took over (9-14
+    steering reversals instead of 1). A swing that follows a re-plan is still one."""
+    mon = monitor()
+    e = [0.0] * 50
+    mon.path_changed()
+    e_step = [-0.5] + list(np.linspace(-0.5, 0.0, 200)) + [0.0] * 100
+    assert feed(mon, e, [0.0] * len(e)) is None
+    mon.path_changed()
+    assert feed(mon, e_step, [0.0] * len(e_step)) is None
+    mon.path_changed()
+    back = [0.45] + list(np.linspace(0.45, -0.01, 200))      # the filtered error, a little short of the step
+    assert feed(mon, back, [0.0] * len(back)) is None and not mon.fallback
+    # after a re-plan, a loop that swings through the path to the other side: caught
+    mon = monitor()
+    feed(mon, [0.0] * 10, [0.0] * 10)
+    mon.path_changed()
+    swing = [-1.0] + list(np.linspace(-1.0, 0.4, 150))
+    assert feed(mon, swing, [0.0] * len(swing)) == "oscillation"
+    # a path message that does not move the error (the planner's 10 Hz) keeps the arming
+    mon = monitor()
+    feed(mon, list(np.linspace(-1.0, 0.0, 100)), [0.0] * 100)
+    mon.path_changed()
+    assert feed(mon, list(np.linspace(0.0, 0.35, 40)), [0.0] * 40) == "oscillation"
+
+
 def test_a_prediction_that_misses_for_0_3_s_is_found_and_a_new_path_forgets_them():
     mon = monitor()
     for k in range(100):

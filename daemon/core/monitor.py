@@ -8,7 +8,10 @@ Fed once per cycle in control with what the loop already has, it raises one of:
   ``window_s`` and reversed there ``saturation_reversals`` times (bang-bang steering: out,
   and so on; the MPC's own time-optimal manoeuvre to a path re-planned 1 m aside reverses three times), or the lateral error, having been
   large (``overshoot_arm_m``), swung through the path to beyond ``overshoot_m`` on the other
-  side. The controller falls back to the geometric law with a bounded rate.
+  side. A new path that moves the error by more than :data:`REPLAN_JUMP_M` in one cycle is a
+  re-plan, not a swing: the check starts again from the error it gives (a 0.5 m step of the
+  path and its step back 4 s later read as a swing, and the geometric law took over a loop
+  that had settled). The controller falls back to the geometric law with a bounded rate.
 - ``prediction_gap``: the lateral error realised ``prediction_ahead_s`` after a cycle lies
   farther than ``prediction_gap_m`` from what that cycle's model predicted, for
   ``prediction_gap_s`` without a break (the model no longer describes the vehicle). Fallback.
@@ -33,6 +36,7 @@ from .params import MonitorParams
 
 FALLBACK = ("oscillation", "prediction_gap")          # the geometric law takes over
 HANDBACK = ("divergence", "actuator_unresponsive")    # the wheel goes back to the driver
+REPLAN_JUMP_M = 0.05   # m in one cycle (5 m/s sideways) with a new path: a re-plan, not the vehicle
 
 
 class LoopMonitor:
@@ -53,6 +57,8 @@ class LoopMonitor:
         self._predicted: deque[tuple[int, float]] = deque()    # (cycle due, e_d predicted)
         self.cycle = 0
         self._armed_side = 0.0                       # the side of the last large error (+1 / -1), 0: none
+        self._last_e: float | None = None
+        self._new_path = False                       # a path arrived since the last update
         self._gap_cycles = 0
         self._last_cmd: float | None = None
         self.reason: str | None = None
@@ -62,11 +68,13 @@ class LoopMonitor:
         """A new engagement: forget the history and any finding."""
         self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear(), self._predicted.clear()
         self._armed_side, self._gap_cycles, self._last_cmd, self.reason = 0.0, 0, None, None
+        self._last_e, self._new_path = None, False
 
     def path_changed(self) -> None:
         """A new path: the predictions made against the old one no longer apply."""
         self._predicted.clear()
         self._gap_cycles = 0
+        self._new_path = True
 
     def _raise(self, reason: str) -> None:
         if self.reason is None or (reason in HANDBACK and self.reason not in HANDBACK):
@@ -118,7 +126,10 @@ class LoopMonitor:
                 signs = [s for s in self._sat if s]
                 if sum(a != b for a, b in zip(signs, signs[1:])) >= self.cfg.saturation_reversals:
                     self._raise("oscillation")
-        # -- an error that was large and swung through the path
+        # -- an error that was large and swung through the path (a re-plan starts it again)
+        if self._new_path and self._last_e is not None and abs(e - self._last_e) > REPLAN_JUMP_M:
+            self._armed_side = 0.0
+        self._new_path, self._last_e = False, e
         if abs(e) >= c.overshoot_arm_m:
             self._armed_side = 1.0 if e > 0 else -1.0
         elif self._armed_side and e * self._armed_side <= -c.overshoot_m:
