@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -17,6 +18,8 @@ from pathtrackd.drivers.path_message import message_with_points, points_json
 from pathtrackd.drivers.zenoh_link import zenoh_config
 
 import zenoh
+
+RECONNECT = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}   # Zenoh's connect/retry
 
 
 class PathPublisher:
@@ -68,8 +71,12 @@ def main(argv=None) -> int:
                     help="Zenoh JSON5 file, e.g. the planner's credentials (transport/auth/usrpwd)")
     args = ap.parse_args(argv)
     sc = make_scenario(args.scenario, geometry=args.geometry)
-    session = zenoh.open(zenoh_config("peer", args.connect, args.listen, not (args.connect or args.listen),
-                                      args.zenoh_config))
+    conf = zenoh_config("peer", args.connect, args.listen, not (args.connect or args.listen), args.zenoh_config)
+    if args.connect:
+        # back within 0.5 s of a restarted daemon: Zenoh's default retry backs off to 4 s, and a
+        # daemon restarted mid-drive waited that long for its first path (HIL kill-restart)
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
+    session = zenoh.open(conf)
     exact = args.geometry == "exact"
     pub = PathPublisher(session, args.namespace, sc.path.x, sc.path.y, args.rate, sc.profile.target_mps,
                         sc.path.heading if exact else None, sc.path.curvature if exact else None)
