@@ -73,16 +73,21 @@ def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = N
         pipeline.stop()
 
 
-def _stopped_in_start_up(stop: StopRequest, *close) -> bool:
+def _close_quietly(*closers) -> None:
+    """Call each; an error in one never keeps the next from closing (nor hangs the exit)."""
+    for close in closers:
+        try:
+            close()
+        except Exception:
+            pass
+
+
+def _stopped_in_start_up(stop: StopRequest, *closers) -> bool:
     """True (the resources closed, one line logged) when a stop came during start-up: exit 0,
     nothing was sent."""
     if not stop.requested:
         return False
-    for fn in close:
-        try:
-            fn()
-        except Exception:
-            pass
+    _close_quietly(*closers)
     log.info("stopped during start-up (signal %s): nothing was sent", stop.signum)
     return True
 
@@ -130,11 +135,7 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool, s
         return _run(cfg, db, bus, session, ready, stop, warnings, recorder, pipeline)
     except Exception as err:                  # past the resources: close them, never a hang
         log.exception("%s", "internal error" if ready else "start-up failed")
-        for close in (bus.shutdown, session.close):
-            try:
-                close()
-            except Exception:
-                pass
+        _close_quietly(bus.shutdown, session.close)
         what = f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"
         if ready:                             # after READY: an internal error, systemd restarts it
             _say(2, f"pathtrackd: internal error: {what}")
