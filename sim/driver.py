@@ -102,3 +102,27 @@ class SpeedDriver:
             torque = min(force * p.wheel_radius_m / (p.drive_ratio * p.efficiency), p.max_motor_torque_nm)
             return torque, 0.0, False
         return 0.0, -force, True
+
+
+@dataclass
+class SafetyDriver:
+    """The safety driver of a test vehicle: takes the wheel ``reaction_s`` after the automation
+    let go and holds the lane until it engages again (a real van is never left unsteered).
+
+    A human-paced lane keeper on the true errors, not a controller of ours: curvature
+    feedforward plus heading and offset feedback placed for a natural frequency of
+    ``omega_radps`` and damping ``zeta`` at any speed (e_d'' = -(v k_psi/L) e_d' - (v^2 k_e/L) e_d).
+    Returns the steering-wheel angle (rad, left positive); e_d > 0 left of the path.
+    """
+
+    reaction_s: float = 1.0
+    omega_radps: float = 0.5
+    zeta: float = 0.8
+
+    def steering_wheel_rad(self, lateral_error_m: float, heading_error_rad: float, curvature_1pm: float,
+                           speed_mps: float, wheelbase_m: float, steering_ratio: float) -> float:
+        v = max(speed_mps, 3.0)
+        k_e = self.omega_radps ** 2 * wheelbase_m / v ** 2
+        k_psi = 2.0 * self.zeta * self.omega_radps * wheelbase_m / v
+        road_wheel = wheelbase_m * curvature_1pm - k_psi * heading_error_rad - k_e * lateral_error_m
+        return steering_ratio * road_wheel

@@ -24,6 +24,7 @@ import can
 import numpy as np
 
 from pathtrackd.daemon.config import Config, load_config
+from pathtrackd.sim.driver import SafetyDriver
 from pathtrackd.sim.plant import ActuatorParams, parse_plant_scale
 from pathtrackd.sim.rig import Rig, tracking_metrics
 from pathtrackd.sim.scenarios import make_scenario
@@ -106,13 +107,15 @@ class VirtualVehicle:
     def __init__(self, cfg: Config, bus: can.BusABC, scenario: str = "dlc", load_kg: float | None = None,
                  mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
                  outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk",
-                 plant_model: str = "own", grade_pct: float = 0.0):
+                 plant_model: str = "own", grade_pct: float = 0.0, safety_driver: SafetyDriver | None = None):
         """``cfg`` is the vehicle file of the PLANT (its truth), which need not be the controller's;
         ``plant_scale`` multiplies its parameters (:data:`pathtrackd.sim.plant.PLANT_SCALES`), ``sensors``
         names the sensor profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`), ``plant_model`` the plant
         (:data:`pathtrackd.sim.rig.PLANT_MODELS`: ours or the CommonRoad multi-body model), ``grade_pct``
-        the road's grade (%, uphill positive)."""
+        the road's grade (%, uphill positive), ``safety_driver`` who holds the lane while the automation
+        does not steer (None: nobody, the wheel holds where it is)."""
         self.cfg = cfg
+        self.safety_driver = safety_driver
         self.grade_pct = grade_pct
         self.plant_scale = dict(plant_scale or {})
         self.sensor_profile = sensors
@@ -146,6 +149,8 @@ class VirtualVehicle:
         self.commands_received = 0
         self.bus_errors = 0
         self.in_control_cycles = 0
+        self.driver_cycles = 0                  # cycles the safety driver steered
+        self._released_at: float | None = None  # simulated time the automation last let go (s)
         self.command_stamps: list[float] = []   # receive timestamps of valid commands (s)
         self.step_gaps: list[tuple[float, float]] = []   # (from, to) of periods this process overslept (s)
         # INS frames sent more than the plausibility's timing tolerance behind this process's schedule
@@ -190,8 +195,9 @@ class VirtualVehicle:
         arrival, angle, request = self.last_command
         s = self.plant.s
         controlled = request and arrival is not None and now - arrival <= COMMAND_TIMEOUT_S and math.isfinite(angle)
-        sw_cmd = angle if controlled else s.sw_angle
+        sw_cmd = angle if controlled else self._unautomated_steering()
         self.in_control_cycles += controlled
+        self._released_at = None if controlled else (self.t if self._released_at is None else self._released_at)
         self.rig.advance(sw_cmd)
         err = self.rig.errors()
         self.errors.append(err.lateral_error_m)
@@ -201,6 +207,16 @@ class VirtualVehicle:
         sent = self._send()
         if behind_s > self._late_after_s:
             self.late_ins_frames += sum(m.arbitration_id in self._ins_ids for m in sent)
+
+    def _unautomated_steering(self) -> float:
+        """The steering-wheel command while the automation does not steer (rad): the wheel held where
+        it is, or the safety driver's once its reaction time has passed since the release."""
+        drv, s, p = self.safety_driver, self.plant.s, self.params
+        if drv is None or self._released_at is None or self.t - self._released_at < drv.reaction_s:
+            return s.sw_angle
+        self.driver_cycles += 1
+        e = self.rig.errors()
+        return drv.steering_wheel_rad(e.lateral_error_m, e.heading_error_rad, e.curvature_1pm, s.vx, p.lf_m + p.lr_m, p.steering_ratio)
 
     def _send(self) -> list[can.Message]:
         """Send this period's frames (with the injected faults); returns what went on the bus."""
@@ -296,7 +312,8 @@ class VirtualVehicle:
                 "max_command_gap_ends_s": (float(self.command_stamps[int(np.argmax(np.diff(self.command_stamps))) + 1]
                                                  - self.command_stamps[0]) if len(self.command_stamps) > 1 else None),
                 "injected": dict(self.faults.injected),
-                "step_gaps_s": [list(g) for g in self.step_gaps], "late_ins_frames": self.late_ins_frames}
+                "step_gaps_s": [list(g) for g in self.step_gaps], "late_ins_frames": self.late_ins_frames,
+                "safety_driver_cycles": self.driver_cycles}
 
 
 def main(argv=None) -> int:
@@ -315,6 +332,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--inject", action="append", default=[], metavar="FAULT", help=FaultPlan.__doc__.splitlines()[0])
     ap.add_argument("--grade", type=float, default=0.0, metavar="PERCENT", help="the road's grade (%%, uphill positive)")
+    ap.add_argument("--safety-driver", type=float, metavar="REACTION_S",
+                    help="a safety driver holds the lane this long after the automation lets go (default: nobody)")
     ap.add_argument("--wait-command-s", type=float, default=10.0,
                     help="hold at the start until the first STEER_COMMAND arrives (at most this long)")
     args = ap.parse_args(argv)
@@ -322,7 +341,8 @@ def main(argv=None) -> int:
     bus = open_bus(args.interface, args.channel, parse_can_options(args.option))
     vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed,
                         plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors,
-                        plant_model=args.plant_model, grade_pct=args.grade)
+                        plant_model=args.plant_model, grade_pct=args.grade,
+                        safety_driver=None if args.safety_driver is None else SafetyDriver(args.safety_driver))
     vv.faults = FaultPlan(args.inject, args.seed)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

@@ -3,6 +3,7 @@
 import ast
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from pathtrackd.daemon.config import Config
@@ -93,5 +94,28 @@ def test_virtual_vehicle_takes_the_plant_scale_and_sensor_profile():
         assert vv.rig.sensors.p == sensor_params("field", outlier_probability=0.0)
         vv.reset("dlc", seed=1)                 # a new episode keeps the plant's own parameters
         assert vv.params.ca_rear_npr == pytest.approx(0.7 * VEH.cornering_stiffness_rear_npr)
+    finally:
+        bus.shutdown()
+
+
+@pytest.mark.parametrize("driver", [False, True])
+def test_the_safety_driver_holds_the_lane_the_automation_let_go(driver):
+    """Nobody steers: the vehicle, 20 mrad off the path's heading, leaves the straight; the
+    safety driver (HIL's restart case) takes the wheel after its reaction time and brings it back."""
+    import can
+
+    from pathtrackd.sim.driver import SafetyDriver
+    from pathtrackd.sim.virtual_vehicle import VirtualVehicle
+    bus = can.Bus(interface="virtual", channel="safety-driver")
+    try:
+        vv = VirtualVehicle(Config(), bus, "straight", safety_driver=SafetyDriver(1.0) if driver else None)
+        vv.plant.s.psi += 0.02
+        for k in range(2000):                         # 20 s, no STEER_COMMAND
+            vv.step(k * 0.01)
+        e = np.abs(vv.errors)
+        if driver:
+            assert vv.driver_cycles > 1800 and e.max() < 0.8 and e[-100:].max() < 0.1, (e.max(), e[-1])
+        else:
+            assert vv.driver_cycles == 0 and e[-1] > 2.0, e[-1]
     finally:
         bus.shutdown()

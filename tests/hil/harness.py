@@ -80,6 +80,11 @@ def main():
         if args.duration:
             vehicle_cmd += ["--duration", str(args.duration)]
         vehicle_cmd += [f"--inject={spec}" for spec in args.inject]
+        if args.case == "kill_restart":
+            # while the killed daemon restarts (6-8 s on a loaded machine) the safety driver holds
+            # the lane, as on the road: the unsteered van drifted over 1 m on the straight at 20 m/s
+            # and the restarted daemon rightly waited (lateral_error), which judged the machine's load
+            vehicle_cmd += ["--safety-driver", "1.0"]
         vehicle = subprocess.Popen(vehicle_cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         result = {"case": args.case, "interface": args.interface}
         if args.case == "publisher_killed":
