@@ -160,8 +160,18 @@ def modes_while_driving(res: dict, excuse_gaps: bool = True) -> list[str]:
     d, v = res["daemon"], res["vehicle"]
     end = v["ended_monotonic_s"]
     excused = [(a, b + 1.0) for a, b in v.get("step_gaps_s", [])] if excuse_gaps else []
-    return [m for m, t in zip(d["modes"], d["mode_times_monotonic_s"])
-            if t <= end and not any(a <= t <= b for a, b in excused)]
+    # the start and the first engagement are never excused: an engagement within a second of a
+    # gap was dropped, and a loaded run read as one that never engaged (['STANDBY'])
+    first = d["modes"].index("ACTIVE") if "ACTIVE" in d["modes"] else len(d["modes"])
+    return [m for k, (m, t) in enumerate(zip(d["modes"], d["mode_times_monotonic_s"]))
+            if t <= end and (k <= first or not any(a <= t <= b for a, b in excused))]
+
+
+def mode_story(res: dict) -> tuple:
+    """For a failure's message: every mode change (mode, reason, monotonic s), the vehicle's gaps."""
+    d = res["daemon"]
+    return (list(zip(d["modes"], d["mode_reasons"], d["mode_times_monotonic_s"])),
+            res["vehicle"]["ended_monotonic_s"], res["vehicle"]["step_gaps_s"])
 
 
 def handbacks(modes: list[str]) -> int:
@@ -193,7 +203,7 @@ def test_can_fault_matrix_across_processes(interface):
     assert rej["crc"] >= 0.5 * v["injected"]["crc"] and rej["length"] == v["injected"]["length"]
     assert_kept_its_period(res)           # bad frames cost no time the loop does not have
     # the 30 ms gap of one frame stays under the 50 ms timeout; 0.5 s without inputs hands back
-    assert handed_back_then_resumed(modes_while_driving(res))
+    assert handed_back_then_resumed(modes_while_driving(res)), mode_story(res)
     assert v["max_lateral_error_m"] < 0.3
     print(f"bad frames: longest command gap {v['max_command_gap_ms']:.1f} ms, rejected {rej}")
 
@@ -212,11 +222,12 @@ def test_unknown_id_flood_and_delayed_burst(interface):
         assert res["udp_receive_buffer_errors"] == 0
     assert_kept_its_period(res)           # the burst is decoded without a gap in the commands
     modes = modes_while_driving(res)
-    assert modes[:2] == ["STANDBY", "ACTIVE"] and "FAULT" not in d["modes"], modes
-    assert "DEGRADED" in modes_while_driving(res, excuse_gaps=False)      # the stall degrades
+    assert modes[:2] == ["STANDBY", "ACTIVE"] and "FAULT" not in d["modes"], mode_story(res)
+    assert "DEGRADED" in modes_while_driving(res, excuse_gaps=False), mode_story(res)     # the stall degrades
     # the burst recovers, no hand-back: every degradation the vehicle's oversleeping does not
     # explain ends ACTIVE again
-    assert "STANDBY" not in modes[1:] and all(b == "ACTIVE" for a, b in zip(modes, modes[1:]) if a == "DEGRADED"), modes
+    assert "STANDBY" not in modes[1:] and all(b == "ACTIVE" for a, b in zip(modes, modes[1:]) if a == "DEGRADED"), \
+        mode_story(res)
     if handbacks(modes_while_driving(res, excuse_gaps=False)) == 0:      # else the van went unsteered a while
         assert v["max_lateral_error_m"] < 0.15
     print(f"flood + burst: longest command gap {v['max_command_gap_ms']:.1f} ms at the vehicle, "
@@ -243,7 +254,7 @@ def test_a_burst_of_10000_bad_crc_frames():
     assert_kept_its_period(res)
     assert "FAULT" not in d["modes"]
     modes = modes_while_driving(res)
-    assert handbacks(modes) <= 1, modes
+    assert handbacks(modes) <= 1, mode_story(res)
     # a hand-back the vehicle's own oversleeping explains (excused above) still left the van
     # unsteered: its error is nobody's tracking (seen loaded: 0.72 and 1.80 m after one)
     if handbacks(modes_while_driving(res, excuse_gaps=False)) == 0:
@@ -270,7 +281,8 @@ def test_a_100_mb_put_and_a_million_point_path_mid_drive():
     assert d["rejected_paths"].get("too_large") == 1 and set(d["rejected_paths"]) <= {"too_large", "superseded"}
     assert_kept_its_period(res)
     modes = modes_while_driving(res)
-    assert modes[:2] == ["STANDBY", "ACTIVE"] and "STANDBY" not in modes[1:] and "FAULT" not in d["modes"]
+    assert modes[:2] == ["STANDBY", "ACTIVE"] and "STANDBY" not in modes[1:] and "FAULT" not in d["modes"], \
+        mode_story(res)
     rss = d["process_end"]["rss_kb"] - d["process_start"]["rss_kb"]
     assert rss < 32 * 1024, f"{rss} kB more at the end"       # measured +15.7 MB (a plain drive: ~+30 MB)
     print(f"big puts: deadline misses {d['deadline_misses']}, rss {rss / 1024:+.1f} MB")
