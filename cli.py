@@ -253,6 +253,35 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
     if args.vehicle or args.plant or args.plant_scale or args.sensors != "field":
         raise ConfigError("sim robustness: the matrix runs the built-in config against its own plant box with "
                           "the field sensors; --vehicle, --plant, --plant-scale and --sensors do not apply")
+    from pathtrackd.sim import sweep as sw
+    engine = args.engine or sw.default_engine()
+    if args.cluster and engine != "dask":
+        raise ConfigError("sim robustness: --cluster needs --engine dask")
+    if args.resume and not args.out:
+        raise ConfigError("sim robustness: --resume needs --out FILE.jsonl (the sweep to resume)")
+    if args.plant_model == "both":
+        raise ConfigError("sim robustness: --plant-model own or mb (both: sim estimators only)")
+    stats = sw.SweepStats()
+    if not args.json:
+        print(f"robustness: engine {engine}{' at ' + args.cluster if args.cluster else ''}"
+              f"{', results to ' + args.out if args.out else ''}", flush=True)
+    if args.samples:
+        if args.quick:
+            raise ConfigError("sim robustness: --quick is a subset of the matrix; --samples draws its own cases")
+        try:
+            dist = sw.parse_distributions(args.distribution)
+        except ValueError as exc:
+            raise ConfigError(f"sim robustness: {exc}") from None
+        case_list = sw.monte_carlo_cases(args.samples, args.seed, plant_model=args.plant_model, distributions=dist)
+        bar = None if args.json else rb.progress_bar(len(case_list), "monte carlo")
+        rows = sw.sweep(rb.run_case, case_list, engine, args.workers, args.cluster, args.out, args.resume, bar, stats)
+        if bar is not None:
+            bar.close()
+        _sweep_note(args, stats)
+        _matrix_out(args, "monte_carlo", sw.monte_carlo_summary(rows), rows, sw.monte_carlo_markdown)
+        return 0
+    if args.distribution:
+        raise ConfigError("sim robustness: --distribution needs --samples N")
     quick = args.quick
     mb = args.plant_model == "mb"
     if mb:
@@ -263,9 +292,19 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
                          speeds=(29.0,) if quick else rb.STRAIGHT_SPEEDS_MPS,
                          nominal_seeds=1 if quick else rb.NOMINAL_SEEDS, plant_model=args.plant_model,
                          actuators=((2.0, 1.0),) if quick else rb.ACTUATOR_PLANTS)
-    rows = rb.run_matrix(case_list, workers=args.workers, progress=not args.json)
+    rows = rb.run_matrix(case_list, workers=args.workers, progress=not args.json, engine=engine,
+                         cluster=args.cluster, out=args.out, resume=args.resume, stats=stats)
+    _sweep_note(args, stats)
     _matrix_out(args, "robustness", rb.summarize(rows), rows, rb.markdown_table, rb.plot_matrix)
     return 0
+
+
+def _sweep_note(args: argparse.Namespace, stats) -> None:
+    """One line on stderr: what ran where, what the results file gave back."""
+    if not args.json:
+        torn = f", {stats.torn_lines} torn line(s) of the file dropped" if stats.torn_lines else ""
+        print(f"robustness: {stats.computed} run(s) on {stats.where or 'nothing'}, {stats.resumed} taken from "
+              f"{args.out or 'nowhere'}{torn}", file=sys.stderr, flush=True)
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
@@ -439,6 +478,21 @@ def build_parser() -> argparse.ArgumentParser:
                                                              "estimators: 0.8 m/s^2 and +1000 kg only")
     p.add_argument("--workers", type=_number(int, 1, 64), default=2, metavar="N",
                    help="robustness: parallel runs (default 2)")
+    p.add_argument("--engine", choices=["pool", "dask"], default=None,
+                   help="robustness: where the runs go: the local process pool or Dask distributed (the sweep "
+                        "extra); default dask when installed, else pool; the same results to the bit")
+    p.add_argument("--cluster", metavar="ADDRESS",
+                   help="robustness, dask: an existing scheduler (tcp://HOST:PORT) instead of a local cluster")
+    p.add_argument("--out", metavar="FILE.jsonl",
+                   help="robustness: stream every run's row to this JSON-lines file as it completes")
+    p.add_argument("--resume", action="store_true",
+                   help="robustness: take the runs already in --out and run only the rest (an interrupted sweep)")
+    p.add_argument("--samples", type=_number(int, 1, 10_000_000), metavar="N",
+                   help="robustness: Monte Carlo, N plants and scenarios drawn from the distributions "
+                        "(sim/sweep.py; seeded by --seed), each run by MFFRLS+MPC and Stanley")
+    p.add_argument("--distribution", action="append", default=[], metavar="NAME=LO:HI",
+                   help="robustness --samples: draw NAME uniformly on [LO, HI] instead (front_stiffness, "
+                        "rear_stiffness, load_kg, dead_time, lag, mu)")
     p.add_argument("--controller", choices=["lqr", "mpc", "mffrls-mpc", "stanley"], default="mffrls-mpc",
                    help="mffrls-mpc: the paper's (MPC on the estimated mass, default); mpc: nominal mass; lqr")
     p.add_argument("--estimator", choices=["joint", "mffrls", "rls"], default="joint",

@@ -19,12 +19,12 @@ plant and load, as the daemon restores its state file: a vehicle that has driven
 from __future__ import annotations
 
 import math
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .runner import CONTROLLERS, RunOptions, run
+from .sweep import SweepStats, sweep
 
 STIFFNESS_FACTORS = (0.6, 1.0, 1.4)
 PLANTS = tuple((f, r) for f in STIFFNESS_FACTORS for r in STIFFNESS_FACTORS) + ((1.2, 0.7),)
@@ -78,6 +78,8 @@ class Case:
     estimator: str = "joint"     # the daemon's; the paper's mass run takes the paper's ("mffrls")
     actuator: tuple = NOMINAL_ACTUATOR   # (dead time, lag) factors of the plant's steering actuator
     learned_delay: tuple | None = None   # dlc warm: the delay learner's state from the mixed drive
+    mu: float | None = None      # road friction (None: the scenario's)
+    sample: int | None = None    # the Monte Carlo sample it belongs to (sim/sweep.py), None in the matrix
 
     @property
     def nominal(self) -> bool:
@@ -90,7 +92,7 @@ class Case:
         if self.actuator != NOMINAL_ACTUATOR:
             scale = {**scale, "dead_time": self.actuator[0], "lag": self.actuator[1]}
         return RunOptions(scenario, controller=self.controller, estimator=self.estimator, load_kg=self.load_kg,
-                          seed=self.seed,
+                          mu=self.mu, seed=self.seed,
                           speed_kmh=None if self.speed_mps is None else self.speed_mps * 3.6,
                           plant_scale=scale, plant_model=self.plant_model,
                           sensors=SENSORS, constant_speed=self.kind == "drift",
@@ -141,6 +143,7 @@ def run_case(case: Case) -> dict:
     row = {"kind": case.kind, "controller": case.controller, "front": case.front, "rear": case.rear,
            "plant_model": case.plant_model,
            "load_kg": case.load_kg, "seed": case.seed, "speed_mps": case.speed_mps, "warm": case.warm,
+           "mu": m["mu"], "sample": case.sample,
            "max_lateral_error_m": m["max_lateral_error_m"], "rms_lateral_error_m": m["rms_lateral_error_m"],
            "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
            "oscillation": bool(m["oscillation"]), "mass_error_pct": m["mass_error_pct"],
@@ -161,15 +164,16 @@ def run_case(case: Case) -> dict:
     return row
 
 
-def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) -> list[dict]:
-    """Run every case, ``workers`` at a time (one per core)."""
-    bar = None
-    if progress:
-        try:
-            from tqdm import tqdm
-            bar = tqdm(total=len(case_list), unit="run", desc="robustness")
-        except ImportError:            # the [sim] extra brings tqdm; without it, no bar
-            bar = None
+def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False, engine: str = "pool",
+               cluster: str | None = None, out=None, resume: bool = False,
+               stats: SweepStats | None = None) -> list[dict]:
+    """Run every case, ``workers`` at a time (one per core), on ``engine`` (sim/sweep.py: the
+    process pool or Dask, ``cluster`` an existing scheduler's address), streaming each row to
+    the JSON-lines file ``out`` (``resume``: rows already there are not run again)."""
+    bar = progress_bar(len(case_list), "robustness") if progress else None
+    stats = stats if stats is not None else SweepStats()
+    run_all = lambda items, again: sweep(run_case, items, engine, workers, cluster, out,   # noqa: E731
+                                         resume=resume or again, bar=bar, stats=stats)
     # first everything that needs no earlier drive, then the warm lane changes with the tyre
     # learner's state from the mixed drive on their plant and load (run for them if not listed)
     first = [c for c in case_list if not c.warm]
@@ -178,9 +182,9 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
     model = case_list[0].plant_model if case_list else "own"
     extra = [Case("understeer", "mffrls-mpc", f, r, load, plant_model=model, actuator=act)
              for f, r, load, act in sorted(keys - listed)]
-    if bar and extra:
+    if bar is not None and extra:
         bar.total += len(extra)
-    rows = _run_all(first + extra, workers, bar)
+    rows = run_all(first + extra, False)
     learned = {(r["front"], r["rear"], r["load_kg"], _actuator(r)): (tuple(r["learned_tyres"]),
                                                                     tuple(r["learned_delay"]))
                for r in rows if r["kind"] == "understeer"}
@@ -190,32 +194,25 @@ def run_matrix(case_list: list[Case], workers: int = 2, progress: bool = False) 
         if c.warm:
             tyres, delay = learned[(c.front, c.rear, c.load_kg, c.actuator)]
             warm.append(replace(c, learned_tyres=tyres, learned_delay=delay))
-    rows += _run_all(warm, workers, bar)
-    if bar:
+    rows += run_all(warm, True)           # the same file: appended to, never started again
+    if bar is not None:
         bar.close()
     return rows
 
 
-def _run_all(case_list: list[Case], workers: int, bar) -> list[dict]:
-    return run_pool(run_case, case_list, workers, bar)
+def progress_bar(total: int, desc: str):
+    """A tqdm bar (the [sim] extra), or None without it."""
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return None
+    return tqdm(total=total, unit="run", desc=desc)
 
 
 def run_pool(fn, items: list, workers: int, bar=None) -> list:
     """``[fn(item) for item in items]``, ``workers`` processes at a time (in order), advancing
     the progress ``bar`` (or None) per item."""
-    rows = []
-    if workers <= 1:
-        for item in items:
-            rows.append(fn(item))
-            if bar:
-                bar.update()
-    else:
-        with ProcessPoolExecutor(workers) as ex:
-            for row in ex.map(fn, items, chunksize=1):
-                rows.append(row)
-                if bar:
-                    bar.update()
-    return rows
+    return sweep(fn, items, "pool", workers, bar=bar)
 
 
 def _actuator(row: dict) -> tuple:
