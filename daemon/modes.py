@@ -53,7 +53,10 @@ class ModeMachine:
         self.cfg = cfg                 # a ModesConfig
         self.mode = INIT
         self.reason = "start"
-        self._degraded_since: float | None = None
+        # when each degradation cause present now began (s); a cause's limit counts from its
+        # own onset (INTERFACES §5: "the condition lasts 200 ms for inputs or 3 s for the
+        # path"): a 10 ms input blip 0.2 s into a stale path handed back at once, as input_timeout
+        self._cause_since: dict[str, float] = {}
         self._handed_back = False              # a hand-back happened: the next engagement waits for the hold
         self._engage_ok_since: float | None = None
         self.transitions = 0
@@ -68,6 +71,7 @@ class ModeMachine:
                 self.handbacks += 1
                 self._handed_back = True
                 self._engage_ok_since = None
+                self._cause_since.clear()
             elif mode == ACTIVE and self.mode == STANDBY:
                 self.engagements += 1
             self.mode, self.reason = mode, reason
@@ -98,19 +102,19 @@ class ModeMachine:
             elif i.monitor_handback:
                 self._go(STANDBY, i.monitor_handback)
         if self.mode == ACTIVE:
-            cause = self._degraded_cause(i, path_fresh)
-            if cause:
-                self._degraded_since = i.now
-                self._go(DEGRADED, cause)
+            causes = self._track_causes(i, path_fresh)
+            if causes:
+                self._go(DEGRADED, causes[0])
         elif self.mode == DEGRADED:
-            cause = self._degraded_cause(i, path_fresh)
-            if not cause:
-                self._degraded_since = None
+            causes = self._track_causes(i, path_fresh)
+            if not causes:
                 self._go(ACTIVE, "recovered")
             else:
-                limit = c.degraded_path_s if cause == "path_stale" else c.degraded_inputs_s
-                if i.now - self._degraded_since >= limit - 1e-9:
-                    self._go(STANDBY, cause)
+                for cause in causes:
+                    limit = c.degraded_path_s if cause == "path_stale" else c.degraded_inputs_s
+                    if i.now - self._cause_since[cause] >= limit - 1e-9:
+                        self._go(STANDBY, cause)
+                        break
         elif self.mode == STANDBY:
             blocker = self._engage_blocker(i, path_fresh)
             if blocker is None:
@@ -149,15 +153,17 @@ class ModeMachine:
             return "heading_error"
         return None
 
-    @staticmethod
-    def _degraded_cause(i: ModeInputs, path_fresh: bool) -> str | None:
-        if not i.inputs_fresh:
-            return "input_timeout"
-        if not path_fresh:
-            return "path_stale"
-        if i.solver_fallback:
-            return "solver_fallback"
-        return None
+    def _track_causes(self, i: ModeInputs, path_fresh: bool) -> list[str]:
+        """The degradation causes present this cycle, first the one a DEGRADED entry names
+        (input_timeout, path_stale, solver_fallback); keeps each one's onset, forgets the absent."""
+        present = [cause for cause, on in (("input_timeout", not i.inputs_fresh), ("path_stale", not path_fresh),
+                                           ("solver_fallback", i.solver_fallback)) if on]
+        for cause in list(self._cause_since):
+            if cause not in present:
+                del self._cause_since[cause]
+        for cause in present:
+            self._cause_since.setdefault(cause, i.now)
+        return present
 
 
 @dataclass(frozen=True, slots=True)

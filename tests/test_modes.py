@@ -51,6 +51,36 @@ def test_degraded_then_standby_after_its_limit(cause, limit):
     assert m.update(good(1.0 + limit, **cause)) == STANDBY
 
 
+def test_each_cause_counts_from_its_own_onset():
+    """INTERFACES §5: the condition lasts 200 ms for inputs or 3 s for the path. Seen loaded over
+    the bus: an input blip 0.2 s or more into a stale path handed back at once, as input_timeout
+    (the inputs' 0.2 s counted from when the path went stale)."""
+    m = active()
+    stale = dict(path_age_s=1.2)
+    assert m.update(good(1.0, **stale)) == DEGRADED and m.reason == "path_stale"
+    t = 1.0
+    for _ in range(100):                              # a 10 ms input blip each 0.1 s for 2.5 s
+        t += 0.1
+        assert m.update(good(t, inputs_fresh=False, **stale)) == DEGRADED, t
+        assert m.update(good(t + 0.01, **stale)) == DEGRADED, t
+        if t >= 3.5:
+            break
+    assert m.update(good(4.0, **stale)) == STANDBY and m.reason == "path_stale"    # 3 s after it went stale
+    # and inputs stale for their own 0.2 s within a stale path: the hand-back names them
+    m = active()
+    m.update(good(1.0, **stale))
+    m.update(good(2.0, inputs_fresh=False, **stale))
+    assert m.update(good(2.19, inputs_fresh=False, **stale)) == DEGRADED
+    assert m.update(good(2.2, inputs_fresh=False, **stale)) == STANDBY and m.reason == "input_timeout"
+    # a cause that clears and comes back starts again
+    m = active()
+    m.update(good(1.0, inputs_fresh=False))
+    m.update(good(1.15, inputs_fresh=False, solver_fallback=True))
+    assert m.update(good(1.2, solver_fallback=True)) == DEGRADED          # the fallback began at 1.15
+    assert m.update(good(1.34, solver_fallback=True)) == DEGRADED
+    assert m.update(good(1.35, solver_fallback=True)) == STANDBY and m.reason == "solver_fallback"
+
+
 def test_degraded_recovers_to_active():
     m = active()
     m.update(good(1.0, inputs_fresh=False))

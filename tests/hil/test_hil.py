@@ -80,14 +80,19 @@ def test_publisher_killed_degrades_then_hands_back(interface):
     d, v = res["daemon"], res["vehicle"]
     changes = list(zip(d["modes"], d["mode_reasons"], d["mode_times_monotonic_s"]))
     i = [c[:2] for c in changes].index(("DEGRADED", "path_stale"))
-    assert changes[i + 1][:2] == ("STANDBY", "path_stale")
+    # the hand-back names the stale path, 3 s after it went stale; or the inputs, if the vehicle
+    # process overslept inside those 3 s (its frames 0.2 s late: the right answer, its own cause)
+    handback = changes[i + 1]
+    assert handback[:2] == ("STANDBY", "path_stale") or (
+        handback[:2] == ("STANDBY", "input_timeout")
+        and any(a <= handback[2] <= b + 0.3 for a, b in v["step_gaps_s"])), mode_story(res)
     # before it, in control throughout: a loaded machine may starve the vehicle's process, and
     # the daemon then rightly degrades on stale inputs and recovers; nothing else
     assert [m for m, _, _ in changes[:i]].count("STANDBY") == 1, changes
     assert not unexplained_degradations(changes[:i], v), (changes, v["step_gaps_s"])
     assert v["last_steer_request"] is False
     assert any("ACTIVE -> DEGRADED (path_stale)" in line for line in res["daemon_log"])
-    assert any("DEGRADED -> STANDBY (path_stale)" in line for line in res["daemon_log"])
+    assert any(f"DEGRADED -> STANDBY ({handback[1]})" in line for line in res["daemon_log"])
 
 
 @pytest.mark.parametrize("interface", BUSES)
