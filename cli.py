@@ -272,16 +272,19 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
             dist = sw.parse_distributions(args.distribution)
         except ValueError as exc:
             raise ConfigError(f"sim robustness: {exc}") from None
-        case_list = sw.monte_carlo_cases(args.samples, args.seed, plant_model=args.plant_model, distributions=dist)
+        kinds = sw.MONTE_CARLO_KINDS if args.mc_scenario == "mixed" else (args.mc_scenario,)
+        case_list = sw.monte_carlo_cases(args.samples, args.seed, plant_model=args.plant_model, distributions=dist,
+                                         kinds=kinds)
         bar = None if args.json else rb.progress_bar(len(case_list), "monte carlo")
         rows = sw.sweep(rb.run_case, case_list, engine, args.workers, args.cluster, args.out, args.resume, bar, stats)
         if bar is not None:
             bar.close()
         _sweep_note(args, stats)
-        _matrix_out(args, "monte_carlo", sw.monte_carlo_summary(rows), rows, sw.monte_carlo_markdown)
+        _matrix_out(args, "monte_carlo", sw.monte_carlo_summary(rows), rows, sw.monte_carlo_markdown,
+                    sw.plot_monte_carlo)
         return 0
-    if args.distribution:
-        raise ConfigError("sim robustness: --distribution needs --samples N")
+    if args.distribution or args.mc_scenario != "mixed":
+        raise ConfigError("sim robustness: --distribution and --mc-scenario need --samples N")
     quick = args.quick
     mb = args.plant_model == "mb"
     if mb:
@@ -490,6 +493,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--samples", type=_number(int, 1, 10_000_000), metavar="N",
                    help="robustness: Monte Carlo, N plants and scenarios drawn from the distributions "
                         "(sim/sweep.py; seeded by --seed), each run by MFFRLS+MPC and Stanley")
+    p.add_argument("--mc-scenario", choices=["mixed", "dlc", "roundabout", "straight"], default="mixed",
+                   help="robustness --samples: every sample on this scenario (default mixed: drawn per sample)")
     p.add_argument("--distribution", action="append", default=[], metavar="NAME=LO:HI",
                    help="robustness --samples: draw NAME uniformly on [LO, HI] instead (front_stiffness, "
                         "rear_stiffness, load_kg, dead_time, lag, mu)")

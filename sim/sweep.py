@@ -212,20 +212,21 @@ def parse_distributions(specs: list[str]) -> dict[str, tuple[float, float]]:
 
 
 def monte_carlo_cases(n: int, seed: int = 0, controllers=("mffrls-mpc", "stanley"), plant_model: str = "own",
-                      distributions: dict | None = None) -> list:
+                      distributions: dict | None = None, kinds=MONTE_CARLO_KINDS) -> list:
     """``n`` sampled plants and scenarios, each run by every controller of ``controllers``.
 
     Sample ``i`` draws, from ``numpy.random.default_rng((seed, i))``: the scenario kind, the
     straight's speed, the tyre factors (one factor on the multi-body plant, which has one tyre),
     payload, the actuator's dead time and lag factors and the road friction; the sensor seed
-    is ``i``."""
+    is ``i``. ``kinds``: the scenarios drawn from (one: every sample runs it; the draws stay
+    the same, so sample i's plant is the same whatever the scenarios)."""
     from .robustness import Case
     dist = distributions or DISTRIBUTIONS
     out = []
     for i in range(n):
         rng = np.random.default_rng((seed, i))
         u = lambda name: float(rng.uniform(*dist[name]))      # noqa: E731
-        kind = MONTE_CARLO_KINDS[int(rng.integers(len(MONTE_CARLO_KINDS)))]
+        kind = kinds[int(rng.integers(len(MONTE_CARLO_KINDS))) % len(kinds)]      # drawn always: the same plants
         speed = float(rng.uniform(*MONTE_CARLO_SPEEDS_MPS))
         front, rear = u("front_stiffness"), u("rear_stiffness")
         if plant_model == "mb":
@@ -269,3 +270,23 @@ def monte_carlo_markdown(summary: dict) -> str:
               + (f": {losses[:20]}" if losses else ""), ""]
     return "\n".join(lines)
 
+
+
+def plot_monte_carlo(rows: list[dict], path) -> None:
+    """The max lateral error's distribution per scenario, one histogram per controller."""
+    from .plotting import pyplot
+    plt = pyplot()
+    kinds = sorted({r["kind"] for r in rows})
+    fig, axes = plt.subplots(1, len(kinds), figsize=(5 * len(kinds), 3.6), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        for ctl in sorted({r["controller"] for r in rows}):
+            e = [r["max_lateral_error_m"] for r in rows if r["kind"] == kind and r["controller"] == ctl]
+            if e:
+                ax.hist(e, bins=min(60, max(5, len(e) // 20)), histtype="step", label=f"{ctl} ({len(e)} runs)")
+        ax.set_xlabel("max |e_d| (m)")
+        ax.set_ylabel("runs")
+        ax.set_title(f"Monte Carlo: {kind}", fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -101,6 +101,8 @@ def test_monte_carlo_is_seeded_a_prefix_and_within_its_distributions():
     assert all(c.front == c.rear and c.plant_model == "mb" for c in mb)
     narrow = sw.monte_carlo_cases(3, distributions=sw.parse_distributions(["mu=0.9:0.9"]))
     assert {c.mu for c in narrow} == {0.9}
+    dlc = sw.monte_carlo_cases(5, seed=1, kinds=("dlc",))       # one scenario: the same plants
+    assert {c.kind for c in dlc} == {"dlc"} and [c.front for c in dlc] == [c.front for c in a]
 
 
 @pytest.mark.parametrize("spec", ["grip=0.5:1", "mu=1", "mu=1:0.5", "dead_time=0:2", "mu=nan:1"])
@@ -112,7 +114,8 @@ def test_a_bad_distribution_is_a_clear_error(spec):
 @pytest.mark.parametrize("args, says", [
     (["--resume"], "--resume needs --out"),
     (["--engine", "pool", "--cluster", "tcp://127.0.0.1:1"], "--cluster needs --engine dask"),
-    (["--distribution", "mu=0.5:1"], "--distribution needs --samples"),
+    (["--distribution", "mu=0.5:1"], "need --samples"),
+    (["--mc-scenario", "dlc"], "need --samples"),
     (["--samples", "2", "--quick"], "--quick"),
     (["--samples", "2", "--distribution", "mu=2:1"], "LOW <= HIGH"),
 ])
