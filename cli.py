@@ -261,6 +261,11 @@ def _robustness(args: argparse.Namespace, base: Config) -> int:
         raise ConfigError("sim robustness: --resume needs --out FILE.jsonl (the sweep to resume)")
     if args.plant_model == "both":
         raise ConfigError("sim robustness: --plant-model own or mb (both: sim estimators only)")
+    if args.out and args.resume:                     # a file of other code: refused before anything runs
+        try:
+            sw.read_results(args.out, code=sw.code_fingerprint())
+        except sw.StaleResults as exc:
+            raise ConfigError(f"sim robustness: {exc}") from None
     stats = sw.SweepStats()
     if not args.json:
         print(f"robustness: engine {engine}{' at ' + args.cluster if args.cluster else ''}"

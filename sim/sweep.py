@@ -7,9 +7,10 @@ pure function of one case, so each run gives the same result to the bit on eithe
 (``tests/test_sweep.py``): a case carries its seed, and nothing else of the process enters it.
 
 Results stream as JSON lines (``--out FILE.jsonl``), one line per run as it completes:
-``{"key": ..., "row": ...}``, the key the case itself in canonical JSON. ``--resume`` reads the
+``{"key": ..., "code": ..., "row": ...}``, the key the case itself in canonical JSON, the code
+the fingerprint of what decides a result (:func:`code_fingerprint`). ``--resume`` reads the
 file, keeps every complete line, drops a torn last line (an interrupted write), and runs only
-the cases not in it. Python's JSON writes a float's shortest repr, which reads back to the same
+the cases not in it; a file of other code is refused (its rows would not be this code's). Python's JSON writes a float's shortest repr, which reads back to the same
 bits.
 
 Monte Carlo (``--samples N``): plants and scenarios drawn from :data:`DISTRIBUTIONS` (uniform
@@ -63,13 +64,32 @@ class SweepStats:
     where: str = ""
 
 
+def code_fingerprint() -> str:
+    """A hash of what decides a run's result: the controller, the simulator and the built-in
+    vehicle files (``daemon/``, ``drivers/``, ``sim/``, ``config/``), 16 hex digits."""
+    import hashlib
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for folder in ("daemon", "drivers", "sim", "config"):
+        for f in sorted((root / folder).rglob("*")):
+            if f.is_file() and f.suffix in (".py", ".toml", ".dbc"):
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def case_key(case) -> str:
     """A case as canonical JSON: the same case gives the same key in any process."""
     return json.dumps(asdict(case), sort_keys=True, separators=(",", ":"))
 
 
-def read_results(path: str | os.PathLike, stats: SweepStats | None = None) -> dict[str, dict]:
-    """The complete lines of a results file, by key (a torn line is counted and dropped)."""
+class StaleResults(ValueError):
+    """A results file written by other code than this: its rows would not be this code's."""
+
+
+def read_results(path: str | os.PathLike, stats: SweepStats | None = None, code: str | None = None) -> dict[str, dict]:
+    """The complete lines of a results file, by key (a torn line is counted and dropped);
+    with ``code``, a line of another code fingerprint raises :class:`StaleResults`."""
     out: dict[str, dict] = {}
     p = Path(path)
     if not p.exists():
@@ -77,22 +97,27 @@ def read_results(path: str | os.PathLike, stats: SweepStats | None = None) -> di
     for line in p.read_text().splitlines():
         try:
             rec = json.loads(line)
-            out[rec["key"]] = rec["row"]
+            key, row, their = rec["key"], rec["row"], rec.get("code")
         except (ValueError, KeyError, TypeError):
             if stats is not None:
                 stats.torn_lines += 1
+            continue
+        if code is not None and their != code:
+            raise StaleResults(f"{path}: results of other code (fingerprint {their}, this code {code}); "
+                               f"they would not be this code's: start a new --out file, or drop --resume")
+        out[key] = row
     return out
 
 
-def _resume_file(path: str | os.PathLike, stats: SweepStats) -> dict[str, dict]:
+def _resume_file(path: str | os.PathLike, stats: SweepStats, code: str) -> dict[str, dict]:
     """The results already in ``path``; a file with a torn line is first written again with its
     complete lines only (atomically), so that what is appended next starts a line of its own."""
     p = Path(path)
     torn_before = stats.torn_lines
-    done = read_results(p, stats)
+    done = read_results(p, stats, code)
     if p.exists() and (stats.torn_lines > torn_before or not p.read_bytes().endswith(b"\n")) and p.stat().st_size:
         tmp = p.with_name(p.name + ".tmp")
-        tmp.write_text("".join(json.dumps({"key": k, "row": r}) + "\n" for k, r in done.items()))
+        tmp.write_text("".join(json.dumps({"key": k, "code": code, "row": r}) + "\n" for k, r in done.items()))
         os.replace(tmp, p)
     return done
 
@@ -150,7 +175,8 @@ def sweep(fn, items: list, engine: str = "pool", workers: int = 2, cluster: str 
     stats = stats if stats is not None else SweepStats()
     stats.engine = engine
     keys = [case_key(item) for item in items]
-    done = _resume_file(out, stats) if (out and resume) else {}
+    code = code_fingerprint() if out else None
+    done = _resume_file(out, stats, code) if (out and resume) else {}
     if out and not resume:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Path(out).write_text("")
@@ -166,7 +192,7 @@ def sweep(fn, items: list, engine: str = "pool", workers: int = 2, cluster: str 
         results[key] = row
         stats.computed += 1
         if sink is not None:
-            sink.write(json.dumps({"key": key, "row": row}) + "\n")
+            sink.write(json.dumps({"key": key, "code": code, "row": row}) + "\n")
             sink.flush()
         if bar is not None:
             bar.update()

@@ -105,6 +105,19 @@ def test_monte_carlo_is_seeded_a_prefix_and_within_its_distributions():
     assert {c.kind for c in dlc} == {"dlc"} and [c.front for c in dlc] == [c.front for c in a]
 
 
+def test_a_results_file_of_other_code_is_refused_not_mixed_in(tmp_path):
+    out = tmp_path / "old.jsonl"
+    [case] = sw.monte_carlo_cases(1, seed=7, controllers=("stanley",))
+    row = {"kind": case.kind, "max_lateral_error_m": 0.01}
+    out.write_text(json.dumps({"key": sw.case_key(case), "code": "0123456789abcdef", "row": row}) + "\n")
+    with pytest.raises(sw.StaleResults, match="other code"):
+        sw.sweep(rb.run_case, [case], out=out, resume=True, workers=1)
+    res = subprocess.run(_sweep(tmp_path, "--out", str(out), "--resume"), capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "results of other code" in res.stderr and len(res.stderr.strip().splitlines()) == 1
+    assert out.read_text().count("\n") == 1                  # the file is left as it was
+    assert len(sw.code_fingerprint()) == 16 and sw.code_fingerprint() == sw.code_fingerprint()
+
+
 @pytest.mark.parametrize("spec", ["grip=0.5:1", "mu=1", "mu=1:0.5", "dead_time=0:2", "mu=nan:1"])
 def test_a_bad_distribution_is_a_clear_error(spec):
     with pytest.raises(ValueError, match="--distribution"):
