@@ -140,6 +140,7 @@ def main():
         steal = cpu_steal_s()
         result["cpu_steal_s"] = ([round(b - a, 2) for a, b in zip(steal_at_start, steal)]
                                  if steal and steal_at_start else None)
+        result["wall_s"] = round(time.monotonic() - t0, 2)          # the span the steal was taken over
         print(json.dumps(result))
     return 0
 

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -128,6 +129,13 @@ def test_sigkill_then_restart_restores_the_estimate_and_resumes(interface):
 
 
 COMMAND_TIMEOUT_MS = 50.0       # the vehicle releases the wheel after this long without a command
+STEAL_SHARE_JUDGED = 0.10       # the period is judged while the hypervisor took less than this share of a CPU
+
+
+def stolen_share(res: dict) -> float:
+    """The largest share of the run's wall time the hypervisor took from one of our CPUs."""
+    steal, wall = res.get("cpu_steal_s"), res.get("wall_s")
+    return max(steal) / wall if steal and wall else 0.0
 
 
 def assert_kept_its_period(res: dict) -> None:
@@ -140,17 +148,40 @@ def assert_kept_its_period(res: dict) -> None:
     loaded or hypervisor-starved 2-core VM (seen in CI: one 58 ms send gap in a run whose
     99th percentile was 10.x ms) does not. The longest gaps, the per-CPU steal time of the
     run and the daemon's real-time set-up are in the message; the tight figures are the
-    soak benchmark's (README)."""
+    soak benchmark's (README).
+
+    Not judged (a warning says so) when the hypervisor took more than
+    :data:`STEAL_SHARE_JUDGED` of a CPU over the run: seen on this VM, 8-14.5 s stolen per vCPU
+    within 30 s runs, both of the suites running at the time failing the same three cases with
+    p99 26-42 ms, and nothing any scheduling in the guest can prevent. CI's steal is ~0.01 s."""
     d, v = res["daemon"], res["vehicle"]
     info = (f"send gaps over 20/50/100 ms {d['send_gaps_over_ms']}, p99 {d['send_interval_p99_ms']:.1f} ms, "
             f"p99.9 {d['send_interval_p999_ms']:.1f} ms, longest {d['max_command_send_gap_ms']:.1f} ms sent "
             f"at {d['max_command_send_gap_at']}, {v['max_command_gap_ms']:.1f} ms at the vehicle; "
-            f"cpu steal {res.get('cpu_steal_s')} s; {[l for l in res['daemon_log'] if 'realtime' in l]}")
+            f"cpu steal {res.get('cpu_steal_s')} s of {res.get('wall_s')} s; "
+            f"{[l for l in res['daemon_log'] if 'realtime' in l]}")
+    if stolen_share(res) > STEAL_SHARE_JUDGED:
+        warnings.warn(f"the loop's period not judged: the hypervisor took {100 * stolen_share(res):.0f} % of a CPU "
+                      f"({info})", pytest.PytestWarning, stacklevel=2)
+        return
     assert d["send_interval_p99_ms"] < 2 * 10.0, info
     assert d["send_gaps_over_ms"]["50"] <= 1 and d["max_command_send_gap_ms"] < 3 * COMMAND_TIMEOUT_MS, info
     # at the vehicle the gap adds the transport and the vehicle process's own scheduling
     assert v["max_command_gap_ms"] < 3 * COMMAND_TIMEOUT_MS, info
     print(info)
+
+
+def test_the_period_is_judged_unless_the_hypervisor_took_the_cpu():
+    """The judgement itself (no bus needed): a p99 of 30 ms fails it; with 30 % of a CPU
+    stolen over the run it is a warning instead, with the figures."""
+    res = {"daemon": {"send_gaps_over_ms": {"20": 141, "50": 5, "100": 1}, "send_interval_p99_ms": 30.0,
+                      "send_interval_p999_ms": 54.8, "max_command_send_gap_ms": 106.5, "max_command_send_gap_at": {}},
+           "vehicle": {"max_command_gap_ms": 106.6}, "daemon_log": [], "cpu_steal_s": [0.01, 0.02], "wall_s": 31.0}
+    with pytest.raises(AssertionError):
+        assert_kept_its_period(res)
+    res["cpu_steal_s"] = [9.62, 10.18]
+    with pytest.warns(pytest.PytestWarning, match="hypervisor took 33 %"):
+        assert_kept_its_period(res)
 
 
 def modes_while_driving(res: dict, excuse_gaps: bool = True) -> list[str]:
