@@ -302,6 +302,11 @@ class ErrorFilterConfig(_Section):
         description="skip a measurement beyond this many std of its innovation")
     max_rejected: int = Field(20, ge=1, le=1000,
         description="after this many skips in a row the measurement is taken")
+    coast_lat_accel_std_mps2: float = Field(
+        5.0, gt=0, le=20, description="std of a_y in a period no pose frame came (m/s^2; the inputs are last "
+                                      "cycle's, the true a_y moves on: a van's range of a_y, not the sensor's noise)")
+    coast_yaw_rate_std_radps: float = Field(
+        0.5, gt=0, le=5, description="std of the yaw rate in such a period (rad/s)")
 
 
 class LimiterConfig(_Section):

@@ -127,6 +127,7 @@ class ControlLoop:
         self._monitor_reported: str | None = None
         self.stalls = 0                       # cycles that started later than the input timeout
         self._stalled_at: float | None = None
+        self._pose_measured: float | None = None    # receive time (s) of the pose frame last measured
         self.recorder = recorder
         self._recorded_path = None             # (seq, ReferencePath) whose points were recorded last
         if recorder is not None:
@@ -153,11 +154,14 @@ class ControlLoop:
             log.warning("cycle started %.0f ms late: inputs treated as stale", lateness_s * 1e3)
         stale = self.can.stale(now) or (list(INPUT_FRAMES) if stalled else [])
         state = self.can.state()
+        pose_at = self.can.arrived_at("INS_POSITION")
+        state_is_new = pose_at != self._pose_measured       # a pose frame came since the last cycle
+        self._pose_measured = pose_at
         path_age = None if self.path_arrival is None else now - self.path_arrival
         self.ins_age_s = self.can.input_age(now, "INS_POSITION")
         err = None
         if state is not None and self.tracker.projector is not None:
-            err = self.tracker.measure(state)
+            err = self.tracker.measure(state, state_is_new)
         self.errors = err
         mark("errors")
         prev = self.modes.mode
@@ -188,7 +192,7 @@ class ControlLoop:
         measured = state.steering_wheel_angle_rad if state is not None else self.sw_out
         action = "none"
         if mode in IN_CONTROL and state is not None and err is not None:
-            cmd, self.diag = self.tracker.control(state, err, inputs_fresh=not stale)
+            cmd, self.diag = self.tracker.control(state, err, inputs_fresh=not stale, state_is_new=state_is_new)
             if self.diag.monitor and self.diag.monitor != self._monitor_reported:
                 self._monitor_reported = self.diag.monitor
                 if self.tracker.on_fallback_law and self.diag.monitor not in HANDBACK:

@@ -214,6 +214,10 @@ class ChassisCan:
     def seen_all(self) -> bool:
         return self.inputs.seen_all()
 
+    def arrived_at(self, name: str) -> float | None:
+        """The receive time (s, the loop's clock) of input ``name``'s last good frame; None before one."""
+        return self.inputs.arrival.get(name)
+
     def input_age(self, now: float, name: str) -> float:
         """How old input ``name``'s last good frame is at ``now`` (s, by its bus receive time; 0 before one)."""
         arrived = self.inputs.arrival.get(name)

@@ -132,3 +132,46 @@ def test_non_finite_measurements_and_inputs_are_skipped_not_kept():
     t.step(chassis(pos_y_m=0.3))
     cmd, d = t.step(chassis(pos_y_m=0.3, heading_rad=float("nan")))
     assert d.qp_status == "solved" and not d.solver_fallback and math.isfinite(cmd.steering_wheel_angle_rad)
+
+
+def test_a_period_without_a_pose_frame_coasts_instead_of_measuring_the_old_pose_again():
+    """A van drifting sideways at 0.2 m/s on a straight (hand-derived: e_d = 0.2 t, nothing
+    else moves): 16 periods without a pose frame. Coasting (the time update alone) carries
+    e_d on with v_y; measuring the same old pose again each period, as the loop did before,
+    tells the filter the van stood still: v_y and e_d are pulled back and the next real pose
+    is then 1 cm away from what it believes (measured: coasted 1.0300 m, 0.200 m/s; re-measured
+    1.0204 m, 0.182 m/s)."""
+    cfg = core("error_filter")
+    v, vy, t = 15.0, 0.2, 0.01
+
+    def converged():
+        f = ErrorStateFilter(cfg, t)
+        for k in range(500):
+            f.update(_raw(vy * k * t), v, 0.0, 0.0)
+        return f, 499
+
+    coasting, k = converged()
+    last = _raw(vy * k * t)
+    for _ in range(16):
+        coasting.coast(last, v)
+    re_measured, _ = converged()
+    for _ in range(16):
+        re_measured.update(last, v, 0.0, 0.0)
+    truth = vy * (k + 16) * t
+    assert coasting.x[0] == pytest.approx(truth, abs=0.003)
+    assert coasting.lateral_velocity_mps == pytest.approx(vy, abs=0.01)
+    print(f"coasted e_d {coasting.x[0]:.4f}, v_y {coasting.lateral_velocity_mps:.3f}; re-measured "
+          f"{re_measured.x[0]:.4f}, {re_measured.lateral_velocity_mps:.3f}; truth {truth:.4f}")
+    assert truth - re_measured.x[0] > 0.005
+    assert re_measured.lateral_velocity_mps < 0.95 * vy
+    # the inputs of a coasted period are not measurements: the covariance grows by the coast
+    # stds, so the next pose is believed rather than the dead reckoning
+    fresh, _ = converged()
+    fresh.update(_raw(vy * (k + 1) * t), v, 0.0, 0.0)
+    assert coasting.p[1, 1] > 10 * fresh.p[1, 1]
+
+
+def test_coasting_before_the_first_measurement_returns_the_projection():
+    f = ErrorStateFilter(core("error_filter"), 0.01)
+    last = _raw(0.3, 0.01)
+    assert f.coast(last, 10.0) is last and not f.initialised

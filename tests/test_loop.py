@@ -570,3 +570,23 @@ def test_a_drifting_ins_heading_is_found_and_hands_back_once():
         assert max(abs(e) for e in in_control[:steered]) < 0.10        # while it steered (0.080 measured)
     finally:
         h.close()
+
+
+def test_a_160_ms_input_stall_mid_lane_change_keeps_the_track():
+    """The vehicle's frames held for 160 ms mid lane change and then sent in one burst (the
+    bus stalls). The loop sees no new pose: the tracker follows its last plan and the error
+    filter coasts, then DEGRADED -> ACTIVE again. Measured: 0.025 m against 0.019 m without
+    the stall; re-solving from the frozen state, as before, made it 0.106 m."""
+    runs = {}
+    for stall in (False, True):
+        h = Harness()
+        try:
+            if stall:
+                h.vehicle.faults = FaultPlan(["delay@16.0-16.16"])
+            h.run(h.vehicle.scenario.duration_s)
+            runs[stall] = (h.vehicle.summary()["max_lateral_error_m"], modes(h))
+        finally:
+            h.close()
+    print(f"lane change: {runs[False][0]:.4f} m undisturbed, {runs[True][0]:.4f} m with the 160 ms stall")
+    assert runs[True][1] == [STANDBY, ACTIVE, DEGRADED, ACTIVE]
+    assert runs[True][0] < runs[False][0] + 0.012

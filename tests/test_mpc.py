@@ -282,3 +282,24 @@ def test_daqp_without_its_package_is_a_config_error(monkeypatch):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "daqp" else real(name, *a))
     with pytest.raises(ConfigError, match="mpc: .*daqp package"):
         config_from_dict({"mpc": {"solver": "daqp"}}, environ={})
+
+
+def test_the_plan_is_followed_increment_by_increment_and_ends_at_the_control_horizon():
+    """``planned_increment(k)``: the k-th control period after the solve gets du(j) of the
+    solved plan times T/h (j the prediction step the period lies in; T = 10 ms, h = 50 ms),
+    nothing beyond the control horizon; following it from the solve to the end adds up to
+    the plan's whole move sum(dU) (hand-derived: N_c steps of h, h/T periods each)."""
+    cfg = core("mpc", **CASE_WEIGHTS, prediction_step_s=0.05, prediction_horizon=20, control_horizon=10)
+    ctrl = MpcController(cfg)
+    model = ErrorModel(PARAMS, 0.01, 0.05).build(3030.0, 13.89)
+    xi0 = np.array([0.3, 0.0, 0.02, 0.0, 0.0])
+    first = ctrl.solve(xi0, model, np.zeros(cfg.prediction_horizon + 1), WIDE)
+    plan = ctrl.last_du.copy()
+    assert first.ok and abs(plan).max() > 1e-4
+    steps = [first.du] + [ctrl.planned_increment(k).du for k in range(1, 60)]
+    assert ctrl.planned_increment(7).du == pytest.approx(plan[1] * 0.2)
+    assert ctrl.planned_increment(7).stage == "plan"
+    assert all(s == 0.0 for s in steps[50:])                     # 10 steps of 5 periods
+    assert sum(steps) == pytest.approx(plan.sum(), rel=1e-12)
+    ctrl.reset()                                                # a failed solve drops the plan
+    assert ctrl.planned_increment(1).du == 0.0

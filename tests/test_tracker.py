@@ -290,3 +290,61 @@ def test_the_mpcs_model_takes_the_learned_tyres_and_lqr_keeps_the_config():
     for a, b in ((p1.caf_npr / m1, p2.caf_npr / m2), (p1.car_npr / m1, p2.car_npr / m2),
                  (p1.caf_npr / p1.yaw_inertia_kgm2, p2.caf_npr / p2.yaw_inertia_kgm2)):
         assert a == pytest.approx(b, rel=1e-9)
+
+
+def _drive_with_an_input_stall(t0_s: float, periods: int, coast: bool) -> float:
+    """The lane change on our plant (field sensors) with no pose or chassis frame for
+    ``periods`` from ``t0_s``: the loop hands the tracker the last state again. ``coast``:
+    as the loop does (``state_is_new=False``); else that old state as if it were new, as
+    before. Returns the largest true lateral error after the first second (m)."""
+    from pathtrackd.daemon.config import Config
+    from pathtrackd.sim.rig import Rig
+    from pathtrackd.sim.scenarios import make_scenario
+    cfg = Config()
+    sc = make_scenario("dlc")
+    rig = Rig(cfg, sc, sensors="field", seed=0)
+    tracker = PathTracker(tracker_params(cfg))
+    tracker.set_path(sc.path)
+    k0, errors, held = int(round(t0_s / 0.01)), [], None
+    for k in range(int(sc.duration_s / 0.01)):
+        meas = rig.measure()
+        if k == 0:
+            tracker.engage(meas)
+        stalled = k0 <= k < k0 + periods
+        held = (held or last) if stalled else None
+        state = held or meas
+        new = not (stalled and coast)
+        cmd, _ = tracker.control(state, tracker.measure(state, new), inputs_fresh=not stalled, state_is_new=new)
+        errors.append(abs(rig.errors().lateral_error_m))
+        last = state
+        rig.advance(cmd.steering_wheel_angle_rad)
+    return max(errors[100:])
+
+
+@pytest.mark.parametrize("t0", [16.0, 17.5])
+def test_an_input_stall_mid_lane_change_costs_next_to_nothing(t0):
+    """160 ms without an input frame in the lane change (the stall the HIL's flood case and
+    a loaded machine make). Re-solving from the frozen state applied the plan's first
+    increment again and again (the wheel wound up) and the filter re-measured the old pose:
+    measured 0.081 / 0.120 m against 0.027 m without the stall. Following the last plan and
+    coasting the filter: within 3 mm of the run without a stall (measured 0.027 / 0.028)."""
+    undisturbed = _drive_with_an_input_stall(t0, 0, True)
+    as_before = _drive_with_an_input_stall(t0, 16, False)
+    now = _drive_with_an_input_stall(t0, 16, True)
+    print(f"stall at {t0} s: none {undisturbed:.4f}, re-solved {as_before:.4f}, plan followed {now:.4f} m")
+    assert as_before > undisturbed + 0.03            # the case is a hard one
+    assert now < undisturbed + 0.005
+
+
+def test_a_state_that_is_not_new_follows_the_plan_and_is_not_solved_again():
+    cfg = config_from_dict({}, environ={})
+    t = PathTracker(tracker_params(cfg))
+    t.set_path(ReferencePath(*straight_then_arc()))
+    s = chassis(speed_mps=15.0, pos_y_m=0.3)
+    t.engage(s)
+    _, d0 = t.control(s, t.measure(s))
+    assert d0.qp_stage != "plan"
+    stages = [t.control(s, t.measure(s, False), state_is_new=False)[1].qp_stage for _ in range(3)]
+    assert stages == ["plan"] * 3
+    _, d1 = t.control(s, t.measure(s, True), state_is_new=True)
+    assert d1.qp_stage != "plan"

@@ -98,7 +98,8 @@ class ErrorStateFilter:
         self._p = [[diag[i] if i == j else 0.0 for j in range(4)] for i in range(4)]
         self.initialised = True
 
-    def _predict(self, lat_accel: float, yaw_rate: float, speed: float, curvature: float) -> None:
+    def _predict(self, lat_accel: float, yaw_rate: float, speed: float, curvature: float,
+                 coasting: bool = False) -> None:
         c, t, x = self.cfg, self.period_s, self._x
         vy, ephi = x[V_Y], x[E_PHI]
         ce, se = math.cos(ephi), math.sin(ephi)
@@ -113,7 +114,10 @@ class ErrorStateFilter:
         rows = (m0, m1, list(p2), list(p3))
         p = [[r[0] + a * r[1] + b * r[2], r[1] - t * r[3], r[2], r[3]] for r in rows]   # (F P) F'
         # input noise (a_y, r) over the period plus the random walks of v_y and the bias
-        sa, sr = c.lat_accel_std_mps2 * t, c.yaw_rate_std_radps * t
+        if coasting:                 # inputs not measured this period: as uncertain as a van's motion
+            sa, sr = c.coast_lat_accel_std_mps2 * t, c.coast_yaw_rate_std_radps * t
+        else:
+            sa, sr = c.lat_accel_std_mps2 * t, c.yaw_rate_std_radps * t
         p[V_Y][V_Y] += sa * sa + (speed * sr) ** 2 + c.lateral_velocity_walk_mps ** 2 * t
         p[E_PHI][E_PHI] += sr * sr
         p[V_Y][E_PHI] -= speed * sr * sr
@@ -175,6 +179,28 @@ class ErrorStateFilter:
         else:
             self.non_finite += 1
             self._inputs = None
+        return self._errors(raw, speed_mps)
+
+    def coast(self, last: TrackingErrors, speed_mps: float) -> TrackingErrors:
+        """A period without a new measurement (no pose frame came): the time update alone, on
+        the last inputs, and the errors it predicts; ``last`` is the projection already
+        measured (its station and path terms are kept). Measuring that projection again
+        would tell the filter the vehicle stood still: it pulled v_y towards it, the
+        repeated values then failed the gate, and after a 160 ms input stall the filtered
+        e_d lagged the true one by 4 cm for half a second (the lane change 0.083 m off, not 0.019).
+        The inputs of such a period are last cycle's, not a measurement: their noise is the
+        ``coast_*`` stds (a van's range of motion), so the next pose is believed, not the
+        dead reckoning (with the sensors' own stds the same stall left 0.080 m)."""
+        if not self.initialised:
+            return last
+        if self._inputs is not None:
+            self._predict(*self._inputs, coasting=True)
+        if not all(math.isfinite(v) for v in self._x) or not all(math.isfinite(v) for r in self._p for v in r):
+            self.reset()
+            return last
+        return self._errors(last, speed_mps)
+
+    def _errors(self, raw: TrackingErrors, speed_mps: float) -> TrackingErrors:
         e_d, vy, e_phi = self._x[E_D], self._x[V_Y], self._x[E_PHI]
         return TrackingErrors(
             lateral_error_m=e_d,

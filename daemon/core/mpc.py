@@ -241,6 +241,17 @@ class MpcController:
         gain = float(m.theta[j * k + r] @ self.last_du) / float(m.scale[r])
         return float(m.free[j * NXI]) + gain
 
+    def planned_increment(self, cycles_since_solve: int) -> LateralResult:
+        """The increment the last solved plan holds for the control period ``cycles_since_solve``
+        (>= 1) periods after it was solved: du(j) times its share, j the prediction step that
+        period lies in, 0 beyond the control horizon (stage ``plan``). For a state that is
+        not new (no input frame since the last solve): re-solving from it would apply the
+        plan's first increment again every cycle, the wheel winding up towards an error the
+        vehicle has long left behind (measured: 0.009 -> 0.958 rad in a 160 ms input stall)."""
+        j = int(cycles_since_solve * self._first_share + 1e-9)
+        du = float(self.last_du[j]) * self._first_share if j < self.last_du.size else 0.0
+        return LateralResult(du, "solved", 0, True, "plan")
+
     def _accept(self, x: np.ndarray, iters: int, stage: int) -> LateralResult:
         self.last_du[:] = x
         return LateralResult(float(x[0]) * self._first_share, "solved", iters, True, self.STAGES[stage])
@@ -252,7 +263,8 @@ class MpcController:
         return self._rate_solver.solve(self.hessian, self.gradient, None, None, self.x_l, self.x_u)
 
     def reset(self) -> None:
-        """Drop the solvers' internal state; the next solve sets them up afresh (Autoware)."""
+        """Drop the solvers' internal state and the plan; the next solve sets them up afresh (Autoware)."""
+        self.last_du.fill(0.0)
         self._solver.reset()
         self._rate_solver.reset()
         self._start = 0

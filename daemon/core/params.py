@@ -156,6 +156,8 @@ class ErrorFilterParams:
     initial_bias_std_mps2: float
     gate_sigma: float
     max_rejected: int
+    coast_lat_accel_std_mps2: float
+    coast_yaw_rate_std_radps: float
 
 
 @dataclass(frozen=True, slots=True)

@@ -120,6 +120,8 @@ class PathTracker:
         self.u_prev_rad = 0.0          # controller's wheel-angle decision u(k-1), no u_f
         self.sw_prev_rad = 0.0         # last gated steering-wheel command
         self.fallbacks = 0
+        self._plan_age: int | None = None   # control periods since the MPC's plan was solved (None: no plan)
+        self._last_raw: TrackingErrors | None = None    # the last pose's projection on this path
 
     @property
     def controller_state(self) -> np.ndarray:
@@ -132,6 +134,7 @@ class PathTracker:
         """Follow a new path; its projection starts with a global, heading-aware search."""
         pc = self.cfg.path
         self.projector = PathProjector(path, pc.search_behind_m, pc.search_ahead_m, pc.max_heading_mismatch_rad)
+        self._last_raw = None                # measured against the old path: the next pose projects afresh
         if self.error_filter is not None:
             self.error_filter.path_changed()
         self.monitor.path_changed()
@@ -145,6 +148,7 @@ class PathTracker:
         self._pending.extend([delta_meas] * self.delay_steps)
         self.compensator.reset()
         self.controller.reset()
+        self._plan_age = None
         self.monitor.reset()
 
     def observe(self, state: ChassisState) -> bool:
@@ -295,26 +299,34 @@ class PathTracker:
         return min(bound, self.limiter.front_wheel_bound(mass_kg, speed_mps))
 
     # ------------------------------------------------------------------- step
-    def measure(self, state: ChassisState) -> TrackingErrors:
-        """Tracking errors of this state against the path (advances the path progress)."""
+    def measure(self, state: ChassisState, state_is_new: bool = True) -> TrackingErrors:
+        """Tracking errors of this state against the path (advances the path progress);
+        ``state_is_new`` False when no pose frame came since the last cycle: the error
+        filter then predicts without measuring the same pose again (``ErrorStateFilter.coast``)."""
         if self.projector is None:
             raise RuntimeError("PathTracker.measure called before set_path")
+        if not state_is_new and self.error_filter is not None and self._last_raw is not None:
+            return self.error_filter.coast(self._last_raw, state.speed_mps)
         if self.error_filter is None:
             v_y = steady_state_lateral_velocity(self.params, self.mass_used_kg, state.speed_mps, state.yaw_rate_radps)
             return self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
                                          state.speed_mps, state.yaw_rate_radps, v_y)
         raw = self.projector.errors(state.pos_x_m, state.pos_y_m, state.heading_rad,
                                     state.speed_mps, state.yaw_rate_radps, 0.0)
+        self._last_raw = raw
         return self.error_filter.update(raw, state.speed_mps, state.yaw_rate_radps, state.lat_accel_mps2)
 
     def step(self, state: ChassisState) -> tuple[SteerCommand, Diagnostics]:
         """One control cycle: :meth:`measure` then :meth:`control`. Requires ``set_path`` and ``engage``."""
         return self.control(state, self.measure(state))
 
-    def control(self, state: ChassisState, err: TrackingErrors,
-                inputs_fresh: bool = True) -> tuple[SteerCommand, Diagnostics]:
+    def control(self, state: ChassisState, err: TrackingErrors, inputs_fresh: bool = True,
+                state_is_new: bool = True) -> tuple[SteerCommand, Diagnostics]:
         """One control cycle from this cycle's state and its tracking errors; ``inputs_fresh``
-        False when the state is the last good one of stale inputs (the monitor waits)."""
+        False when the state is the last good one of stale inputs (the monitor waits);
+        ``state_is_new`` False when no pose frame came since the last cycle (the state is the
+        one already acted on): the MPC then follows its last plan instead of re-solving
+        from it (``MpcController.planned_increment``), the steering as the plan foresaw."""
         mark = self._probe
         updated = self.observe(state)
         mark("estimator")
@@ -341,10 +353,16 @@ class PathTracker:
 
         bound = self.front_wheel_bound(mass, speed)
         mark("compensator_limiter")
-        if on_fallback:
+        planning = model_based and isinstance(self.controller, MpcController)
+        if planning and not state_is_new and self._plan_age is not None:
+            self._plan_age += 1
+            res = self.controller.planned_increment(self._plan_age)
+        elif on_fallback:
+            self._plan_age = None
             res = self.fallback_law.solve(xi, model, ahead, Bounds(-bound, bound, self._fallback_du_max))
         else:
             res = self.controller.solve(xi, model, ahead, Bounds(-bound, bound, self.du_max_rad), step_curvature)
+            self._plan_age = 0 if planning and res.ok else None
             if res.ok and self.monitor.cfg.enabled and isinstance(self.controller, MpcController):
                 self._tell_monitor_the_prediction(model.prediction_step_s, d)
         fallback = not res.ok
