@@ -92,7 +92,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     missing = vehicle_keys_left_to_defaults(args.config)
     warnings = [f"{args.config} leaves {len(missing)} vehicle parameters to the built-in EV18 defaults "
                 f"({', '.join(missing)}); `pathtrackd check-config --complete` lists them"] if missing else []
-    return run_daemon(cfg, warnings, record_dir=args.record, insecure=args.insecure, stop=stop)
+    return run_daemon(cfg, warnings, record_dir=args.record, insecure=args.insecure, stop=stop,
+                      stage_timing=args.stage_timing)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -407,6 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "listener, multicast scouting) without access control; refused otherwise (exit 2)")
     p.add_argument("--record", metavar="DIR", help="record the drive to MCAP files in DIR (the record extra; under "
                                                    "systemd: $LOGS_DIRECTORY)")
+    p.add_argument("--stage-timing", action="store_true",
+                   help="time each stage of the daemon's own cycles (the bench's stages) and add the table "
+                        "(p50/p99/max, µs, cycles in control) to the exit summary")
     p.set_defaults(func=_cmd_run)
 
     p = sub.add_parser("demo", help="daemon + virtual vehicle + path publisher on embedded defaults")

@@ -39,8 +39,7 @@ from pathtrackd.drivers.can_codec import load_dbc
 from pathtrackd.drivers.chassis_can import ChassisCan
 from pathtrackd.sim.virtual_vehicle import VirtualVehicle
 
-STAGES = ("decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve", "compensator_limiter",
-          "encode", "status", "record", "telemetry")
+from pathtrackd.daemon.stages import STAGES     # the daemon's --stage-timing names them the same
 
 
 def pct(values_s) -> dict:
@@ -158,6 +157,9 @@ class CycleBench:
 
         def mark(name):
             t = time.perf_counter()
+            if name == "start":                # the loop's cycle begins (the bench's t0 is just before)
+                last[0] = t
+                return
             row[0][idx[name]] += t - last[0]
             last[0] = t
             if name == "encode":

@@ -20,6 +20,7 @@ from . import log_sink
 from .config import Config, plausibility_params
 from .loop import ControlLoop
 from .realtime import Notifier, apply_realtime, process_figures
+from .stages import StageTimer
 from .stop import StopRequest
 from .warmup import check_runnable, warm_up
 
@@ -60,15 +61,16 @@ def make_recorder(cfg: Config, directory: str, first_name: str | None = None, ex
 
 
 def run_daemon(cfg: Config, warnings: list[str] = (), record_dir: str | None = None, insecure: bool = False,
-               stop: StopRequest | None = None) -> int:
+               stop: StopRequest | None = None, stage_timing: bool = False) -> int:
     """Run until stopped; ``warnings`` are logged once start-up has succeeded (so a failure stays one line).
     A Zenoh session others can reach needs access control (``zenoh.config_file`` with an ACL)
     unless ``insecure``. ``stop``: the stop signals' handler, installed as early as the caller
-    could (installed here when not given)."""
+    could (installed here when not given). ``stage_timing``: the exit summary adds the
+    cycle's stages (``daemon/stages.py``)."""
     stop = stop or StopRequest().install()
     pipeline = log_sink.start(sys.stderr)     # logging never blocks the loop, nor the exit
     try:
-        return _open_and_run(cfg, warnings, record_dir, pipeline, insecure, stop)
+        return _open_and_run(cfg, warnings, record_dir, pipeline, insecure, stop, stage_timing)
     finally:
         pipeline.stop()
 
@@ -92,7 +94,8 @@ def _stopped_in_start_up(stop: StopRequest, *closers) -> bool:
     return True
 
 
-def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool, stop: StopRequest) -> int:
+def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool, stop: StopRequest,
+                  stage_timing: bool = False) -> int:
     problem = check_runnable(cfg).problem           # before anything is opened or sent
     if problem:
         return _fail(f"config error: {problem}")
@@ -132,7 +135,8 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool, s
             return _fail(f"--record {record_dir}: {err}")
     ready = []
     try:
-        return _run(cfg, db, bus, session, ready, stop, warnings, recorder, pipeline)
+        return _run(cfg, db, bus, session, ready, stop, warnings, recorder, pipeline,
+                    StageTimer() if stage_timing else None)
     except Exception as err:                  # past the resources: close them, never a hang
         log.exception("%s", "internal error" if ready else "start-up failed")
         _close_quietly(bus.shutdown, session.close)
@@ -144,13 +148,13 @@ def _open_and_run(cfg: Config, warnings, record_dir, pipeline, insecure: bool, s
 
 
 def _run(cfg: Config, db, bus, session, ready: list, stop: StopRequest, warnings=(), recorder=None,
-         pipeline=None) -> int:
+         pipeline=None, stage_timer: StageTimer | None = None) -> int:
     can_link = ChassisCan(bus, db, cfg.can.input_timeout_s, plausibility=plausibility_params(cfg))
     link = ZenohLink(session, cfg.namespace, cfg.zenoh.path_max_bytes, cfg.path.curvature_smoothing_m,
                      path_parser=cfg.zenoh.path_parser)
     notifier = Notifier()
     writer = StateWriter(cfg.daemon.state_file) if cfg.daemon.state_file else None
-    loop = ControlLoop(cfg, can_link, link, notifier, state_writer=writer, recorder=recorder)
+    loop = ControlLoop(cfg, can_link, link, notifier, state_writer=writer, recorder=recorder, probe=stage_timer)
     restored = None
     if cfg.daemon.state_file:
         rec, why = load_state(cfg.daemon.state_file, cfg.vehicle)
@@ -212,6 +216,8 @@ def _run(cfg: Config, db, bus, session, ready: list, stop: StopRequest, warnings
                    "process_start": at_start, "process_end": process_figures(),
                    "rss_kb_every_10s": loop.rss_samples,
                    "log_lines_lost": pipeline.counts() if pipeline is not None else {}}
+        if stage_timer is not None:
+            summary["stage_timing"] = stage_timer.summary()
         if recorder is not None:
             recorder.close()
             summary["recording"] = {"files": [str(f) for f in recorder.files], "written": recorder.written,

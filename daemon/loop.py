@@ -82,10 +82,11 @@ class CycleStats:
 class ControlLoop:
     def __init__(self, cfg: Config, can_link, zenoh_link, notifier, clock=time.monotonic, wall=time.time,
                  state_writer=None, probe=None, recorder=None):
-        """``probe(stage)``, when given, is told as each stage of a cycle ends (the bench's
-        timer): ``decode`` (inputs polled), ``errors``, the tracker's stages, ``encode``
-        (command sent), ``status`` (faults derived, CONTROLLER_STATUS when due), ``record``,
-        ``telemetry``; ``recorder`` (drivers/recorder.py), when
+        """``probe(stage)``, when given, is told as a cycle starts (``start``) and as each of its
+        stages ends (the bench's timer, ``daemon/stages.py``): ``decode`` (inputs polled),
+        ``errors``, the tracker's stages, ``encode`` (command sent), ``status`` (faults
+        derived, CONTROLLER_STATUS when due), ``record``, ``telemetry``, ``bookkeeping``
+        (watchdog, state file); ``recorder`` (drivers/recorder.py), when
         given, gets what each cycle saw and did."""
         self.cfg = cfg
         self.can = can_link
@@ -139,6 +140,7 @@ class ControlLoop:
         t_start = self.clock()
         cfg = self.cfg
         mark = self._probe
+        mark("start")
         self.can.poll(now)
         item = self.zenoh.take_path() if self.zenoh is not None else None
         if item is not None:
@@ -254,6 +256,7 @@ class ControlLoop:
             self.notifier.watchdog()
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:
             self.save_state()
+        mark("bookkeeping")
         self.stats.add(self.clock() - t_start, lateness_s)
         self.cycle_index += 1
 

@@ -18,7 +18,7 @@ def test_bench_json_shape():
     # decode to encode is part of the whole cycle (which adds the telemetry record)
     assert 0 < r["decode_to_encode"]["p50_us"] < r["cycle"]["p50_us"]
     assert set(r["stages"]) == {"decode", "errors", "estimator", "model_build", "qp_setup_update", "qp_solve",
-                                "compensator_limiter", "encode", "status", "record", "telemetry"}
+                                "compensator_limiter", "encode", "status", "record", "telemetry", "bookkeeping"}
     assert all(keys <= set(v) for v in r["stages"].values())
     assert {"piqp_staged", "piqp_dense", "piqp_sparse", "osqp_warm"} <= set(r["solvers"])
     for name, s in r["solvers"].items():

@@ -48,7 +48,7 @@ class _DeliveredAtPoll:
 
 
 class Harness:
-    def __init__(self, scenario="dlc", recorder=None, **cfg_over):
+    def __init__(self, scenario="dlc", recorder=None, probe=None, **cfg_over):
         port = free_port()
         chan = f"test-loop-{port}"
         self.cfg = config_from_dict({"can": {"interface": "virtual", "channel": chan},
@@ -65,7 +65,7 @@ class Harness:
                               path_parser=self.cfg.zenoh.path_parser)
         self.loop = ControlLoop(self.cfg, ChassisCan(_DeliveredAtPoll(self.dbus), DB, self.cfg.can.input_timeout_s),
                                 self.link,
-                                Notifier(""), clock=time.perf_counter, recorder=recorder)
+                                Notifier(""), clock=time.perf_counter, recorder=recorder, probe=probe)
         self.vehicle = VirtualVehicle(self.cfg, self.vbus, scenario, db=DB)
         sc = self.vehicle.scenario
         self.pub = PathPublisher(self.s2, self.cfg.namespace, sc.path.x, sc.path.y)
@@ -590,3 +590,32 @@ def test_a_160_ms_input_stall_mid_lane_change_keeps_the_track():
     print(f"lane change: {runs[False][0]:.4f} m undisturbed, {runs[True][0]:.4f} m with the 160 ms stall")
     assert runs[True][1] == [STANDBY, ACTIVE, DEGRADED, ACTIVE]
     assert runs[True][0] < runs[False][0] + 0.012
+
+
+def test_the_stage_timer_splits_the_daemons_own_cycle_into_the_benchs_stages():
+    """``pathtrackd run --stage-timing``'s probe on the real loop: every stage of a cycle in
+    control is timed, no stage goes unnamed, and per cycle the stages add up to the compute
+    time the loop measures itself (the same clock, two reads apart)."""
+    import numpy as np
+    from pathtrackd.daemon.stages import CONTROL_STAGES, STAGES, StageTimer
+    timer = StageTimer(cycles=1000)
+    h = Harness(probe=timer)
+    try:
+        h.run(8.0)
+        assert h.loop.modes.mode == ACTIVE
+        st = timer.summary()
+        assert timer.cycles == h.loop.cycle_index == 800 and not timer.unknown
+        assert 600 < st["cycles_in_control"] < 800                    # STANDBY first: no control stages
+        assert set(st["stages_us"]) == set(STAGES)
+        assert all(st["stages_us"][s]["p50"] > 0 for s in CONTROL_STAGES + ("decode", "errors", "encode"))
+        rows = timer.times[:800]
+        compute = h.loop.stats.compute[:800]
+        # the two clock reads apart: a few µs; a preemption between them on a loaded machine
+        # can make one cycle's more, so judged on the distribution
+        gap = np.abs(rows.sum(axis=1) - compute)
+        assert np.median(gap) < 5e-6 and np.mean(gap < 50e-6) > 0.99, np.sort(gap)[-5:]
+        assert st["decode_to_encode_us"]["p50"] < st["sum_us"]["p50"]
+    finally:
+        h.close()
+    empty = StageTimer(cycles=10)
+    assert empty.summary() == {"cycles_in_control": 0, "stages_us": {}}

@@ -35,6 +35,7 @@ def main():
     ap.add_argument("--hog-memory-mb", type=int, default=0, help="memory each hog allocates and keeps touching")
     ap.add_argument("--rt-priority", type=int, default=50, help="daemon.rt_priority (0 = SCHED_OTHER)")
     ap.add_argument("--record", metavar="DIR", help="the daemon records the drive to MCAP files in DIR")
+    ap.add_argument("--stage-timing", action="store_true", help="the daemon times its cycle's stages (exit summary)")
     args = ap.parse_args()
     if args.interface == "udp_multicast":
         sh("ip", "link", "set", "lo", "up")
@@ -63,7 +64,7 @@ def main():
         hogs = [subprocess.Popen([py, "-c", hog_code]) for _ in range(args.hog)]
         t0 = time.monotonic()
         steal_at_start = cpu_steal_s()
-        record = ["--record", args.record] if args.record else []
+        record = (["--record", args.record] if args.record else []) + (["--stage-timing"] if args.stage_timing else [])
         start_daemon = lambda: subprocess.Popen([os.path.join(bindir, "pathtrackd"), "run", "--config", cfg, *record],
                                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         daemon = start_daemon()

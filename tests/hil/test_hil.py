@@ -331,8 +331,14 @@ def test_a_100_mb_put_and_a_million_point_path_mid_drive():
 @pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")
 def test_soak_60s_memory_and_descriptors_stay_flat():
     """60 s across processes (the 10-minute version is a benchmark, see the README)."""
-    res = harness("dlc", "udp_multicast", "--scenario", "mass", "--duration", "60", timeout=300)
+    res = harness("dlc", "udp_multicast", "--scenario", "mass", "--duration", "60", "--stage-timing", timeout=300)
     d = res["daemon"]
+    # --stage-timing: the daemon's own cycle by the bench's stages; they add up to its compute
+    st = d["stage_timing"]
+    assert st["cycles_in_control"] > 4000 and "unknown_stages" not in st
+    assert abs(st["sum_us"]["p50"] - 1e3 * d["compute_p50_ms"]) < 0.1 * 1e3 * d["compute_p50_ms"], (st, d["compute_p50_ms"])
+    print("stages (p50/p99 us):", {k: (v["p50"], v["p99"]) for k, v in st["stages_us"].items()},
+          "sum", st["sum_us"], "compute p50", d["compute_p50_ms"])
     rss = d["rss_kb_every_10s"]
     assert len(rss) >= 5
     assert rss[-1] - rss[0] < 5 * 1024                       # < 5 MB after warm-up (measured: 0.05 MB)
