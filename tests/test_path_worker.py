@@ -199,13 +199,19 @@ conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("transport/shared_memory/enabled", "false")   # fragments on the wire, as a remote peer sends
 session = zenoh.open(conf)
-pub = session.declare_publisher(key)
+# BLOCK: a put waits for room in the send queue; the default (DROP) lost the valid path behind
+# the 30 MB one on a loaded machine, at the sender, which is not what the test is about
+pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 deadline = time.monotonic() + 10
 while not pub.matching_status.matching and time.monotonic() < deadline:
     time.sleep(0.05)
+if not pub.matching_status.matching:
+    sys.exit("the subscriber never matched within 10 s")
+t0 = time.monotonic()
 for size in (30 * 1024 * 1024, 2 * 1024 * 1024 + 1024):
     pub.put(b"x" * size)
 pub.put(valid)
+print(f"matched; three puts queued in {time.monotonic() - t0:.2f} s")
 time.sleep(1.0)
 session.close()
 """
@@ -238,7 +244,8 @@ def test_oversized_puts_from_another_process_zenoh_drops_one_the_length_check_th
         while item is None and time.monotonic() < deadline:
             item = link.take_path()
             time.sleep(0.02)
-        assert item is not None and item[0] == 7                      # the valid path after both
+        why = (link.accepted, link.rejected_counts(), putter.stdout[-300:])
+        assert item is not None and item[0] == 7, why                 # the valid path after both
         assert link.rejected_counts() == {"too_large": 1}             # the 30 MB one never reached Python
     finally:
         link.close()

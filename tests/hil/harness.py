@@ -159,7 +159,9 @@ conf = zenoh.Config()
 conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
 conf.insert_json5("scouting/multicast/enabled", "false")
 session = zenoh.open(conf)
-pub = session.declare_publisher(key)
+# BLOCK: a put waits for room in the send queue; the default (DROP) lost the valid path behind
+# the 30 MB one on a loaded machine, at the sender, which is not what the test is about
+pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
 deadline = time.monotonic() + 10
 while not pub.matching_status.matching and time.monotonic() < deadline:
     time.sleep(0.05)
