@@ -40,6 +40,16 @@ class PathPublisher:
         self.x, self.y, self.speed = path_x, path_y, speed
         self._points = points_json(path_x, path_y, speed, heading, curvature)
 
+    def wait_for_subscriber(self, timeout_s: float) -> bool:
+        """True once a subscriber of the path is matched (a put before that goes nowhere), or
+        False after ``timeout_s`` (s)."""
+        deadline = time.monotonic() + timeout_s
+        while not self._pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
     def publish_once(self) -> None:
         self._pub.put(message_with_points(self._points, self.seq, time.time()))
         self.seq += 1

@@ -74,6 +74,9 @@ class Harness:
         self.status = []
         self.spy_codec = E2ECodec(DB, rx=("STEER_COMMAND", "CONTROLLER_STATUS"), tx=())
         self.foreign_expected = False              # a test that forges our frames sets it
+        # a put before Zenoh has matched the daemon's subscriber goes nowhere: a CI run beside a
+        # second suite lost the first path that way (0.3 s of sleep was not enough)
+        assert self.pub.wait_for_subscriber(10.0), "the daemon's path subscriber never matched"
         time.sleep(0.3)
 
     def publish(self):
