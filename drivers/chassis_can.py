@@ -220,7 +220,7 @@ class ChassisCan:
 
     def input_age(self, now: float, name: str) -> float:
         """How old input ``name``'s last good frame is at ``now`` (s, by its bus receive time; 0 before one)."""
-        arrived = self.inputs.arrival.get(name)
+        arrived = self.arrived_at(name)
         return max(now - arrived, 0.0) if arrived is not None else 0.0
 
     def rejected_counts(self) -> dict[str, int]:

@@ -169,7 +169,7 @@ class ErrorStateFilter:
                 self._predict(*self._inputs)
             self._measure(E_D, raw.lateral_error_m)
             self._measure(E_PHI, raw.heading_error_rad)
-            if not all(math.isfinite(v) for v in self._x) or not all(math.isfinite(v) for r in self._p for v in r):
+            if not self._finite():
                 self.reset()
                 return raw
         self._path_changed = False
@@ -195,10 +195,14 @@ class ErrorStateFilter:
             return last
         if self._inputs is not None:
             self._predict(*self._inputs, coasting=True)
-        if not all(math.isfinite(v) for v in self._x) or not all(math.isfinite(v) for r in self._p for v in r):
+        if not self._finite():
             self.reset()
             return last
         return self._errors(last, speed_mps)
+
+    def _finite(self) -> bool:
+        """True while the state and its covariance are finite."""
+        return all(math.isfinite(v) for v in self._x) and all(math.isfinite(v) for r in self._p for v in r)
 
     def _errors(self, raw: TrackingErrors, speed_mps: float) -> TrackingErrors:
         e_d, vy, e_phi = self._x[E_D], self._x[V_Y], self._x[E_PHI]
