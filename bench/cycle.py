@@ -141,9 +141,13 @@ class CycleBench:
             self.now += 0.5 * self.loop.period
         raise RuntimeError(f"bench: the loop did not engage ({self.loop.modes.mode}, {self.loop.modes.reason})")
 
-    def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False, paced: bool = False) -> dict:
+    def run(self, cycles: int, capture: bool = True, trace_alloc: bool = False, paced: str | None = None) -> dict:
         """``paced``: one cycle per 10 ms of wall time, as the daemon runs (what a recorder's
-        writer process sees); otherwise back to back."""
+        writer process sees), the wait a sleep (``"sleep"``: the vCPU may halt and its caches
+        cool, as in the daemon) or a spin (``"spin"``: the vCPU never halts, the cost of the
+        code alone); None: back to back."""
+        if paced not in (None, "sleep", "spin"):
+            raise ValueError(f"paced must be None, 'sleep' or 'spin', not {paced!r}")
         self.engage()
         loop, tracker = self.loop, self.loop.tracker
         times = np.zeros((cycles, len(STAGES)))
@@ -200,8 +204,11 @@ class CycleBench:
                                      c.x_u.copy(), c.last_du.copy()))
                     self.states.append((tracker.controller_state, diag.mass_used, max(diag.speed, 1.0),
                                         loop.errors.station_m, diag.front_wheel_angle_limit))
-                if paced:
+                if paced == "sleep":
                     time.sleep(max(0.0, t0 + 0.01 - time.perf_counter()))
+                elif paced == "spin":
+                    while time.perf_counter() < t0 + 0.01:
+                        pass
         finally:
             gc.callbacks.remove(on_gc)
             self.probe.to = None
@@ -503,21 +510,23 @@ def machine() -> dict:
 
 def recording_cost(cycles: int) -> dict:
     """The same cycles at the daemon's 100 Hz with an MCAP recorder attached (the record
-    extra), one run with and one without, so the difference is the recording's: its stage
-    (the loop thread's calls) and the whole cycle."""
+    extra) and without, so the difference is the recording's: its stage (the loop thread's
+    calls) and the whole cycle. Paced by a sleep as the daemon is (``with``, ``without``)
+    and, the figure of merit for the code's own cost, by a spin-wait (``with_spin``: the vCPU
+    never halts between cycles, so no cooled caches)."""
     import tempfile
     from pathtrackd.drivers.recorder import RecorderUnavailable
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for label in ("without", "with"):
+        for label, records, paced in (("without", False, "sleep"), ("with", True, "sleep"), ("with_spin", True, "spin")):
             try:                                   # telemetry every 10th cycle, as the daemon makes it
-                bench = CycleBench(10, tmp if label == "with" else None)
+                bench = CycleBench(10, tmp if records else None)
             except RecorderUnavailable:
                 return {}
             try:
                 bench.run(50, capture=False)
-                res = bench.run(cycles, capture=False, paced=True)
-                out[label] = {"cycle": pct(res["total"]), "decode_to_encode": pct(res["to_encode"]),
+                res = bench.run(cycles, capture=False, paced=paced)
+                out[label] = {"paced": paced, "cycle": pct(res["total"]), "decode_to_encode": pct(res["to_encode"]),
                               "record_stage": pct(res["times"][:, STAGES.index("record")])}
                 if bench.loop.recorder is not None:
                     bench.loop.recorder.close()
@@ -578,9 +587,10 @@ def format_report(r: dict) -> str:
                      f"{s['p50_us'] / base['p50_us']:>9.2f}x{s['p99_us'] / base['p99_us']:>9.2f}x"
                      + (f"  ({s['failures']} failed)" if s["failures"] else ""))
     if r.get("recording"):
-        w, wo = r["recording"]["with"], r["recording"]["without"]
-        lines += ["", f"recording (MCAP, the loop's own calls, at 100 Hz): record stage (after the send) p50 "
-                      f"{w['record_stage']['p50_us']:.1f} us, p99 {w['record_stage']['p99_us']:.1f} us; decode to "
+        w, wo, ws = r["recording"]["with"], r["recording"]["without"], r["recording"]["with_spin"]
+        lines += ["", f"recording (MCAP, the loop's own calls, at 100 Hz): record stage (after the send), spin-paced "
+                      f"p50 {ws['record_stage']['p50_us']:.1f} us, p99 {ws['record_stage']['p99_us']:.1f} us; "
+                      f"sleep-paced p50 {w['record_stage']['p50_us']:.1f} us, p99 {w['record_stage']['p99_us']:.1f} us; decode to "
                       f"encode p99 {w['decode_to_encode']['p99_us']:.0f} us with, {wo['decode_to_encode']['p99_us']:.0f} "
                       f"us without; whole cycle p99 {w['cycle']['p99_us']:.0f} us with, {wo['cycle']['p99_us']:.0f} us "
                       f"without ({w.get('records', 0)} records, {w.get('dropped', 0)} dropped)"]

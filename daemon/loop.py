@@ -117,6 +117,9 @@ class ControlLoop:
         self.faults: set[str] = set()
         self.mode_log: list[tuple[float, str, str]] = []
         self._status_every = max(1, int(round(cfg.daemon.status_period_s / self.period)))
+        # the status frame half a period out of phase with telemetry (sent on cycle % n == 0), so
+        # that no one cycle builds both (the HIL's compute p99 is those cycles')
+        self._status_phase = self._status_every // 2
         self._watchdog_every = 10
         self._last_e2e = 0
         self._recent_rejects = deque(maxlen=100)
@@ -228,7 +231,7 @@ class ControlLoop:
         self._last_send_at = sent_at
 
         self.faults = self._faults(stale, path_age, state, now)
-        if self.cycle_index % self._status_every == 0:
+        if self.cycle_index % self._status_every == self._status_phase:
             load = 100.0 * max(self.stats.recent_max, default=0.0) / self.period
             self.can.send_status(self.tracker.estimator.mass_kg, self.modes.mode, self.faults, load, now)
         mark("status")

@@ -59,6 +59,7 @@ class MotionPlausibility:
         self._pos: tuple[float, float, float] | None = None      # last accepted (t, x, y)
         self._heading: tuple[float, float] | None = None         # last accepted (t, heading)
         self._track: deque[tuple[float, float, float, float]] = deque()   # accepted (t, x, y, yaw rate)
+        self._turning = 0             # entries of the track whose |yaw rate| > course_max_yaw_rate_radps
         self._drift_since: float | None = None
         self.heading_drifting = False
         self.course_discrepancy_rad = 0.0                         # heading - course, last evaluated
@@ -94,9 +95,11 @@ class MotionPlausibility:
             elif dt > p.reanchor_s:
                 self.reanchored += 1
         self._pos = (t, x, y)
+        turning = abs(self._yaw_rate) > p.course_max_yaw_rate_radps
         self._track.append((t, x, y, self._yaw_rate))
+        self._turning += turning
         while self._track and t - self._track[0][0] > p.course_window_s:
-            self._track.popleft()
+            self._turning -= abs(self._track.popleft()[3]) > p.course_max_yaw_rate_radps
         return True
 
     # ------------------------------------------------------------------ heading
@@ -125,7 +128,7 @@ class MotionPlausibility:
         tr = self._track
         straight = (self._speed is not None and self._speed >= p.course_min_speed_mps and len(tr) >= 2
                     and tr[-1][0] - tr[0][0] >= 0.8 * p.course_window_s
-                    and max(abs(q[3]) for q in tr) <= p.course_max_yaw_rate_radps
+                    and self._turning == 0              # |yaw rate| small over the whole window
                     and abs(self._yaw_rate) <= p.course_max_yaw_rate_radps)
         if not straight:
             self._drift_since = None

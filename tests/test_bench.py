@@ -26,5 +26,26 @@ def test_bench_json_shape():
         assert s["max_abs_diff"] < 1e-4, name                      # the same solution, within tolerance
     assert r["machine"]["cpus"] >= 1
     rec = r["recording"]                                 # the same cycles at 100 Hz, with and without
-    assert set(rec) == {"with", "without"} and rec["with"]["records"] > 150
+    assert set(rec) == {"with", "without", "with_spin"} and rec["with"]["records"] > 150
+    assert rec["with_spin"]["records"] > 150 and rec["with_spin"]["paced"] == "spin"
     assert keys <= set(rec["with"]["record_stage"]) and keys <= set(rec["without"]["cycle"])
+    assert keys <= set(rec["with_spin"]["record_stage"])
+
+
+def test_same_commands_compare_flags_a_change_above_the_tolerance(tmp_path, capsys):
+    """The no-behaviour-change check of issue 23 (bench/same_commands.py): equal files pass, a
+    command moved by 2e-6 rad fails at 1e-6, a missing run fails."""
+    import numpy as np
+    from pathtrackd.bench.same_commands import compare
+    before = {"000 dlc": np.linspace(-0.5, 0.5, 300), "001 mass": np.zeros(40)}
+    np.savez(tmp_path / "a.npz", **before)
+    np.savez(tmp_path / "same.npz", **{k: v + 5e-7 for k, v in before.items()})
+    moved = dict(before)
+    moved["000 dlc"] = before["000 dlc"].copy()
+    moved["000 dlc"][123] += 2e-6
+    np.savez(tmp_path / "moved.npz", **moved)
+    np.savez(tmp_path / "short.npz", **{"000 dlc": before["000 dlc"]})
+    assert compare(str(tmp_path / "a.npz"), str(tmp_path / "same.npz")) == 0
+    assert compare(str(tmp_path / "a.npz"), str(tmp_path / "moved.npz")) == 1
+    assert "000 dlc" in capsys.readouterr().out
+    assert compare(str(tmp_path / "a.npz"), str(tmp_path / "short.npz")) == 1

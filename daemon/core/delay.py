@@ -25,7 +25,8 @@ no clock, no I/O.
 from __future__ import annotations
 
 import math
-from collections import deque
+
+import numpy as np
 
 from .params import EstimatorParams
 
@@ -38,7 +39,9 @@ class ActuatorDelayEstimator:
         self.cfg = cfg
         self.period_s = period_s
         self.n_max = max(int(round(cfg.delay_max_dead_time_s / period_s)), 2)
-        self._cmd: deque[float] = deque(maxlen=self.n_max + 2)
+        self._recent = np.zeros(self.n_max + 1)     # the commands sent, newest first: [u_(k-1), u_(k-2), ...]
+        self._held = 0                               # how many commands are held (up to n_max + 2)
+        self._e = np.zeros(self.n_max + 1)
         self._y_prev: float | None = None
         self._rate_cap = cfg.delay_max_rate_share * max_rate_radps
         self.prior_dead_time_s = prior_dead_time_s
@@ -47,11 +50,11 @@ class ActuatorDelayEstimator:
 
     def reset(self) -> None:
         n = self.n_max + 1
-        self._see, self._sed, self._sdd = [0.0] * n, [0.0] * n, 0.0
+        self._see, self._sed, self._sdd = np.zeros(n), np.zeros(n), 0.0
         self.samples = 0
         self.dead_time_s, self.lag_s = self.prior_dead_time_s, self.prior_lag_s
         self.dead_time_std_s = math.inf
-        self._cmd.clear()
+        self._held = 0
         self._y_prev = None
         self._restored = False
 
@@ -85,37 +88,37 @@ class ActuatorDelayEstimator:
         """This cycle's command sent (the one that went out last cycle is already in) and the
         angle measured now. Returns True when a sample entered."""
         if not (fresh and math.isfinite(command_rad) and math.isfinite(measured_rad)):
-            self._cmd.clear()
+            self._held = 0
             self._y_prev = None
             return False
         y_prev, self._y_prev = self._y_prev, measured_rad
-        cmd = self._cmd
+        recent = self._recent
         took = False
-        if y_prev is not None and len(cmd) == cmd.maxlen:
+        if y_prev is not None and self._held == self.n_max + 2:
             dy = measured_rad - y_prev
-            du = abs(cmd[-1] - cmd[-2]) / self.period_s
+            du = abs(recent.item(0) - recent.item(1)) / self.period_s
             if abs(dy) / self.period_s <= self._rate_cap and du >= self.cfg.delay_min_command_rate_radps:
                 lam = self.cfg.delay_forgetting_factor
+                e = np.subtract(recent, y_prev, out=self._e)       # e[n] = u_(k-1-n) - y_(k-1)
                 see, sed = self._see, self._sed
-                last = len(cmd) - 1                      # cmd[last] = u_(k-1)
-                for n in range(self.n_max + 1):
-                    e = cmd[last - n] - y_prev
-                    see[n] = lam * see[n] + e * e
-                    sed[n] = lam * sed[n] + dy * e
+                see *= lam
+                see += e * e
+                sed *= lam
+                sed += dy * e
                 self._sdd = lam * self._sdd + dy * dy
                 self.samples += 1
                 took = True
                 if self.samples >= self.cfg.delay_min_samples or not self._restored:
                     self._solve()                 # a restored estimate stands until enough new samples
-        cmd.append(command_rad)
+        recent[1:] = recent[:-1]
+        recent[0] = command_rad
+        self._held = min(self._held + 1, self.n_max + 2)
         return took
 
-    def _ss(self, n: int) -> float:
-        see = self._see[n]
-        return self._sdd - (self._sed[n] ** 2 / see if see > 0.0 else 0.0)
-
     def _solve(self) -> None:
-        ss = [self._ss(n) for n in range(self.n_max + 1)]
+        see = self._see
+        fit = np.divide(self._sed * self._sed, see, out=np.zeros_like(see), where=see > 0.0)
+        ss = (self._sdd - fit).tolist()           # SS_n = S_dd - S_ed^2 / S_ee, n = 0 .. n_max
         best = min(range(len(ss)), key=ss.__getitem__)
         t = self.period_s
         frac, curv = 0.0, 0.0
@@ -128,7 +131,7 @@ class ActuatorDelayEstimator:
         sigma2 = max(ss[best], 0.0) / max(n_eff, 1.0)
         self.dead_time_std_s = math.sqrt(2.0 * sigma2 / curv) * t if curv > 0.0 else math.inf
         self.dead_time_s = (best + frac) * t
-        see = self._see[best]
-        beta = self._sed[best] / see if see > 0.0 else 0.0
+        see = self._see.item(best)
+        beta = self._sed.item(best) / see if see > 0.0 else 0.0
         if 0.0 < beta < 1.0:
             self.lag_s = -t / math.log(1.0 - beta)

@@ -164,20 +164,32 @@ _PADE13 = (64764752532480000.0, 32382376266240000.0, 7771770303897600.0, 1187353
 _PADE13_THETA = 5.371920351148152       # Higham (2005): the [13/13] approximant's bound on ||A||_1
 
 
+# the [13/13] approximant's U = A (A6 (b13 A6 + b11 A4 + b9 A2) + b7 A6 + b5 A4 + b3 A2 + b1 I) and
+# V = A6 (b12 A6 + b10 A4 + b8 A2) + b6 A6 + b4 A4 + b2 A2 + b0 I: the four sums of powers at once
+_PADE13_SUMS = np.array([[_PADE13[9], _PADE13[11], _PADE13[13]], [_PADE13[8], _PADE13[10], _PADE13[12]],
+                         [_PADE13[3], _PADE13[5], _PADE13[7]], [_PADE13[2], _PADE13[4], _PADE13[6]]])
+_PADE13_IDENTITY = np.array([[0.0], [0.0], [_PADE13[1]], [_PADE13[0]]])
+
+
 def expm(m: np.ndarray) -> np.ndarray:
     """Matrix exponential: the [13/13] Pade approximant with scaling and squaring (Higham 2005,
     the algorithm of ``scipy.linalg.expm``; checked against it in tests/test_horizon.py). Six
-    products and one solve for the prediction step's generator (||G h||_1 of about 10: one squaring)."""
+    products (the four sums of A2, A4, A6 as one) and one solve for the prediction step's
+    generator (||G h||_1 of about 10: one or two squarings)."""
+    n = m.shape[0]
     norm = float(np.abs(m).sum(axis=0).max())
     squarings = max(0, int(math.ceil(math.log2(norm / _PADE13_THETA)))) if norm > _PADE13_THETA else 0
     a = m * (0.5 ** squarings) if squarings else m
-    b = _PADE13
-    eye = np.eye(m.shape[0])
-    a2 = a @ a
-    a4 = a2 @ a2
-    a6 = a4 @ a2
-    u = a @ (a6 @ (b[13] * a6 + b[11] * a4 + b[9] * a2) + b[7] * a6 + b[5] * a4 + b[3] * a2 + b[1] * eye)
-    v = a6 @ (b[12] * a6 + b[10] * a4 + b[8] * a2) + b[6] * a6 + b[4] * a4 + b[2] * a2 + b[0] * eye
+    powers = np.empty((3, n, n))                       # A2, A4, A6
+    np.matmul(a, a, out=powers[0])
+    np.matmul(powers[0], powers[0], out=powers[1])
+    np.matmul(powers[1], powers[0], out=powers[2])
+    sums = (_PADE13_SUMS @ powers.reshape(3, n * n)).reshape(4, n, n)
+    sums.reshape(4, n * n)[:, :: n + 1] += _PADE13_IDENTITY
+    high = powers[2] @ sums[:2]
+    high += sums[2:]
+    u = a @ high[0]
+    v = high[1]
     out = np.linalg.solve(v - u, v + u)
     for _ in range(squarings):
         out = out @ out
@@ -200,7 +212,7 @@ def ramp_incremental_model(a: np.ndarray, b: np.ndarray, e: np.ndarray, step_s: 
     g[NX, NXI] = 1.0 / h                 # du over the step, as a rate
     g[:NX, NXI + 1] = e
     phi = expm(g * h)
-    return phi[:NXI, :NXI].copy(), phi[:NXI, NXI].copy(), phi[:NXI, NXI + 1].copy()
+    return phi[:NXI, :NXI], phi[:NXI, NXI], phi[:NXI, NXI + 1]        # views of this call's own array
 
 
 def power_sequence(a: np.ndarray, m: np.ndarray, n: int) -> np.ndarray:
@@ -297,11 +309,12 @@ class ErrorModel:
         """Error state after applying ``wheel_angles[i]`` (rad) with path yaw rate ``[i]``, in order:
         x <- A_d x + B_d u_i + E_d w_i, stepped in Python floats (for a few steps of a
         4-state model that is cheaper than numpy calls)."""
-        c0, c1, c2, c3, b, e = self._columns
+        (a00, a10, a20, a30), (a01, a11, a21, a31), (a02, a12, a22, a32), (a03, a13, a23, a33), \
+            (b0, b1, b2, b3), (e0, e1, e2, e3) = self._columns          # a_ij: row i, column j of A_d
         x0, x1, x2, x3 = _floats(x)
         for u, w in zip(_floats(wheel_angles), _floats(path_yaw_rates)):
-            x0, x1, x2, x3 = (c0[0] * x0 + c1[0] * x1 + c2[0] * x2 + c3[0] * x3 + b[0] * u + e[0] * w,
-                              c0[1] * x0 + c1[1] * x1 + c2[1] * x2 + c3[1] * x3 + b[1] * u + e[1] * w,
-                              c0[2] * x0 + c1[2] * x1 + c2[2] * x2 + c3[2] * x3 + b[2] * u + e[2] * w,
-                              c0[3] * x0 + c1[3] * x1 + c2[3] * x2 + c3[3] * x3 + b[3] * u + e[3] * w)
+            x0, x1, x2, x3 = (a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3 + b0 * u + e0 * w,
+                              a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3 + b1 * u + e1 * w,
+                              a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3 + b2 * u + e2 * w,
+                              a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3 + b3 * u + e3 * w)
         return np.array((x0, x1, x2, x3))

@@ -39,6 +39,26 @@ HANDBACK = ("divergence", "actuator_unresponsive")    # the wheel goes back to t
 REPLAN_JUMP_M = 0.05   # m in one cycle (5 m/s sideways) with a new path: a re-plan, not the vehicle
 
 
+class _SaturationWindow(deque):
+    """The last ``maxlen`` command-rate signs (+1 / -1 / 0) and how many are not 0, kept as
+    they come and go (counting the window anew each cycle was a 200-entry scan)."""
+
+    def __init__(self, maxlen: int):
+        super().__init__(maxlen=maxlen)
+        self.saturated = 0
+
+    def append(self, sign: int) -> None:
+        if len(self) == self.maxlen and self[0]:
+            self.saturated -= 1
+        super().append(sign)
+        if sign:
+            self.saturated += 1
+
+    def clear(self) -> None:
+        super().clear()
+        self.saturated = 0
+
+
 class LoopMonitor:
     """``update`` once per cycle in control; ``reason`` the first finding (None: all well). With
     ``cfg.enabled`` False it judges nothing: ``update`` and ``predict`` do nothing."""
@@ -48,7 +68,7 @@ class LoopMonitor:
         self.period_s = period_s
         self.max_rate_radps = max_rate_radps
         n = max(int(round(cfg.window_s / period_s)), 2)
-        self._sat = deque(maxlen=n)                  # +1 / -1 / 0: the command rate at its bound, by sign
+        self._sat = _SaturationWindow(n)             # +1 / -1 / 0: the command rate at its bound, by sign
         m = max(int(round(cfg.frozen_window_s / period_s)), 2)
         self._cmd = deque(maxlen=m)
         self._meas = deque(maxlen=m)
@@ -121,8 +141,7 @@ class LoopMonitor:
             self._sat.append((1 if rate > 0 else -1) if abs(rate) >= c.saturation_rate_share * self.max_rate_radps else 0)
         self._last_cmd = command_rad
         if len(self._sat) == self._sat.maxlen:
-            saturated = sum(1 for s in self._sat if s)
-            if saturated >= c.saturation_share * len(self._sat):
+            if self._sat.saturated >= c.saturation_share * len(self._sat):
                 signs = [s for s in self._sat if s]
                 if sum(a != b for a, b in zip(signs, signs[1:])) >= self.cfg.saturation_reversals:
                     self._raise("oscillation")

@@ -122,20 +122,26 @@ class ReferencePath:
         # the curvature's integral from the start (rad): exact for curvature linear between points
         self._curvature_integral = np.concatenate([[0.0], np.cumsum(0.5 * (curvature[:-1] + curvature[1:]) * seg_len)])
         self._curvature_slope = np.diff(curvature) / seg_len
+        # per segment, for curvature_integral: [start station, the integral there, the curvature
+        # there, half its slope]; and the interior stations that pick the segment
+        self._curvature_pieces = np.column_stack((self.s[:-1], self._curvature_integral[:-1], curvature[:-1],
+                                                  0.5 * self._curvature_slope))
+        self._interior_stations = self.s[1:-1]
 
     def curvature_integral(self, stations) -> np.ndarray:
         """The integral of the curvature from the start to arc lengths ``stations`` (rad), with the
         curvature linear between points and held constant past either end."""
         st = np.asarray(stations, dtype=float)
-        i = np.clip(np.searchsorted(self.s, st, side="right") - 1, 0, self.s.size - 2)
-        d = st - self.s[i]
-        inside = (st >= 0.0) & (st <= self.length_m)
-        quad = np.where(inside, 0.5 * self._curvature_slope[i] * d * d, 0.0)
-        before = st < 0.0
-        k_lin = np.where(before, self.curvature[0], np.where(st > self.length_m, self.curvature[-1], self.curvature[i]))
-        base = np.where(before, 0.0, np.where(st > self.length_m, self._curvature_integral[-1], self._curvature_integral[i]))
-        d = np.where(before, st, np.where(st > self.length_m, st - self.length_m, d))
-        return base + k_lin * d + quad
+        on_path = np.clip(st, 0.0, self.length_m)
+        piece = self._curvature_pieces[np.searchsorted(self._interior_stations, on_path, side="right")]
+        d = on_path - piece[..., 0]
+        out = piece[..., 3] * d
+        out += piece[..., 2]
+        out *= d
+        out += piece[..., 1]
+        out += self.curvature[0] * np.minimum(st, 0.0)                   # before the start
+        out += self.curvature[-1] * np.maximum(st - self.length_m, 0.0)  # beyond the end
+        return out
 
     def mean_curvature(self, s_from, s_to) -> np.ndarray:
         """Mean curvature (1/m) over each interval [s_from, s_to] of arc length (s_to > s_from):
