@@ -10,11 +10,13 @@ import logging
 import os
 import socket
 import sys
+import threading
 
 log = logging.getLogger("pathtrackd")
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 GIL_SWITCH_INTERVAL_S = 0.0005   # the loop thread waits at most this long for a busy Zenoh thread
+HELPER_THREAD_NICE = -10         # the daemon's other threads, once the loop thread is SCHED_FIFO
 
 
 def share_gil_finely() -> None:
@@ -23,13 +25,44 @@ def share_gil_finely() -> None:
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
 
+def favour_helper_threads(nice: int = HELPER_THREAD_NICE) -> str:
+    """Give every thread of this process but the caller (the loop) the nice value ``nice``
+    (Linux nice is per thread; threads they start later inherit it).
+
+    Zenoh's threads, the path worker's reader and dispatcher, the log and state writers hold
+    the interpreter lock for short spells. Preempted by an ordinary CPU hog while holding it,
+    such a thread stalls the SCHED_FIFO loop for as long as the hog runs: priority inversion
+    through the lock (a cycle 141 ms late, seen beside two hogs per core and a second test
+    suite). At a high nice the holder gets its CPU back at once, and, unlike a real-time
+    thread, a busy one (a Zenoh flood) cannot starve the rest of the machine. Returns what
+    was done, for the log."""
+    me = threading.get_native_id()
+    done, refused = 0, None
+    try:
+        tids = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError as err:
+        return f"not set ({err.strerror or err})"
+    for tid in tids:
+        if tid == me:
+            continue
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            done += 1
+        except OSError as err:             # gone meanwhile, or no CAP_SYS_NICE
+            refused = err
+    text = f"nice {nice} on {done} of {len(tids) - 1} other threads"
+    return text if refused is None else f"{text} ({refused.strerror or refused} for the rest)"
+
+
 def apply_realtime(priority: int, cpus: list[int], lock_memory: bool) -> dict[str, str]:
-    """SCHED_FIFO, CPU affinity, mlockall, and gc frozen out of the cycle. Returns what happened."""
+    """SCHED_FIFO for the calling (loop) thread and a high nice for the others, CPU affinity,
+    mlockall, and gc frozen out of the cycle. Returns what happened."""
     done: dict[str, str] = {}
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             done["sched"] = f"SCHED_FIFO {priority}"
+            done["threads"] = favour_helper_threads()
         except (PermissionError, OSError) as err:
             done["sched"] = f"not set ({err.strerror or err}); running SCHED_OTHER"
     if cpus:

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -134,3 +135,36 @@ def test_a_start_up_failure_past_the_resources_exits_2_and_does_not_hang(tmp_pat
     time.sleep(1.0)
     left = [t for t in threading.enumerate() if t.name not in before and not t.daemon]
     assert not left, left                     # nothing that would keep the process alive
+
+
+_NICE_PROBE = """
+import json, os, threading
+from pathtrackd.daemon.realtime import favour_helper_threads
+started, hold = threading.Event(), threading.Event()
+later = {}
+def helper():
+    started.set()
+    hold.wait()
+    t = threading.Thread(target=lambda: later.update(nice=os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+    t.start(); t.join()
+h = threading.Thread(target=helper); h.start(); started.wait()
+said = favour_helper_threads(NICE)
+me = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+helper_nice = os.getpriority(os.PRIO_PROCESS, h.native_id)
+hold.set(); h.join()
+print(json.dumps({"said": said, "loop": me, "helper": helper_nice, "started_by_helper": later["nice"]}))
+"""
+
+
+def test_the_loops_helper_threads_get_the_nice_value_and_pass_it_on():
+    """The interpreter-lock inversion fix (daemon/realtime.py): every thread but the loop gets
+    the nice value, and a thread one of them starts later inherits it. In a child process so
+    this interpreter's threads keep theirs; a positive value, which needs no privilege (the
+    daemon uses -10 with CAP_SYS_NICE)."""
+    out = subprocess.run([sys.executable, "-c", _NICE_PROBE.replace("NICE", "7")], capture_output=True,
+                         text=True, timeout=60, check=True)
+    got = json.loads(out.stdout)
+    base = os.nice(0)
+    assert got["loop"] == base, got
+    assert got["helper"] == 7 and got["started_by_helper"] == 7, got
+    assert re.fullmatch(r"nice 7 on (\d+) of \1 other threads", got["said"]), got      # none refused
