@@ -32,8 +32,8 @@ def favour_helper_threads(nice: int = HELPER_THREAD_NICE) -> str:
     Zenoh's threads, the path worker's reader and dispatcher, the log and state writers hold
     the interpreter lock for short spells. Preempted by an ordinary CPU hog while holding it,
     such a thread stalls the SCHED_FIFO loop for as long as the hog runs: priority inversion
-    through the lock (a cycle 141 ms late, seen beside two hogs per core and a second test
-    suite). At a high nice the holder gets its CPU back at once, and, unlike a real-time
+    through the lock (the likely cause of a cycle 141 ms late, seen beside two hogs per core
+    and a second test suite). At a high nice the holder gets its CPU back at once, and, unlike a real-time
     thread, a busy one (a Zenoh flood) cannot starve the rest of the machine. Returns what
     was done, for the log."""
     me = threading.get_native_id()
