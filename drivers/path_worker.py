@@ -49,10 +49,10 @@ def validate(payload: bytes, max_bytes: int, smoothing_m: float) -> tuple:
     return ("ok", seq, path)
 
 
-def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
+def _serve(requests, answers, max_bytes: int, smoothing_m: float, nice: int) -> None:
     """The child: validate each payload, answer ("ok", seq, path) or ("rejected", reason)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _leave_the_loop_alone()
+    _leave_the_loop_alone(nice)
     while True:
         try:
             payload = requests.recv_bytes()
@@ -64,9 +64,17 @@ def _serve(requests, answers, max_bytes: int, smoothing_m: float) -> None:
             return
 
 
-def _leave_the_loop_alone() -> None:
-    """A worker restarted after the daemon went real-time inherits SCHED_FIFO and the loop's
-    CPU: drop both, so parsing a path can never preempt the control loop."""
+def _leave_the_loop_alone(nice: int | None = None) -> None:
+    """A child started after the daemon went real-time inherits its starter's scheduling:
+    SCHED_FIFO and the loop's CPU, or the helper threads' high priority (nice -10,
+    daemon/realtime.py; a path worker is restarted by its dispatcher thread). Drop them, back
+    to SCHED_OTHER on every CPU and, given ``nice`` (the daemon's own), at that nice, so
+    parsing a hostile path can never preempt the loop or starve the machine."""
+    try:
+        if nice is not None and os.getpriority(os.PRIO_PROCESS, 0) < nice:   # raising a nice needs no privilege
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        pass
     try:
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -97,6 +105,7 @@ class PathWorker:
         self._closing = False
         self.restarts = 0
         self.superseded = 0
+        self._nice = os.getpriority(os.PRIO_PROCESS, 0)     # this (the loop's) thread's, for every child
         self._start()
         self._dispatcher = threading.Thread(target=self._dispatch, name="path-worker-dispatch", daemon=True)
         self._dispatcher.start()
@@ -104,7 +113,7 @@ class PathWorker:
     def _start(self) -> None:
         req_r, req_w = self._ctx.Pipe(duplex=False)
         ans_r, ans_w = self._ctx.Pipe(duplex=False)
-        self._proc = self._ctx.Process(target=_serve, args=(req_r, ans_w, self._max_bytes, self._smoothing_m),
+        self._proc = self._ctx.Process(target=_serve, args=(req_r, ans_w, self._max_bytes, self._smoothing_m, self._nice),
                                        name="pathtrackd-path-worker", daemon=True)
         self._proc.start()
         req_r.close()

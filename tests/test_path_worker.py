@@ -250,3 +250,51 @@ def test_oversized_puts_from_another_process_zenoh_drops_one_the_length_check_th
     finally:
         link.close()
         session.close()
+
+
+_RESTART_NICE_PROBE = """
+import json, os, signal, threading, time
+import numpy as np
+from pathtrackd.daemon.realtime import favour_helper_threads
+from pathtrackd.drivers.path_message import path_to_message
+from pathtrackd.drivers.path_worker import PathWorker
+answers, cond = [], threading.Condition()
+def on_result(answer, arrival):
+    with cond:
+        answers.append(answer[0]); cond.notify_all()
+x, y = np.arange(50) * 0.5, np.zeros(50)
+w = PathWorker(2 * 1024 * 1024, 1.0, on_result)
+said = favour_helper_threads(-10)        # as the daemon does once its loop is SCHED_FIFO
+first = w.pid
+os.kill(first, signal.SIGKILL)
+for seq in range(1, 40):                 # the dispatcher restarts the child at the next message
+    with cond:
+        n = len(answers)
+        w.submit(path_to_message(x, y, seq, 0.0), float(seq))
+        cond.wait_for(lambda: len(answers) > n, 10)
+        if w.pid != first and answers[-1] == "ok":
+            break
+    time.sleep(0.05)
+print(json.dumps({"said": said, "first": first, "now": w.pid, "last": answers[-1],
+                  "loop": os.getpriority(os.PRIO_PROCESS, 0), "child": os.getpriority(os.PRIO_PROCESS, w.pid)}))
+w.close()
+"""
+
+
+def test_a_worker_restarted_by_a_favoured_helper_thread_runs_at_the_daemons_own_nice():
+    """daemon/realtime.py puts the daemon's helper threads at nice -10; the dispatcher thread
+    that restarts a crashed worker is one of them, and the new child would inherit -10, so a
+    hostile path's parse could starve the machine. The child goes back to the nice of the
+    thread that built the worker (the loop's). In a child process, so this interpreter's
+    threads keep their nice; needs CAP_SYS_NICE for -10."""
+    import json
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", _RESTART_NICE_PROBE], capture_output=True, text=True,
+                         timeout=120, check=True)
+    got = json.loads(out.stdout)
+    if not got["said"].startswith("nice -10 on") or "for the rest" in got["said"]:
+        pytest.skip(f"nice -10 not permitted here: {got['said']}")
+    assert got["now"] != got["first"] and got["last"] == "ok", got        # restarted, and it answered
+    assert got["loop"] == os.nice(0), got
+    assert got["child"] == got["loop"], got                              # not the helpers' -10
