@@ -163,6 +163,8 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
         print(f"  {r['scenario']:<10s} max lateral error {r['max_lateral_error_m']:.3f} m, rms "
               f"{r['rms_lateral_error_m']:.3f} m, max heading error {r['max_heading_error_rad']:.3f} rad, "
               f"in control {r['in_control_cycles'] / 100:.1f} s")
+    print("  (the errors are the truth's, scored over each scenario's stretch of road, sim/scenarios.py "
+          "metric_from_m..metric_to_m; the figure draws the whole drive, the run-up included)")
     print(f"  mass estimate {loop.tracker.estimator.mass_kg:.0f} kg (true {vehicle.params.mass_kg:.0f} kg)")
     print(f"  modes: {' -> '.join(['INIT'] + [m for _, m, _ in loop.mode_log])}")
     print(f"  loop: {stats.get('cycles', 0)} cycles, compute p50 {stats.get('compute_p50_ms', 0):.2f} ms, "
