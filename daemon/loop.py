@@ -71,6 +71,7 @@ class CycleStats:
                "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3),
                "compute_max_at_cycle": int(np.argmax(c)) + (self.n - k),
                "compute_top5_ms": [round(float(v) * 1e3, 2) for v in np.sort(c)[-5:]],
+               "send_intervals": self.n_intervals,
                "send_gaps_over_ms": {str(ms): n for ms, n in self.gaps_over.items()}}
         m = min(self.n_intervals, self.send_interval.size)
         if m:

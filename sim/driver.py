@@ -1,8 +1,10 @@
 """Longitudinal driver model: follows a speed profile with motor torque and brake (like TruckSim's driver).
 
 PI on speed plus feedforward of the profile's acceleration, for a vehicle of the
-unladen mass; the integral absorbs the payload. Negative force requests go to the
-service brake (no regeneration modelled).
+unladen mass; the integral absorbs the payload. Negative force requests go first to the
+motor as regeneration, as an electric van blends its brakes: up to
+:data:`REGEN_MAX_DECEL_MPS2` of the unladen mass and above :data:`REGEN_MIN_SPEED_MPS`;
+the service brake takes the rest (and then reports BrakeActive, regenerating or not).
 """
 
 from __future__ import annotations
@@ -10,6 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .plant import G
+
+REGEN_MAX_DECEL_MPS2 = 1.0     # regeneration's share of a braking request, at the unladen mass (m/s^2)
+REGEN_MIN_SPEED_MPS = 1.0      # below this the service brake alone (regeneration fades near standstill)
 
 
 @dataclass
@@ -101,7 +106,12 @@ class SpeedDriver:
         if force >= 0.0:
             torque = min(force * p.wheel_radius_m / (p.drive_ratio * p.efficiency), p.max_motor_torque_nm)
             return torque, 0.0, False
-        return 0.0, -force, True
+        regen = min(-force, REGEN_MAX_DECEL_MPS2 * p.mass_unladen_kg) if speed_mps >= REGEN_MIN_SPEED_MPS else 0.0
+        torque = min(regen * p.wheel_radius_m * p.efficiency / p.drive_ratio, p.max_motor_torque_nm)
+        brake = -force - torque * p.drive_ratio / (p.efficiency * p.wheel_radius_m)
+        if brake < 1.0:                             # regeneration covers it (rounding left over)
+            return -torque, 0.0, False
+        return -torque, brake, True
 
 
 @dataclass

@@ -15,8 +15,8 @@ positive) and roll rate, road-wheel angle of the steering actuator.
 - Payload: added at the unladen CG's longitudinal position (l_f, l_r unchanged, the
   paper varies only the load), raising the sprung CG height (linear up to the rated
   payload) and the yaw inertia (payload radius of gyration 1.0 m).
-- Powertrain: motor torque through the total ratio and efficiency to the front wheels
-  (front drive: the CG sits 64 % over the front axle; with rear drive the traction
+- Powertrain: motor torque through the total ratio and efficiency to the front wheels,
+  regeneration (negative torque) back through them (front drive: the CG sits 64 % over the front axle; with rear drive the traction
   limit at 3 m/s^2 takes the rear tyres' lateral force away), rotating inertia as an added longitudinal mass, drag, rolling
   resistance, road grade; service brake force on all wheels by load.
 - Steering actuator: command at the steering wheel -> pure dead time (whole control
@@ -127,9 +127,14 @@ class SteeringActuator:
 
 
 def drive_force(p: "PlantParams", motor_torque_nm: float) -> float:
-    """Tractive force (N) of a motor torque (Nm), within the motor's range, through the driveline."""
+    """Tractive force (N) of a motor torque (Nm), within the motor's range, through the driveline.
+    Driving, the driveline loses power on its way to the wheels (F = T G eta / r); regenerating
+    (T < 0) the power flows back and the wheels carry the motor's torque and the losses too
+    (F = T G / (eta r))."""
     torque = max(-p.max_motor_torque_nm, min(p.max_motor_torque_nm, motor_torque_nm))
-    return torque * p.drive_ratio * p.efficiency / p.wheel_radius_m
+    if torque >= 0.0:
+        return torque * p.drive_ratio * p.efficiency / p.wheel_radius_m
+    return torque * p.drive_ratio / (p.efficiency * p.wheel_radius_m)
 
 
 @dataclass(frozen=True)

@@ -36,9 +36,9 @@ def chassis(**kw) -> ChassisState:
 
 def longitudinal_drive(vehicle, mass_kg, seconds=20.0, seed=0, accel_noise=0.05, torque_noise_nm=5.0,
                        outlier_fraction=0.0, gear=9.5, grade_pct=0.0, report_pitch=True, rolling_resistance=None,
-                       accel=None):
+                       accel=None, speed_mps=2.0):
     """Samples of an accelerating drive (dV/dt = 1.5 + sin(0.5 t) m/s^2, or ``accel`` m/s^2
-    constant), on a road of ``grade_pct`` (uphill positive: the accelerometer reads dV/dt +
+    constant, or ``accel(t)`` m/s^2 of a callable, from ``speed_mps``), on a road of ``grade_pct`` (uphill positive: the accelerometer reads dV/dt +
     g sin(grade) and the INS pitch -grade, nose down positive; ``report_pitch`` False
     reports 0) whose rolling resistance is ``rolling_resistance`` (None: the vehicle file's).
 
@@ -52,12 +52,15 @@ def longitudinal_drive(vehicle, mass_kg, seconds=20.0, seed=0, accel_noise=0.05,
     m_rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * gear * gear) / r ** 2
     grade = math.atan(grade_pct / 100.0)
     f = v.rolling_resistance if rolling_resistance is None else rolling_resistance
-    speed = 2.0
+    speed = speed_mps
     for k in range(int(round(seconds / 0.01))):
-        a = 1.5 + math.sin(0.5 * k * 0.01) if accel is None else accel
+        a = 1.5 + math.sin(0.5 * k * 0.01) if accel is None else (accel(k * 0.01) if callable(accel) else accel)
         force = (mass_kg * (a + G * f * math.cos(grade) + G * math.sin(grade)) + m_rot * a
                  + 0.5 * v.drag_coefficient * v.frontal_area_m2 * v.air_density_kgpm3 * speed ** 2)
-        torque = force * r / (gear * v.driveline_efficiency)
+        if force >= 0.0:
+            torque = force * r / (gear * v.driveline_efficiency)
+        else:                                       # regenerating: the driveline's losses on the wheels' side
+            torque = force * r * v.driveline_efficiency / gear
         a_meas = a + G * math.sin(grade) + rng.normal(0.0, accel_noise)
         t_meas = torque + rng.normal(0.0, torque_noise_nm)
         if outlier_fraction and rng.random() < outlier_fraction:

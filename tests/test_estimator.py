@@ -212,6 +212,63 @@ def test_joint_at_one_acceleration_keeps_the_prior_line_and_says_it_does_not_kno
     assert np.abs(trace / PRIOR - 1.0).max() < 0.02 and abs(trace[-1] / PRIOR - 1.0) < 0.005
 
 
+def test_a_regenerating_sample_carries_the_driveline_losses_on_the_wheels_side():
+    """Hand-derived: with the motor regenerating (T < 0, no brake) the wheels carry T G / (eta r),
+    not T G eta / r (19 % less at eta 0.9); the joint estimator takes the sample, the paper's does not."""
+    v, gear, torque, speed, a = VEH, 9.5, -150.0, 10.0, -0.3
+    s = chassis(speed_mps=speed, long_accel_mps2=a, motor_torque_nm=torque, gear_ratio=gear)
+    m_rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * gear ** 2) / v.wheel_radius_m ** 2
+    drag = 0.5 * v.drag_coefficient * v.frontal_area_m2 * v.air_density_kgpm3 * speed ** 2
+    y, phi = MassEstimator(VEH, core("estimator"), PRIOR).regression_sample(s)
+    assert y == pytest.approx(torque * gear / (v.driveline_efficiency * v.wheel_radius_m) - drag - m_rot * a, rel=1e-12)
+    assert phi == pytest.approx(a + 9.80665 * v.rolling_resistance, rel=1e-12)
+    assert joint().excited(s) and not MassEstimator(VEH, core("estimator"), PRIOR).excited(s)
+    assert not joint().excited(dataclasses.replace(s, brake_active=True))      # blended with the service brake: no
+
+
+def test_joint_downhill_learns_from_the_regenerating_cruise_before_the_first_pull():
+    """Issue 22: -4 %, the road load the file's x2, 4030 kg. An electric van holds its speed
+    down the hill on regeneration for 3 s, then pulls at 0.8 m/s^2. The cruise's samples pin one
+    line of (m, dF), the pull's another: the mass is within 2 % 3 s into the pull (measured
+    1.1-1.25 s over 5 seeds). Without the regenerating samples (the gate before this change) one steady pull
+    cannot tell mass from road load: still more than 2 % off after 6 s of it."""
+    f = 2.0 * VEH.rolling_resistance
+
+    def drive():
+        return longitudinal_drive(VEH, 4030.0, seconds=9.0, seed=5, grade_pct=-4.0, rolling_resistance=f,
+                                  speed_mps=5.0, accel=lambda t: 0.0 if t < 3.0 else 0.8)
+    samples = list(drive())
+    assert all(s.motor_torque_nm < 0.0 for s in samples[:300])                # the cruise regenerates
+    err = np.abs(feed(joint(), samples) / 4030.0 - 1.0)
+    assert err[600:].max() < 0.02                                             # from 3 s into the pull on
+    pulling_only = joint()
+    trace = feed(pulling_only, [s for s in samples if s.motor_torque_nm >= 0.0])
+    assert abs(trace[-1] / 4030.0 - 1.0) > 0.02
+
+
+def test_joint_weighs_a_residual_by_what_it_knows_yet():
+    """Huber's threshold is widened by the prediction's own std: 345 N off the prior line (a
+    downhill cruise's unknown road load) is full weight while theta is the prior's (std of m phi +
+    dF there about 400 N), and down-weighted the same 345 N off once the estimate has converged
+    (the bare 150 N threshold: 0.43)."""
+    def cruise_samples(est, off_n, mass_kg, extra_n):
+        a = -0.2
+        probe = chassis(speed_mps=5.0, long_accel_mps2=a, motor_torque_nm=0.0, gear_ratio=9.5)
+        y0, phi = est.regression_sample(probe)
+        torque = (mass_kg * phi + extra_n + off_n - y0) * VEH.wheel_radius_m / (9.5 * VEH.driveline_efficiency)
+        assert torque > 0.0
+        return [dataclasses.replace(probe, motor_torque_nm=torque)] * 40
+
+    fresh = joint()
+    feed(fresh, cruise_samples(fresh, 345.0, PRIOR, 0.0))
+    assert fresh.last_weight == 1.0
+    learned = joint()
+    feed(learned, longitudinal_drive(VEH, PRIOR, seconds=30.0, seed=1, accel_noise=0.01, torque_noise_nm=0.5))
+    feed(learned, [chassis(speed_mps=5.0, brake_active=True)] * 5)           # a gap: the filters restart
+    feed(learned, cruise_samples(learned, 345.0, learned.mass_kg, learned.road_load_extra_n))
+    assert learned.updates > 0 and learned.last_weight < 0.6
+
+
 def test_joint_with_gross_outliers_stays_within_two_percent():
     f = 2.0 * VEH.rolling_resistance
     worst = 0.0

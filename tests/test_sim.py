@@ -70,6 +70,28 @@ def test_coasting_energy_and_braking_hold():
     assert s.vx == 0.0                                 # the brake stops it, it does not reverse
 
 
+def test_regeneration_decelerates_by_the_losses_on_the_wheels_side_and_the_driver_blends_the_brake():
+    """A motor torque of -150 Nm decelerates the plant by T G / (eta r) + drag + rolling over
+    m + m_rot (hand-derived; the motoring formula T G eta / r would be 19 % less at eta 0.9);
+    the driver regenerates for a gentle request and adds the service brake, BrakeActive, beyond
+    1.0 m/s^2 of the unladen mass."""
+    from pathtrackd.sim.driver import DriveCycle, SpeedDriver
+    pp = plant_params(VEH, 500.0, 1.0)
+    plant = VehiclePlant(pp, state=PlantState(vx=20.0))
+    s = drive(plant, 1.0, torque=-150.0)
+    regen = 150.0 * pp.drive_ratio / (pp.efficiency * pp.wheel_radius_m)
+    decel_expected = (regen + 0.5 * pp.air_density * pp.drag_area_m2 * 19.3 ** 2
+                      + pp.rolling_resistance * pp.mass_kg * 9.80665) / (pp.mass_kg + pp.rot_mass_kg)
+    assert (20.0 - s.vx) / 1.0 == pytest.approx(decel_expected, rel=0.02)
+    gentle = SpeedDriver(pp, DriveCycle(20.0, ((5.0, -0.8),))).command(0.0, 20.0, 0.01)
+    assert gentle[0] < 0.0 and gentle[1:] == (0.0, False)                     # regeneration alone
+    hard = SpeedDriver(pp, DriveCycle(20.0, ((5.0, -3.0),))).command(0.0, 20.0, 0.01)
+    regen_hard = -hard[0] * pp.drive_ratio / (pp.efficiency * pp.wheel_radius_m)
+    assert regen_hard == pytest.approx(1.0 * pp.mass_unladen_kg, rel=1e-9) and hard[1] > 0.0 and hard[2]
+    crawling = SpeedDriver(pp, DriveCycle(0.5, ((5.0, -0.3),))).command(0.0, 0.5, 0.01)
+    assert crawling[0] == 0.0 and crawling[2]                                 # near standstill: the brake alone
+
+
 def test_actuator_dead_time_lag_and_rate():
     act = ActuatorParams(dead_time_s=0.06, lag_s=0.08, max_rate_radps=8.0)
     plant = VehiclePlant(plant_params(VEH, 0.0, 1.0, act), state=PlantState(vx=10.0))

@@ -119,7 +119,9 @@ class MassEstimator:
                 and s.long_accel_mps2 + GRAVITY_MPS2 * v.rolling_resistance >= c.min_excitation_mps2)
 
     def regression_sample(self, s: ChassisState) -> tuple[float, float]:
-        """(y in N, phi in m/s^2) of one sample. The rotating parts take m_rot dV/dt, and the
+        """(y in N, phi in m/s^2) of one sample. The drive force is T G eta / r, and T G / (eta r)
+        while the motor regenerates (T < 0: the power flows back through the driveline). The
+        rotating parts take m_rot dV/dt, and the
         accelerometer reads dV/dt + g sin(grade): the grade from the INS pitch (nose down
         positive, so uphill is a negative pitch) comes off it there (at +4 % with m_rot 80 kg,
         31 N, 1 % of the force at 0.8 m/s^2)."""
@@ -129,7 +131,10 @@ class MassEstimator:
         m_rot = (v.wheel_inertia_total_kgm2 + v.motor_inertia_kgm2 * g * g) / (r * r)
         pitch = s.pitch_rad if math.isfinite(s.pitch_rad) and abs(s.pitch_rad) <= 0.5 else 0.0
         dv_dt = s.long_accel_mps2 + GRAVITY_MPS2 * math.sin(pitch)
-        y = (s.motor_torque_nm * g * v.driveline_efficiency / r
+        torque = s.motor_torque_nm
+        drive = (torque * g * v.driveline_efficiency / r if torque >= 0.0
+                 else torque * g / (v.driveline_efficiency * r))     # regenerating: the losses on the wheels' side
+        y = (drive
              - 0.5 * v.drag_coefficient * v.frontal_area_m2 * v.air_density_kgpm3 * s.speed_mps ** 2
              - m_rot * dv_dt)
         phi = s.long_accel_mps2 + GRAVITY_MPS2 * v.rolling_resistance
@@ -177,10 +182,12 @@ class MassRoadLoadEstimator(MassEstimator):
     dF (N) the road load the config does not know: rolling resistance off the config's f, the
     grade the pitch misses, a headwind. The prior is theta0 = [prior mass, 0] with stds
     sqrt(initial_variance_kg2) and ``road_load_initial_std_n``. The two separate only where
-    phi differs: pulling, cruising (phi ~ g f: y is the road load) and coasting (no torque,
-    no brake: phi < 0) each pin a different line of theta. So beside the driving samples the
-    scalar methods take, this one takes cruising and coasting ones (motor torque above
-    -min_drive_torque_nm, no brake; the same speed, steering and acceleration gates).
+    phi differs: pulling, cruising (phi ~ g f: y is the road load), coasting (no torque,
+    no brake: phi < 0) and regenerating (negative torque, no service brake: an electric van
+    holding its speed down a hill) each pin a different line of theta. So beside the driving
+    samples the scalar methods take, this one takes cruising, coasting and regenerating ones
+    (any motor torque, no brake; the same speed, steering and acceleration gates). Only the
+    service brake's force is unknown (the contract carries BrakeActive, not the force).
 
     What separates them is phi's variation, and most of phi's variation within a steady pull
     is the accelerometer's noise, which y does not share: fed sample by sample, least squares
@@ -193,12 +200,13 @@ class MassRoadLoadEstimator(MassEstimator):
 
     - y and phi pass a median of 5 samples (spikes) and a common low-pass
       (``road_load_prefilter_hz``), both restarted after a gap (:data:`GAP_SAMPLES` refused
-      samples in a row: a lone refused one, a torque spike below -min_drive_torque_nm, is
+      samples in a row: a lone refused one, a brake flag's or a steering spike, is
       skipped; with 1 % spikes every one of them cut the cruise's blocks short); no sample while the filtered
       phi moves faster than ``road_load_max_jerk_mps3`` (a transient: the wheels, the tyres
       and the filters are not quasi-static);
     - consecutive samples make a block of :data:`BLOCK_S` (sums of w, w phi, w y; w Huber's
-      weight of the sample's residual); a block cut short by a gap or a transient counts if it
+      weight of the sample's residual against the current theta, the threshold widened by the
+      prediction's std: sqrt(h^2 + var(m phi + dF)), so the prior's ignorance is not an outlier); a block cut short by a gap or a transient counts if it
       holds ``road_load_min_group_s`` of samples. A finished block joins the group whose mean
       phi is nearest to its own within ``road_load_group_mps2``, or starts one. A steady
       cruise, pull or coast is one group however long; the means of the same samples, phi and
@@ -300,15 +308,15 @@ class MassRoadLoadEstimator(MassEstimator):
         self._set_prior(self.prior_mass_kg, self._p_max)
 
     def excited(self, s: ChassisState) -> bool:
-        """The scalar gate without its drive-torque and excitation floors: pulling, cruising
-        and coasting all inform theta; braking (and regeneration) does not."""
-        return self.longitudinal_model_holds(s) and s.motor_torque_nm >= -self.cfg.min_drive_torque_nm
+        """The scalar gate without its drive-torque and excitation floors: pulling, cruising,
+        coasting and regenerating all inform theta; the service brake (its force unknown) does not."""
+        return self.longitudinal_model_holds(s)
 
     def update(self, s: ChassisState) -> bool:
         if not (self.inputs_finite(s) and math.isfinite(s.pitch_rad) and self.excited(s)):
             self._refused_run += 1
             if self._refused_run < GAP_SAMPLES:
-                return False                  # one refused sample (a torque spike) is skipped, not a gap
+                return False                  # one refused sample (a spike in a gated signal) is skipped, not a gap
             self._close_block()
             self._excited_run, self._filtered = 0, None
             self._raw.clear()
@@ -340,7 +348,11 @@ class MassRoadLoadEstimator(MassEstimator):
     def _learn(self, y: float, phi: float) -> None:
         c = self.cfg
         gamma = y - phi * self.mass_kg - self.road_load_extra_n
-        h = c.huber_threshold_n
+        # Huber's threshold widened by the prediction's own std (N): while theta is still the
+        # prior's, the residual is mostly what nobody knows yet, not an outlier (a downhill
+        # cruise's road load, 345 N off the prior line, was weighed 0.43 with the bare threshold)
+        spread = phi * phi * self.p + 2.0 * phi * self._pmf + self._pff       # var(m phi + dF) / noise var
+        h = math.sqrt(c.huber_threshold_n ** 2 + self._noise_var * max(spread, 0.0))
         w = 1.0 if abs(gamma) <= h else h / abs(gamma)
         self._undecayed += 1                               # the groups' decay, applied at the block's end
         blk = self._block

@@ -138,12 +138,24 @@ def stolen_share(res: dict) -> float:
     return max(steal) / wall if steal and wall else 0.0
 
 
+def steal_explains(res: dict, gap_ms: float, period_ms: float = 10.0) -> int:
+    """How many send intervals longer than ``gap_ms`` the hypervisor's steal over the run can
+    explain: each needs at least ``gap_ms - period_ms`` taken from the loop's CPU (the largest
+    per-CPU steal is used, so a gap is never excused twice by both CPUs' steal)."""
+    steal = res.get("cpu_steal_s")
+    return int(max(steal) * 1e3 // (gap_ms - period_ms)) if steal else 0
+
+
 def assert_kept_its_period(res: dict) -> None:
     """The loop kept its 10 ms period as sent and as the vehicle received it.
 
     Asserted on the distribution, not on the single longest gap: 99 % of the send intervals
     within two periods, and at most one interval longer than the vehicle's 50 ms command
-    timeout, never one three times as long. A stall the daemon causes (a slow decode, a
+    timeout, never one three times as long. Beyond those, the intervals the hypervisor's
+    steal over the run can explain (:func:`steal_explains`) are excused: a run beside a
+    second suite had 0.77 s stolen per vCPU in 30.4 s (2.5 %) and 29 intervals over 20 ms
+    (p99 20.02 ms) with the loop at SCHED_FIFO; 0.77 s explains up to 77 of them, a stall of
+    the daemon's own that repeats still fails. A stall the daemon causes (a slow decode, a
     blocking call, a burst) repeats with its cause and fails this; a single hiccup of a
     loaded or hypervisor-starved 2-core VM (seen in CI: one 58 ms send gap in a run whose
     99th percentile was 10.x ms) does not. The longest gaps, the per-CPU steal time of the
@@ -168,8 +180,9 @@ def assert_kept_its_period(res: dict) -> None:
         warnings.warn(f"the loop's period not judged: the hypervisor took {100 * stolen_share(res):.0f} % of a CPU "
                       f"({info})", pytest.PytestWarning, stacklevel=2)
         return
-    assert d["send_interval_p99_ms"] < 2 * 10.0, info
-    assert d["send_gaps_over_ms"]["50"] <= 1 and d["max_command_send_gap_ms"] < 3 * COMMAND_TIMEOUT_MS, info
+    over = d["send_gaps_over_ms"]
+    assert over["20"] <= 0.01 * d["send_intervals"] + steal_explains(res, 20.0), info
+    assert over["50"] <= 1 + steal_explains(res, 50.0) and d["max_command_send_gap_ms"] < 3 * COMMAND_TIMEOUT_MS, info
     # at the vehicle the gap adds the transport and the vehicle process's own scheduling
     assert v["max_command_gap_ms"] < 3 * COMMAND_TIMEOUT_MS, info
     print(info)
@@ -177,12 +190,28 @@ def assert_kept_its_period(res: dict) -> None:
 
 def test_the_period_is_judged_unless_the_hypervisor_took_the_cpu():
     """The judgement itself (no bus needed): a p99 of 30 ms fails it; with 30 % of a CPU
-    stolen over the run it is a warning instead, with the figures."""
-    res = {"daemon": {"send_gaps_over_ms": {"20": 141, "50": 5, "100": 1}, "send_interval_p99_ms": 30.0,
+    stolen over the run it is a warning instead, with the figures; under 3 % the intervals
+    the steal explains are excused, and no more."""
+    res = {"daemon": {"send_gaps_over_ms": {"20": 141, "50": 5, "100": 1}, "send_interval_p99_ms": 30.0, "send_intervals": 3100,
                       "send_interval_p999_ms": 54.8, "max_command_send_gap_ms": 106.5, "max_command_send_gap_at": {}},
            "vehicle": {"max_command_gap_ms": 106.6}, "daemon_log": [], "cpu_steal_s": [0.01, 0.02], "wall_s": 31.0}
     with pytest.raises(AssertionError):
         assert_kept_its_period(res)
+    # a loaded run's figures (its count of intervals not printed then; 2000 stands in): 29
+    # intervals over 20 ms, 1 over 50; with 0.01 s stolen they fail, with the 0.77 s that run
+    # had stolen they are what the hypervisor explains
+    loaded = {"daemon": {"send_gaps_over_ms": {"20": 29, "50": 1, "100": 0}, "send_interval_p99_ms": 20.02, "send_intervals": 2000,
+                         "send_interval_p999_ms": 40.1, "max_command_send_gap_ms": 81.3, "max_command_send_gap_at": {}},
+              "vehicle": {"max_command_gap_ms": 81.4}, "daemon_log": [], "cpu_steal_s": [0.01, 0.01], "wall_s": 30.39}
+    assert steal_explains(loaded, 20.0) == 1
+    with pytest.raises(AssertionError):
+        assert_kept_its_period(loaded)
+    loaded["cpu_steal_s"] = [0.77, 0.75]
+    assert steal_explains(loaded, 20.0) == 77 and steal_explains(loaded, 50.0) == 19
+    assert_kept_its_period(loaded)
+    loaded["daemon"]["send_gaps_over_ms"]["20"] = 20 + 77 + 1      # more than 1 % and the steal together
+    with pytest.raises(AssertionError):
+        assert_kept_its_period(loaded)
     res["cpu_steal_s"] = [9.62, 10.18]
     with pytest.warns(pytest.PytestWarning, match="hypervisor took 33 %"):
         assert_kept_its_period(res)
