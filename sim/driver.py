@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .plant import G
+from .plant import G, drive_force
 
 REGEN_MAX_DECEL_MPS2 = 1.0     # regeneration's share of a braking request, at the unladen mass (m/s^2)
 REGEN_MIN_SPEED_MPS = 1.0      # below this the service brake alone (regeneration fades near standstill)
@@ -108,7 +108,7 @@ class SpeedDriver:
             return torque, 0.0, False
         regen = min(-force, REGEN_MAX_DECEL_MPS2 * p.mass_unladen_kg) if speed_mps >= REGEN_MIN_SPEED_MPS else 0.0
         torque = min(regen * p.wheel_radius_m * p.efficiency / p.drive_ratio, p.max_motor_torque_nm)
-        brake = -force - torque * p.drive_ratio / (p.efficiency * p.wheel_radius_m)
+        brake = -force + drive_force(p, -torque)       # drive_force(<0): the regenerating force, negative
         if brake < 1.0:                             # regeneration covers it (rounding left over)
             return -torque, 0.0, False
         return -torque, brake, True
