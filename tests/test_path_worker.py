@@ -267,7 +267,9 @@ w = PathWorker(2 * 1024 * 1024, 1.0, on_result)
 said = favour_helper_threads(-10)        # as the daemon does once its loop is SCHED_FIFO
 first = w.pid
 os.kill(first, signal.SIGKILL)
-for seq in range(1, 40):                 # the dispatcher restarts the child at the next message
+deadline, seq = time.monotonic() + 30.0, 0
+while time.monotonic() < deadline:       # the dispatcher restarts the child at the next message once
+    seq += 1                             # the killed one has exited (seen loaded: 39 tries in ~2 s, still alive)
     with cond:
         n = len(answers)
         w.submit(path_to_message(x, y, seq, 0.0), float(seq))
