@@ -8,6 +8,8 @@ import base64
 import json
 import math
 import re
+import shlex
+import shutil
 import signal
 import struct
 import subprocess
@@ -236,3 +238,49 @@ def test_the_view_of_a_live_demo_serves_every_channel_with_its_schema_and_teleme
 
 def base64_schema(channel: dict) -> bytes:
     return base64.b64decode(channel["schema"])
+
+
+_TWO_VANS = r"""
+import argparse, json, time
+import zenoh
+from pathtrackd.daemon.config import Config
+from pathtrackd.drivers.zenoh_link import zenoh_config
+from pathtrackd.tools.view import view_session_settings
+
+def peer(connect=(), listen=(), scouting=False):
+    return zenoh.open(zenoh_config("peer", list(connect), list(listen), scouting))
+
+van_a = peer(listen=["tcp/127.0.0.1:17501"])
+van_b = peer(listen=["tcp/127.0.0.1:17502"])
+view_of_b = peer(connect=["tcp/127.0.0.1:17502"], scouting=True)   # somebody's view of B, scouting (the default)
+args = argparse.Namespace(connect=["tcp/127.0.0.1:17501"], zenoh_mode=None)
+ours = zenoh.open(zenoh_config(**view_session_settings(args, Config())))    # the view's own session, of A
+got = []
+sub = ours.declare_subscriber("pathtrack/van/telemetry", lambda s: got.append(s.payload.to_bytes().decode()))
+end = time.monotonic() + 5.0                 # scouting finds a peer within about a second here
+while time.monotonic() < end:
+    van_a.put("pathtrack/van/telemetry", "A")
+    van_b.put("pathtrack/van/telemetry", "B")
+    time.sleep(0.05)
+time.sleep(0.5)
+sub.undeclare()
+for s in (ours, view_of_b, van_b, van_a):
+    s.close()
+print(json.dumps(sorted(set(got))))
+"""
+
+
+@pytest.mark.skipif(not (shutil.which("unshare") and shutil.which("ip")
+                         and subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0),
+                    reason="no network namespaces (unshare -n)")
+def test_a_view_told_where_the_daemon_is_shows_that_daemon_only():
+    """Real Zenoh sessions in a private network namespace (multicast scouting stays on its lo):
+    two vans under one namespace, somebody's scouting view of van B, and the view's own session
+    of van A as `pathtrackd view --connect A` opens it. It must get A's records only: with
+    multicast scouting on, two views found each other and plotted both vans interleaved (two
+    test suites side by side: telemetry cycle 340, then 310)."""
+    setup = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec "
+    out = subprocess.run(["unshare", "-n", "sh", "-c", setup + shlex.quote(sys.executable) + " -c " + shlex.quote(_TWO_VANS)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == ["A"]

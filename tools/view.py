@@ -240,14 +240,27 @@ def layout():
                                    (1, split("column", (5, plots), (1, rejects)))))
 
 
+def view_session_settings(args, cfg) -> dict:
+    """The view's Zenoh session: ``zenoh_config``'s arguments from the command line over ``cfg``.
+
+    ``--connect`` names the daemon, so the view does not scout: with multicast scouting on,
+    two views on one host found each other and, by gossip, each other's daemons, and each
+    plotted both demos' telemetry under the same namespace, records of two vans interleaved
+    (two test suites side by side: cycle 340 then 310). Without ``--connect`` the config's
+    ``zenoh.connect`` and ``zenoh.multicast_scouting`` hold."""
+    z = cfg.zenoh
+    return {"mode": args.zenoh_mode or z.mode, "connect": args.connect or z.connect, "listen": [],
+            "multicast_scouting": z.multicast_scouting and not args.connect, "config_file": z.config_file,
+            "max_message_bytes": z.path_max_bytes + ZENOH_MESSAGE_OVERHEAD_BYTES}
+
+
 def main_view(args, cfg) -> int:
     """The ``view`` command: serve until SIGTERM or SIGINT. ``cfg`` gives the namespace and
     the Zenoh settings (a config file for access control or TLS, the path size limit)."""
     foxglove, _, _ = _foxglove()
     import zenoh
     z = cfg.zenoh
-    conf = zenoh_config(args.zenoh_mode or z.mode, args.connect or z.connect, [], z.multicast_scouting,
-                        z.config_file, max_message_bytes=z.path_max_bytes + ZENOH_MESSAGE_OVERHEAD_BYTES)
+    conf = zenoh_config(**view_session_settings(args, cfg))
     namespace = args.namespace or cfg.namespace
     session = zenoh.open(conf)
     view = LiveView(path_max_bytes=z.path_max_bytes)
