@@ -7,7 +7,9 @@ and deliberately simple; the full nonlinear plant lives in ``sim/``.
 from __future__ import annotations
 
 import math
+import shutil
 import socket
+import subprocess
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,6 +24,16 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def netns_available() -> bool:
+    """Whether this machine lets us make a private network namespace and bring its
+    loopback up (``unshare -n`` and ``ip``: root, or CAP_SYS_ADMIN and CAP_NET_ADMIN).
+    Tests whose traffic must stay on a private loopback skip without it."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return False
+    probe = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True)
+    return probe.returncode == 0
 
 
 def chassis(**kw) -> ChassisState:

@@ -9,7 +9,6 @@ import json
 import math
 import re
 import shlex
-import shutil
 import signal
 import struct
 import subprocess
@@ -23,6 +22,8 @@ import pytest
 foxglove = pytest.importorskip("foxglove")
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
+
+from helpers import netns_available  # noqa: E402
 
 from pathtrackd.daemon.config import Config  # noqa: E402
 from pathtrackd.daemon.loop import ControlLoop  # noqa: E402
@@ -270,9 +271,7 @@ print(json.dumps(sorted(set(got))))
 """
 
 
-@pytest.mark.skipif(not (shutil.which("unshare") and shutil.which("ip")
-                         and subprocess.run(["unshare", "-n", "true"], capture_output=True).returncode == 0),
-                    reason="no network namespaces (unshare -n)")
+@pytest.mark.skipif(not netns_available(), reason="no network namespaces (unshare -n)")
 def test_a_view_told_where_the_daemon_is_shows_that_daemon_only():
     """Real Zenoh sessions in a private network namespace (multicast scouting stays on its lo):
     two vans under one namespace, somebody's scouting view of van B, and the view's own session

@@ -9,7 +9,6 @@ CAN frames cross python-can's ``udp_multicast`` inside a private network namespa
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import warnings
@@ -17,18 +16,13 @@ from pathlib import Path
 
 import pytest
 
+from helpers import netns_available
+
 HARNESS = Path(__file__).with_name("harness.py")
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _netns_available() -> bool:
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return False
-    probe = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"], capture_output=True)
-    return probe.returncode == 0
-
-
-NETNS = _netns_available()
+NETNS = netns_available()
 VCAN = os.environ.get("PATHTRACKD_VCAN", "")
 
 BUSES = [pytest.param("udp_multicast", marks=pytest.mark.skipif(not NETNS, reason="no network namespaces (unshare -n)")),
