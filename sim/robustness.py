@@ -148,7 +148,7 @@ def run_case(case: Case) -> dict:
            "steering_rate_rms": m["steering_rate_rms"], "steering_cmd_rate_rms": m["steering_cmd_rate_rms"],
            "oscillation": bool(m["oscillation"]), "mass_error_pct": m["mass_error_pct"],
            "mass_converged_s": m["mass_converged_s"], "solver_fallbacks": m["solver_fallbacks"],
-           "monitor": m["monitor"], "actuator": list(case.actuator),
+           "monitor": m["monitor"], "monitor_at_s": m["monitor_at_s"], "actuator": list(case.actuator),
            "delay_dead_time_s": m["delay_dead_time_s"], "delay_plant_dead_time_s": m["delay_plant_dead_time_s"],
            "delay_confident": m["delay_confident"]}
     if case.kind == "drift":
@@ -269,7 +269,8 @@ def summarize(rows: list[dict]) -> dict:
                     "dlc_warm_m": _worst(mine, "max_lateral_error_m", kind="dlc", warm=True, controller=c),
                     "straight_m": _worst(mine, "max_lateral_error_m", kind="straight", controller=c),
                     "straight_oscillations": sum(r["oscillation"] for r in mine
-                                                 if r["kind"] == "straight" and r["controller"] == c)}
+                                                 if r["kind"] == "straight" and r["controller"] == c),
+                    "monitor_findings": sum(1 for r in mine if r["controller"] == c and r["monitor"])}
                 for c in sorted({r["controller"] for r in mine if r["kind"] != "understeer"})}
             drive = [r for r in mine if r["kind"] == "understeer"]
             if drive:
@@ -282,10 +283,27 @@ def summarize(rows: list[dict]) -> dict:
         errs = [v["delay_error_ms"] for v in act.values() if "delay_error_ms" in v]
         if errs:
             est["actuator_delay_error_ms"] = max(errs)
+    out["monitor_runs"] = monitor_runs(rows)
     if any(r["controller"] == "stanley" for r in rows):
         out["baseline_losses"] = baseline_losses(rows)
     out["met"] = _targets_met(out)
     return out
+
+
+def _case_name(r: dict) -> str:
+    """A row's case in words: kind, plant, load, seed, speed, warm, actuator."""
+    a = _actuator(r)
+    return (f"{r['kind']} front {r['front']:g} rear {r['rear']:g} +{r['load_kg']:.0f} kg seed {r['seed']}"
+            + (f" {r['speed_mps']:g} m/s" if r["speed_mps"] else "") + (" warm" if r["warm"] else "")
+            + (f" dead time x{a[0]:g} lag x{a[1]:g}" if a != NOMINAL_ACTUATOR else ""))
+
+
+def monitor_runs(rows: list[dict]) -> list[str]:
+    """Every run of every row (the tyre box and the actuator's plants alike) in which the
+    runtime monitor reported a finding: controller, case, the first finding and when."""
+    return [f"{r['controller']} {_case_name(r)}: {r['monitor']}"
+            + (f" at {r['monitor_at_s']:.2f} s" if r.get("monitor_at_s") is not None else "")
+            for r in rows if r.get("monitor")]
 
 
 def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: str = "stanley") -> list[str]:
@@ -300,12 +318,8 @@ def baseline_losses(rows: list[dict], controller: str = "mffrls-mpc", baseline: 
         if b is None or r["kind"] not in ("straight", "dlc", "roundabout"):
             continue
         if r["max_lateral_error_m"] >= b["max_lateral_error_m"] or r["rms_lateral_error_m"] >= b["rms_lateral_error_m"]:
-            k = key(r)
-            out.append(f"{k[0]} front {k[1]:g} rear {k[2]:g} +{k[3]:.0f} kg seed {k[4]}"
-                       + (f" {k[5]:g} m/s" if k[5] else "") + (" warm" if k[6] else "")
-                       + (f" dead time x{k[7][0]:g} lag x{k[7][1]:g}" if k[7] != NOMINAL_ACTUATOR else "")
-                       + f": {r['max_lateral_error_m']:.3f}/{r['rms_lateral_error_m']:.3f} vs "
-                         f"{b['max_lateral_error_m']:.3f}/{b['rms_lateral_error_m']:.3f} m")
+            out.append(f"{_case_name(r)}: {r['max_lateral_error_m']:.3f}/{r['rms_lateral_error_m']:.3f} vs "
+                       f"{b['max_lateral_error_m']:.3f}/{b['rms_lateral_error_m']:.3f} m")
     return out
 
 
@@ -392,10 +406,15 @@ def markdown_table(summary: dict) -> str:
                   "|---|" + "---|" * (len(cs_a) + 1)]
         for name, v in act.items():
             cells = [(f"{_fmt(v[c]['dlc_cold_m'])} / {_fmt(v[c]['dlc_warm_m'])} / {_fmt(v[c]['straight_m'])}"
-                      + (f" ({v[c]['straight_oscillations']} osc.)" if v[c]["straight_oscillations"] else ""))
+                      + (f" ({v[c]['straight_oscillations']} osc.)" if v[c]["straight_oscillations"] else "")
+                      + (f" ({v[c]['monitor_findings']} monitor)" if v[c].get("monitor_findings") else ""))
                      if c in v else "-" for c in cs_a]
             d = _fmt(v.get("delay_error_ms"), 1) + ("" if v.get("delay_confident", True) else " (not confident)")
             lines.append(f"| {name} | " + " | ".join(cells) + f" | {d} |")
+    flagged = summary.get("monitor_runs")
+    if flagged is not None:
+        lines += ["", f"Runs with a runtime monitor finding, every row (the tyre box and the actuator's plants): "
+                      f"{len(flagged)}" + (": " + "; ".join(flagged) if flagged else "")]
     losses = summary.get("baseline_losses")
     if losses is not None:
         lines += ["", f"MFFRLS+MPC against the geometric baseline (Stanley): better on max and rms lateral error in "

@@ -121,3 +121,23 @@ def test_baseline_losses_names_each_case_the_mpc_does_not_win():
     s = rb.summarize(rows)
     assert s["met"]["mffrls-mpc_beats_stanley"] is False
     assert "every case but 1" in rb.markdown_table(s)
+
+
+def test_a_monitor_finding_on_an_actuator_plant_is_counted_and_named():
+    """Hand-made rows: no finding over the tyre box, one on the straight with the actuator's
+    lag x2. The tyre box's count stays 0, the actuator plant's count is 1, and the run is
+    named in the summary and the table (before, the actuator rows' findings went uncounted)."""
+    def row(kind, actuator, monitor="", at=None, speed=None):
+        return {"kind": kind, "controller": "mffrls-mpc", "front": 1.0, "rear": 1.0, "load_kg": 1000.0, "seed": 0,
+                "speed_mps": speed, "warm": False, "max_lateral_error_m": 0.03, "rms_lateral_error_m": 0.01,
+                "steering_rate_rms": 0.5, "steering_cmd_rate_rms": 1.0, "oscillation": False,
+                "solver_fallbacks": 0, "monitor": monitor, "monitor_at_s": at, "actuator": list(actuator)}
+    rows = [row("dlc", rb.NOMINAL_ACTUATOR), row("straight", rb.NOMINAL_ACTUATOR, speed=29.0),
+            row("straight", (1.0, 2.0), "oscillation", 12.34, speed=29.0), row("dlc", (1.0, 2.0))]
+    s = rb.summarize(rows)
+    assert s["controllers"]["mffrls-mpc"]["monitor_findings"] == 0
+    assert s["actuator"]["dead x1 lag x2"]["mffrls-mpc"]["monitor_findings"] == 1
+    assert s["monitor_runs"] == ["mffrls-mpc straight front 1 rear 1 +1000 kg seed 0 29 m/s dead time x1 lag x2: "
+                                 "oscillation at 12.34 s"]
+    table = rb.markdown_table(s)
+    assert "(1 monitor)" in table and "actuator's plants): 1: mffrls-mpc straight" in table
