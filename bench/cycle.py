@@ -537,6 +537,37 @@ def recording_cost(cycles: int) -> dict:
     return out
 
 
+def codec_cost(samples: int = 2000) -> dict:
+    """Per frame, µs p50 / p99: cantools' decode and encode of each of our frames against the
+    codec compiled once from the same DBC (``drivers.can_codec.CompiledLayout``, the one the
+    daemon uses), on the same bytes and values (issue 23, item 1)."""
+    from pathtrackd.drivers.can_codec import INPUT_FRAMES, OUTPUT_FRAMES, compile_layout, load_dbc
+    db = load_dbc()
+    rng = np.random.default_rng(0)
+    out = {}
+    for name in INPUT_FRAMES + OUTPUT_FRAMES:
+        m = db.get_message_by_name(name)
+        layout = compile_layout(m)
+        frames = [bytes(rng.integers(0, 256, m.length, dtype=np.uint8)) for _ in range(64)]
+        values = [m.decode(d, decode_choices=False, scaling=True) for d in frames]
+        values = [v for v in values if all(s.minimum is None or s.minimum <= v[s.name] <= s.maximum
+                                           for s in m.signals)] or [m.decode(bytes(m.length), decode_choices=False)]
+        row = {}
+        for label, fn, items in (("decode_cantools", lambda d: m.decode(d, decode_choices=False, scaling=True), frames),
+                                 ("decode_compiled", layout.decode, frames),
+                                 ("encode_cantools", lambda v: m.encode(v, scaling=True, strict=True), values),
+                                 ("encode_compiled", layout.encode, values)):
+            t = np.empty(samples)
+            for i in range(samples):
+                item = items[i % len(items)]
+                t0 = time.perf_counter()
+                fn(item)
+                t[i] = time.perf_counter() - t0
+            row[label] = pct(t)
+        out[name] = row
+    return out
+
+
 def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = True) -> dict:
     bench = CycleBench()
     try:
@@ -556,6 +587,7 @@ def run_bench(cycles: int = 2500, with_sim: bool = True, with_scaling: bool = Tr
             "cycles": cycles,
             "solvers": compare_solvers(bench.qps, tracker_params(bench.cfg).mpc),
         }
+        out["codec"] = codec_cost()
         out["recording"] = recording_cost(min(cycles, 1000))
         if with_scaling:
             out["horizon_scaling"] = horizon_scaling(bench)
@@ -586,6 +618,13 @@ def format_report(r: dict) -> str:
         lines.append(f"{name:<22s}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{diff:>12s}"
                      f"{s['p50_us'] / base['p50_us']:>9.2f}x{s['p99_us'] / base['p99_us']:>9.2f}x"
                      + (f"  ({s['failures']} failed)" if s["failures"] else ""))
+    if r.get("codec"):
+        lines += ["", f"{'frame (per frame)':<22s}{'decode us p50/p99':>22s}{'compiled':>16s}"
+                      f"{'encode us p50/p99':>22s}{'compiled':>16s}"]
+        for name, c in r["codec"].items():
+            cell = lambda k: f"{c[k]['p50_us']:.1f} / {c[k]['p99_us']:.1f}"
+            lines.append(f"{name:<22s}{cell('decode_cantools'):>22s}{cell('decode_compiled'):>16s}"
+                         f"{cell('encode_cantools'):>22s}{cell('encode_compiled'):>16s}")
     if r.get("recording"):
         w, wo, ws = r["recording"]["with"], r["recording"]["without"], r["recording"]["with_spin"]
         lines += ["", f"recording (MCAP, the loop's own calls, at 100 Hz): record stage (after the send), spin-paced "

@@ -22,6 +22,7 @@ from collections import Counter
 from pathlib import Path
 
 import cantools
+from cantools.database.errors import EncodeError
 
 FRAME_LENGTH = 8
 # why a received frame was dropped; "format" = not an 11-bit classic data frame (29-bit,
@@ -107,11 +108,85 @@ def profile2_crc(payload: bytes, data_id: int) -> int:
     return table[crc ^ data_id] ^ 0xFF
 
 
+class CompiledLayout:
+    """A message's signals compiled once from the DBC into shifts and masks on one integer,
+    so a frame costs one ``int.from_bytes`` and a loop over its signals instead of cantools'
+    general codec (bitstruct both ways, multiplexing, choices). The arithmetic is cantools':
+    decode ``raw * scale + offset`` (its LinearConversion), encode its own
+    ``conversion.numeric_scaled_to_raw`` and the range check of ``assert_signals_encodable``;
+    ``tests/test_can_codec.py`` checks both against cantools on every frame of the DBC.
+    Only plain little-endian integer signals compile (``compile_layout`` gives None for
+    anything else, and that message keeps cantools' codec)."""
+
+    __slots__ = ("name", "length", "names", "signals")
+
+    def __init__(self, message):
+        self.name = message.name
+        self.length = message.length
+        self.names = frozenset(s.name for s in message.signals)
+        # (name, shift, mask, sign bit or 0, 2^length, scale, offset, conversion, minimum, maximum, tolerance)
+        self.signals = tuple((s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.is_signed else 0,
+                              1 << s.length, s.conversion.scale, s.conversion.offset, s.conversion,
+                              s.minimum, s.maximum, abs(s.conversion.scale) * 1e-6)
+                             for s in message.signals)
+
+    def decode(self, data: bytes) -> dict:
+        """Physical values of 8 (``length``) bytes: what cantools' ``decode(data,
+        decode_choices=False, scaling=True)`` gives, to the bit and the type."""
+        raw = int.from_bytes(data, "little")
+        out = {}
+        for name, shift, mask, sign, full, scale, offset, _, _, _, _ in self.signals:
+            v = (raw >> shift) & mask
+            if v & sign:
+                v -= full
+            out[name] = v * scale + offset
+        return out
+
+    def encode(self, values: dict) -> bytes:
+        """The frame's bytes of physical ``values`` (exactly the message's signals, each within
+        its DBC range): what cantools' ``encode(values, scaling=True, strict=True)`` gives;
+        raises cantools' EncodeError where it does."""
+        if values.keys() != self.names:
+            missing, extra = sorted(self.names - values.keys()), sorted(values.keys() - self.names)
+            raise EncodeError(f"{self.name}: signals missing {missing}, not in the message {extra}")
+        raw = 0
+        for name, shift, mask, sign, full, _, _, conversion, lo, hi, tol in self.signals:
+            value = values[name]
+            if not isinstance(value, (int, float)):
+                raise EncodeError(f"{self.name}.{name}: {type(value).__name__} is not a number")
+            r = conversion.numeric_scaled_to_raw(value)
+            if conversion.choices and r in conversion.choices:
+                pass                              # cantools: a value of the value table skips the range check
+            elif lo is not None and value < lo - tol:
+                raise EncodeError(f"Expected signal \"{name}\" value greater than or equal to {lo} in message "
+                                  f"\"{self.name}\", but got {value}.")
+            elif hi is not None and value > hi + tol:
+                raise EncodeError(f"Expected signal \"{name}\" value smaller than or equal to {hi} in message "
+                                  f"\"{self.name}\", but got {value}.")
+            if not (-sign if sign else 0) <= r <= (sign - 1 if sign else mask):
+                raise EncodeError(f"{self.name}.{name}: raw {r} does not fit {full.bit_length() - 1} bits")
+            raw |= (r & mask) << shift
+        return raw.to_bytes(self.length, "little")
+
+
+def compile_layout(message) -> CompiledLayout | None:
+    """The message's CompiledLayout, or None when a signal is not a plain little-endian
+    integer one (big-endian, float, multiplexed): such a message keeps cantools' codec."""
+    for s in message.signals:
+        if (s.byte_order != "little_endian" or s.conversion.is_float or s.is_multiplexer or s.multiplexer_ids
+                or s.start + s.length > 8 * message.length):
+            return None
+    if message.is_container or message.is_multiplexed():
+        return None
+    return CompiledLayout(message)
+
+
 class _Frame:
-    __slots__ = ("message", "data_id", "name", "frame_id", "ranges", "counter")
+    __slots__ = ("message", "layout", "data_id", "name", "frame_id", "ranges", "counter")
 
     def __init__(self, message):
         self.message = message
+        self.layout = compile_layout(message)
         self.name = message.name
         self.frame_id = message.frame_id
         self.data_id = int(message.dbc.attributes["E2EDataID"].value)
@@ -191,7 +266,10 @@ class E2ECodec:
                 raise FrameRejected("counter", f"{f.name} jumped {last} -> {counter}")
             self.lost += delta - 1
         try:
-            values = f.message.decode(data, decode_choices=False, scaling=True)
+            if f.layout is not None:
+                values = f.layout.decode(data)
+            else:
+                values = f.message.decode(data, decode_choices=False, scaling=True)
         except Exception as err:  # cantools raises several types on malformed data
             raise FrameRejected("decode", f"{f.name}: {err}") from None
         for name, (lo, hi) in f.ranges.items():
@@ -211,7 +289,10 @@ class E2ECodec:
         values = dict(signals)
         values["CRC"] = 0
         values["AliveCounter"] = f.counter
-        data = bytearray(f.message.encode(values, scaling=True, strict=strict))
+        if strict and f.layout is not None:
+            data = bytearray(f.layout.encode(values))
+        else:                                     # fault injection: cantools lets the value through
+            data = bytearray(f.message.encode(values, scaling=True, strict=strict))
         data[0] = profile2_crc(data, f.data_id)
         f.counter = (f.counter + 1) % 16
         return f.frame_id, bytes(data)

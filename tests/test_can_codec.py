@@ -174,3 +174,100 @@ def test_a_bad_dbc_is_one_line_and_exit_2(tmp_path, edit, reason):
     cfg.write_text(f'[can]\ninterface = "virtual"\nchannel = "bad-dbc"\ndbc_file = "{bad}"\n'
                    '[daemon]\nrt_priority = 0\nlock_memory = false\n')
     assert main(["run", "--config", str(cfg)]) == 2
+
+
+# --- the codec compiled from the DBC, against cantools' own ------------------------------
+
+import os  # noqa: E402
+import random  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cantools  # noqa: E402
+from cantools.database.errors import EncodeError  # noqa: E402
+
+from pathtrackd.drivers.can_codec import compile_layout  # noqa: E402
+
+_DATA = Path(os.environ.get("PATHTRACKD_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+_OTHER_DBCS = [_DATA / "dbc" / n for n in ("j1939_subset_pathtrack.dbc", "canmod-gps.dbc",
+                                            "toyota_new_mc_pt_generated.dbc")]
+
+
+def _databases():
+    yield "pathtrackd.dbc", DB
+    for p in _OTHER_DBCS:                       # others' DBCs (the recordings'), where they are here
+        if p.exists():
+            yield p.name, cantools.database.load_file(str(p), strict=False)
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(a[k] == b[k] and type(a[k]) is type(b[k]) for k in a)
+
+
+def test_the_compiled_codec_decodes_every_frame_as_cantools_does_to_the_bit_and_type():
+    """Random payloads (and all-zero, all-one) of every message that compiles, in our DBC and
+    in the recordings' DBCs where present: the same values and types as cantools' decode.
+    A big-endian message (the Toyota DBC's) does not compile and keeps cantools' codec."""
+    rng = random.Random(20261225)
+    compiled = 0
+    for dbc_name, db in _databases():
+        for m in db.messages:
+            layout = compile_layout(m)
+            be = any(s.byte_order == "big_endian" for s in m.signals)
+            assert (layout is None) == (be or any(s.conversion.is_float for s in m.signals) or m.is_multiplexed()), m.name
+            if layout is None:
+                continue
+            compiled += 1
+            payloads = [bytes(m.length), b"\xff" * m.length] + [rng.randbytes(m.length) for _ in range(500)]
+            for data in payloads:
+                ref = m.decode(data, decode_choices=False, scaling=True)
+                assert _same(layout.decode(data), ref), (dbc_name, m.name, data.hex())
+    assert compiled >= 7                         # at least our own seven frames
+
+
+def test_the_compiled_codec_encodes_as_cantools_does_and_refuses_what_it_refuses():
+    """Values in range (decoded raw values, and uniform floats between the DBC limits, which
+    round): the same bytes; a value beyond a limit, a missing signal and an extra one: cantools'
+    EncodeError from both."""
+    rng = random.Random(7)
+    for dbc_name, db in _databases():
+        for m in db.messages:
+            layout = compile_layout(m)
+            if layout is None:
+                continue
+            for i in range(300):
+                if i % 2:
+                    values = m.decode(rng.randbytes(m.length), decode_choices=False, scaling=True)
+                else:
+                    values = {s.name: rng.uniform(s.minimum, s.maximum) if s.minimum is not None and s.maximum is not None
+                              else m.decode(rng.randbytes(m.length), decode_choices=False)[s.name] for s in m.signals}
+                try:
+                    ref = m.encode(values, scaling=True, strict=True)
+                except EncodeError:                 # a raw value beyond a DBC limit narrower than its bits
+                    with pytest.raises(EncodeError):
+                        layout.encode(values)
+                    continue
+                assert layout.encode(values) == ref, (dbc_name, m.name, values)
+            limited = [s for s in m.signals if s.maximum is not None and s.scale > 0]
+            if not limited:
+                continue
+            s = limited[0]
+            good = m.decode(bytes(m.length), decode_choices=False, scaling=True)
+            for bad in ({**good, s.name: s.maximum + 10 * abs(s.scale)},
+                        {k: v for k, v in good.items() if k != s.name},
+                        {**good, "NotASignal": 1}):
+                with pytest.raises(EncodeError):
+                    m.encode(bad, scaling=True, strict=True)
+                with pytest.raises(EncodeError):
+                    layout.encode(bad)
+
+
+def test_the_e2e_codec_uses_the_compiled_layout_for_our_frames():
+    """Our seven frames compile, and a frame sent and received through E2ECodec carries the
+    values cantools encodes and decodes (the compiled path is the one taken)."""
+    tx, rx = pair(synced=True)
+    assert all(f.layout is not None for f in list(tx._tx.values()) + list(rx._rx.values()))
+    fid, data = tx.encode("CHASSIS_MOTION", MOTION)
+    m = DB.get_message_by_name("CHASSIS_MOTION")
+    assert data[2:] == m.encode({**MOTION, "CRC": 0, "AliveCounter": 0}, scaling=True, strict=True)[2:]
+    name, values = rx.decode(fid, data)
+    assert name == "CHASSIS_MOTION" and _same(values, m.decode(data, decode_choices=False, scaling=True))
