@@ -113,6 +113,13 @@ class MpcConfig(_Section):
         0.05, ge=0, le=0.5, description="the prediction's step (s; 0 = the control period): the horizon covers "
                                        "prediction_horizon times it, the wheel angle ramping over each step; "
                                        "the weights stay per control period")
+    model_rebuild_tolerance: float = Field(
+        0.005, ge=0, le=0.05, description="relative change of any entry of the continuous error model (A, B, E: "
+                                          "1/V, 1/m, the stiffness) since the last build beyond which the model, "
+                                          "the prediction matrices and the Hessian are rebuilt; below it only the "
+                                          "free response, the reference and the gradient are (0 = every cycle). "
+                                          "At 0.005 a cycle's increment moves by at most 7e-5 rad of front wheel "
+                                          "and 1 cycle in 4 rebuilds in sim all")
     q_lateral_error: float = Field(40.0, ge=0, le=1e6, description="weight on e_d (1/m^2); the paper's 3 was "
                                                                     "chosen on the nominal plant only")
     q_lateral_error_rate: float = Field(0.0, ge=0, le=1e6, description="weight on de_d ((s/m)^2)")

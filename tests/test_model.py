@@ -122,3 +122,45 @@ def test_steady_state_lever_is_l_plus_kus_v2_floored_at_a_tenth_of_l():
     assert over.understeer_gradient(3000.0) < 0
     assert over.steady_state_lever_m(3000.0, 60.0) == pytest.approx(0.3)
     assert over.steady_state_lever_m(3000.0, 0.0) == pytest.approx(3.0 + over.understeer_gradient(3000.0) * 0.01)
+
+
+def test_follow_rebuilds_only_beyond_the_tolerance_and_always_at_zero():
+    """Within 0.5 % of the built entries (1/(m V): 0.2 % each) the matrices stay (the version too), while
+    this cycle's speed and mass are taken; beyond it, or with a tolerance of 0, a build. The
+    entry e1 = a13 - V, which nears 0 where its terms cancel, does not force a build by
+    itself: the speed where it crosses 0 follows like any other."""
+    p = PARAMS
+    m = ErrorModel(p, 0.01, 0.05)
+    assert m.follow(4000.0, 14.0, None, 0.005) and m.built_speed_mps == 14.0
+    v0, ak0 = m.version, m.pak.copy()
+    assert not m.follow(4000.0 * 1.002, 14.0 * 1.002, None, 0.005)
+    assert m.version == v0 and m.built_speed_mps == 14.0 and m.speed_mps == pytest.approx(14.028)
+    assert m.mass_kg == pytest.approx(4008.0) and np.array_equal(m.pak, ak0)
+    assert m.follow(4000.0, 14.0 * 1.006, None, 0.005) and m.version != v0        # speed beyond
+    v1 = m.version
+    assert m.follow(4000.0 * 1.006, 14.0 * 1.006, None, 0.005) and m.version != v1  # mass beyond
+    v2 = m.version
+    assert m.follow(4000.0 * 1.006, 14.0 * 1.006, None, 0.0) and m.version != v2    # 0: every cycle
+    # where e1 = -(l_f C_f - l_r C_r) / (m V) - V crosses 0
+    moment = p.lf_m * p.caf_npr - p.lr_m * p.car_npr
+    if moment < 0:
+        v_cross = (-moment / 4000.0) ** 0.5
+        m.follow(4000.0, v_cross * 0.999, None, 0.005)
+        assert not m.follow(4000.0, v_cross * 1.001, None, 0.005)
+    # another model's build has another number: the MPC never takes one for the other
+    other = ErrorModel(p, 0.01, 0.05).build(4000.0, 14.0)
+    assert other.version != m.version
+
+
+def test_the_steady_cornering_reference_is_this_cycles_not_the_builds():
+    """On a cached model the reference follows this cycle's speed (what the build at that
+    speed gives), while the matrices stay the build's."""
+    p = PARAMS
+    kappa = np.array([0.0, 0.01, 0.02])
+    cached = ErrorModel(p, 0.01, 0.05)
+    cached.follow(4000.0, 14.0, None, 0.01)
+    assert not cached.follow(4000.0, 14.05, None, 0.01)
+    fresh = ErrorModel(p, 0.01, 0.05).build(4000.0, 14.05)
+    for a, b in zip(cached.steady_state_cornering(kappa), fresh.steady_state_cornering(kappa)):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(cached.a, ErrorModel(p, 0.01, 0.05).build(4000.0, 14.0).a)

@@ -303,3 +303,71 @@ def test_the_plan_is_followed_increment_by_increment_and_ends_at_the_control_hor
     assert sum(steps) == pytest.approx(plan.sum(), rel=1e-12)
     ctrl.reset()                                                # a failed solve drops the plan
     assert ctrl.planned_increment(1).du == 0.0
+
+
+# --- the model cache (mpc.model_rebuild_tolerance) --------------------------------------
+
+def _cached_and_fresh(v_built, v_now, tol, mass=4030.0):
+    """An MPC whose model was built at ``v_built`` and follows to ``v_now`` within ``tol``, and
+    a fresh MPC and model built at ``v_now``; the shipped prediction step and weights."""
+    cfg = core("mpc")
+    cached_model = ErrorModel(PARAMS, 0.01, cfg.prediction_step_s)
+    cached_model.follow(mass, v_built, None, tol)
+    assert not cached_model.follow(mass, v_now, None, tol)
+    fresh_model = ErrorModel(PARAMS, 0.01, cfg.prediction_step_s).build(mass, v_now)
+    return MpcController(cfg), cached_model, MpcController(cfg), fresh_model, cfg
+
+
+def test_on_a_cached_model_the_qp_is_the_builds_matrices_with_this_cycles_free_response():
+    """The Hessian is the one of a fresh model at the built speed (to rounding), while the
+    free response is this cycle's: A^(j+1) xi0 + the path yaw rate at this cycle's speed,
+    each checked against a rollout of the built model written out here."""
+    ctrl, model, _, _, cfg = _cached_and_fresh(14.0, 14.03, 0.005)
+    xi0 = np.array([0.05, -0.02, 0.01, 0.003, 0.004])
+    kappa = np.linspace(0.0, 0.02, cfg.prediction_horizon + 1)
+    ctrl.build_qp(xi0, model, kappa, WIDE)
+    ref_ctrl = MpcController(cfg)
+    ref_ctrl.build_qp(xi0, ErrorModel(PARAMS, 0.01, cfg.prediction_step_s).build(4030.0, 14.0), kappa, WIDE)
+    np.testing.assert_allclose(ctrl.hessian, ref_ctrl.hessian, rtol=1e-12, atol=1e-12)
+    x = xi0.copy()
+    for j in range(cfg.prediction_horizon):                  # the built matrices, driven at 14.03 m/s
+        x = model.pak @ x + model.pck * 14.03 * kappa[j]
+        np.testing.assert_allclose(ctrl.prediction.free[NXI * j:NXI * (j + 1)], x, rtol=1e-10, atol=1e-13)
+    # and a second cycle on the same cached model with another state: the free response moves
+    xi1 = xi0 * -0.5
+    ctrl.build_qp(xi1, model, kappa, WIDE)
+    np.testing.assert_allclose(ctrl.hessian, ref_ctrl.hessian, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ctrl.prediction.free[:NXI], model.pak @ xi1 + model.pck * 14.03 * kappa[0],
+                               rtol=1e-10, atol=1e-13)
+
+
+def test_two_models_never_share_a_cached_qp():
+    """The MPC keys its matrices on the model's build number: given another model with the
+    same count of builds, it rebuilds (a stale Theta would give another Hessian)."""
+    cfg = core("mpc")
+    a = ErrorModel(PARAMS, 0.01, cfg.prediction_step_s).build(3030.0, 8.0)
+    b = ErrorModel(PARAMS, 0.01, cfg.prediction_step_s).build(4430.0, 25.0)
+    xi0 = np.zeros(NXI)
+    kappa = np.zeros(cfg.prediction_horizon + 1)
+    ctrl, alone = MpcController(cfg), MpcController(cfg)
+    ctrl.build_qp(xi0, a, kappa, WIDE)
+    ctrl.build_qp(xi0, b, kappa, WIDE)
+    alone.build_qp(xi0, b, kappa, WIDE)
+    np.testing.assert_array_equal(ctrl.hessian, alone.hessian)
+
+
+@pytest.mark.parametrize("tol", [0.002, 0.005, 0.01])
+def test_the_cached_models_command_is_within_its_measured_bound(tol):
+    """Against a model rebuilt at this cycle's speed: over random states (e_d 5 cm, e_phi
+    10 mrad, the wheel 20 mrad std), a speed 0.9 x tol off the build's moves the first
+    increment by at most 1.5e-2 x tol rad of front wheel (measured 1.4e-2 x tol: 6.8e-5 rad
+    at the shipped 0.5 %, within the issue's 1e-4 rad; 1.2e-3 rad at the steering wheel)."""
+    rng = np.random.default_rng(5)
+    worst = 0.0
+    for _ in range(60):
+        ctrl, model, ref, fresh, cfg = _cached_and_fresh(13.9, 13.9 * (1 - 0.9 * tol), tol)
+        xi0 = rng.normal(0.0, [0.05, 0.05, 0.01, 0.01, 0.02])
+        kappa = np.full(cfg.prediction_horizon + 1, 0.01)
+        bounds = Bounds(-0.5, 0.5, 0.0085)
+        worst = max(worst, abs(ctrl.solve(xi0, model, kappa, bounds).du - ref.solve(xi0, fresh, kappa, bounds).du))
+    assert 0.0 < worst <= 1.5e-2 * tol

@@ -7,6 +7,7 @@ Cornering stiffness per axle Caf = 2 C_f, Car = 2 C_r (C_f, C_r per tyre, paper 
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -234,6 +235,9 @@ def power_sequence(a: np.ndarray, m: np.ndarray, n: int) -> np.ndarray:
     return x.reshape(rows, cols, n, order="F").transpose(2, 0, 1)
 
 
+_BUILDS = itertools.count(1)      # ErrorModel.version: a build's number over every instance (the MPC keys on it)
+
+
 def _floats(values) -> list:
     """A sequence (list, tuple or 1-D array) as Python floats."""
     return values.tolist() if isinstance(values, np.ndarray) else [float(v) for v in values]
@@ -251,6 +255,10 @@ class ErrorModel:
     ``pak``, ``pbk``, ``pck`` one prediction step of ``prediction_step_s`` (the MPC's
     horizon), by :func:`ramp_incremental_model`; the same arrays as ``ak``.. when the
     prediction step is the control period.
+
+    :meth:`follow` rebuilds only when the model has moved: the matrices are those of the
+    last build (``built_mass_kg``, ``built_speed_mps``, ``version`` numbers the build),
+    while ``mass_kg``, ``speed_mps`` and the steady-cornering reference are this cycle's.
     """
 
     def __init__(self, params: LateralParams, period_s: float, prediction_step_s: float | None = None):
@@ -262,17 +270,48 @@ class ErrorModel:
         self.pak = self.pbk = self.pck = None
         self.mass_kg = float("nan")
         self.speed_mps = float("nan")
-        self._entries: tuple | None = None
+        self.built_mass_kg = float("nan")
+        self.built_speed_mps = float("nan")
+        self.version = 0                  # this build's number, unique over every ErrorModel (0: none yet)
+        self._entries: tuple | None = None          # this cycle's continuous entries
+        self._built_entries: tuple | None = None    # those the matrices were built from
         self._columns: tuple | None = None
         self.ad = self.bd = self.ed = None
         self.ak = self.bk = self.ck = None
 
     def build(self, mass_kg: float, speed_mps: float, params: LateralParams | None = None) -> "ErrorModel":
         """The model at this mass (kg) and speed (m/s), with ``params`` in place of the configured ones."""
-        self.mass_kg, self.speed_mps = float(mass_kg), float(speed_mps)
-        self.built_params = params or self.params
-        self._entries = _continuous_entries(self.built_params, self.mass_kg, self.speed_mps)
-        c0, c1, c2, c3, bd, ed = self._columns = _bilinear_columns(self._entries, self.period_s)
+        params = params or self.params
+        return self._build(params, float(mass_kg), float(speed_mps),
+                           _continuous_entries(params, float(mass_kg), float(speed_mps)))
+
+    def follow(self, mass_kg: float, speed_mps: float, params: LateralParams | None, tolerance: float) -> bool:
+        """This cycle's model: rebuilt (True) when any entry of the continuous (A, B, E) has
+        moved by more than ``tolerance`` (relative) from the last build's, or on the first
+        call, or with ``tolerance`` 0; else (False) the last build's matrices stay and only
+        this cycle's mass, speed and steady-cornering reference are taken. A relative change
+        of an entry is what a change of 1/V, 1/m or a stiffness makes, so one tolerance
+        bounds them all (e1 = a13 - V is judged by a13 and V) (``mpc.model_rebuild_tolerance``; its effect on the command is
+        measured in docs/performance.md)."""
+        params = params or self.params
+        mass, speed = float(mass_kg), float(speed_mps)
+        entries = _continuous_entries(params, mass, speed)
+        old = self._built_entries
+        # e1 = a13 - V can near 0 where its two terms cancel: checked as a13 and V instead
+        if (old is None or tolerance <= 0.0 or abs(speed - self.built_speed_mps) > tolerance * self.built_speed_mps
+                or any(abs(n - o) > tolerance * abs(o) for n, o in zip(entries[:8], old[:8]))):
+            self._build(params, mass, speed, entries)
+            return True
+        self.mass_kg, self.speed_mps, self._entries = mass, speed, entries
+        return False
+
+    def _build(self, params: LateralParams, mass: float, speed: float, entries: tuple) -> "ErrorModel":
+        self.mass_kg, self.speed_mps = mass, speed
+        self.built_mass_kg, self.built_speed_mps = mass, speed
+        self.built_params = params
+        self._entries = self._built_entries = entries
+        self.version = next(_BUILDS)
+        c0, c1, c2, c3, bd, ed = self._columns = _bilinear_columns(entries, self.period_s)
         # incremental model xi = [x; u(k-1)], input du:
         # xi(k+1) = [[A_d, B_d], [0, 1]] xi + [B_d; 1] du + [E_d; 0] psi_dot_des
         self.ak = np.array([[c0[i], c1[i], c2[i], c3[i], bd[i]] for i in range(NX)] + [[0.0, 0.0, 0.0, 0.0, 1.0]])
@@ -282,7 +321,7 @@ class ErrorModel:
         if self.prediction_step_s == self.period_s:
             self.pak, self.pbk, self.pck = self.ak, self.bk, self.ck
         else:
-            a11, a12, a13, a31, a32, a33, b1, b3, e1, e3 = self._entries
+            a11, a12, a13, a31, a32, a33, b1, b3, e1, e3 = entries
             a = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, a11, a12, a13], [0.0, 0.0, 0.0, 1.0], [0.0, a31, a32, a33]])
             self.pak, self.pbk, self.pck = ramp_incremental_model(a, np.array([0.0, b1, 0.0, b3]),
                                                                   np.array([0.0, e1, 0.0, e3]), self.prediction_step_s)
@@ -290,18 +329,20 @@ class ErrorModel:
 
     @property
     def a(self) -> np.ndarray:
-        return continuous_error_model(self.built_params, self.mass_kg, self.speed_mps)[0]
+        """The continuous A the matrices were built from (likewise ``b``, ``e``)."""
+        return continuous_error_model(self.built_params, self.built_mass_kg, self.built_speed_mps)[0]
 
     @property
     def b(self) -> np.ndarray:
-        return continuous_error_model(self.built_params, self.mass_kg, self.speed_mps)[1]
+        return continuous_error_model(self.built_params, self.built_mass_kg, self.built_speed_mps)[1]
 
     @property
     def e(self) -> np.ndarray:
-        return continuous_error_model(self.built_params, self.mass_kg, self.speed_mps)[2]
+        return continuous_error_model(self.built_params, self.built_mass_kg, self.built_speed_mps)[2]
 
     def steady_state_cornering(self, curvature_1pm: np.ndarray):
-        """:func:`steady_state_cornering` of this model at its speed."""
+        """:func:`steady_state_cornering` at this cycle's mass, speed and parameters (not the
+        last build's: the reference is cheap, the matrices are what a rebuild costs)."""
         _, a12, _, _, a32, _, b1, b3, e1, e3 = self._entries
         return _steady_state(a12, a32, b1, b3, e1, e3, self.speed_mps, curvature_1pm)
 

@@ -32,9 +32,11 @@ class Prediction:
     """Stacked prediction over the horizon for one :class:`ErrorModel` and initial state.
 
     Xi = free + Theta dU with Theta (NXI*N_p x N_c) the block Toeplitz matrix of A_k^(j-i) B_k
-    and free_j = A_k^(j+1) xi0 + sum_{i<=j} A_k^(j-i) C_k w_i. A_k^j [B_k, C_k, A_k xi0]
-    for all j comes from :func:`power_sequence` (doubling); Theta is one strided copy of
-    it, the disturbance term one product with the Toeplitz matrix of w.
+    and free_j = A_k^(j+1) xi0 + sum_{i<=j} A_k^(j-i) C_k w_i. A_k^j [B_k, C_k, A_k]
+    for all j comes from :func:`power_sequence` (doubling) once per model
+    (:meth:`build_matrices`); Theta is one strided copy of it; the free response
+    (:meth:`build_free`, every cycle) one product with xi0 and one with the Toeplitz
+    matrix of w.
 
     ``row_scale`` (NXI values, default ones) scales each state's rows of Theta:
     ``theta`` holds S Theta with S = diag(row_scale) repeated per step, without the rows
@@ -51,7 +53,8 @@ class Prediction:
         k = self.states.size
         self.pick = slice(None) if k == NXI else self.states      # indexes the kept states (a view if all)
         self.scale = scale[self.states]
-        self._seed = np.zeros((NXI, 3))
+        self._seed = np.zeros((NXI, 2 + NXI))
+        self._powers: np.ndarray | None = None
         # Theta[r, i] = z[k N_p + r - k i] for z = [zeros(k N_p), scaled A^j B stacked]: a
         # strided view of z, copied into theta in one pass (block Toeplitz, no index array)
         rows = k * horizon
@@ -71,20 +74,30 @@ class Prediction:
     def build(self, model: ErrorModel, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> None:
         """Theta and the free response (dU = 0) over the model's prediction steps (``pak``..);
         ``path_yaw_rate[j]`` drives step j -> j+1."""
+        self.build_matrices(model)
+        self.build_free(xi0, path_yaw_rate)
+
+    def build_matrices(self, model: ErrorModel) -> None:
+        """What depends on the model alone: Theta and A^j [C, A] for the free response."""
         seed = self._seed
         seed[:, 0] = model.pbk
         seed[:, 1] = model.pck
-        np.matmul(model.pak, xi0, out=seed[:, 2])
-        r = power_sequence(model.pak, seed, self.n_p)          # r[j] = A^j [B, C, A xi0]
+        seed[:, 2:] = model.pak
+        self._powers = r = power_sequence(model.pak, seed, self.n_p)      # r[j] = A^j [B, C, A]
         k = self.scale.size
         np.multiply(r[:, self.pick, 0], self.scale, out=self._impulse[k * self.n_p:].reshape(self.n_p, k))
         np.copyto(self.theta, self._theta_view)
-        # disturbance: free_j += sum_{i<=j} A^(j-i) C w_i = (W r_C)_j, W[j, l] = w_(j-l) (l <= j)
+
+    def build_free(self, xi0: np.ndarray, path_yaw_rate: np.ndarray) -> None:
+        """The free response of the last :meth:`build_matrices`' model from ``xi0``:
+        free_j = A^(j+1) xi0 + sum_{i<=j} A^(j-i) C w_i, the sum (W r_C)_j with the Toeplitz
+        W[j, l] = w_(j-l) (l <= j)."""
+        r = self._powers
         self._w_padded[self.n_p:] = path_yaw_rate
         np.copyto(self._w_matrix, self._w_view)
         free = self.free.reshape(self.n_p, NXI)
         np.matmul(self._w_matrix, r[:, :, 1], out=free)
-        free += r[:, :, 2]
+        free += r[:, :, 2:] @ xi0
 
 
 class MpcController:
@@ -116,6 +129,8 @@ class MpcController:
         self._start = 0                     # index into STAGES of the next cycle's first problem
         self._tol = cfg.eps_abs
         self._first_share = 1.0            # control period / prediction step: du(0)'s share applied this cycle
+        self._model_version = -1           # the ErrorModel.version Theta and the Hessian were built for
+        self._u_weight = 1.0               # sqrt of the wheel-angle weight's speed scale at that build
         self.last_du = np.zeros(nc)
         # last problem, kept for diagnostics and tests
         self.hessian = np.zeros((nc, nc), order="F")
@@ -150,18 +165,21 @@ class MpcController:
         m = self.prediction
         share = model.period_s / model.prediction_step_s
         self._first_share = share
-        w = curvature[:-1] if step_curvature is None else step_curvature
-        m.build(model, xi0, model.speed_mps * w)
+        w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
+        if model.version != self._model_version:         # rebuilt: Theta, the powers, the Hessian
+            m.build_matrices(model)
+            if self._u_row is not None:                   # q_wheel_angle scheduled with V^2
+                self._u_weight = wheel_angle_weight_scale(self.cfg, model.built_speed_mps) ** 0.5
+                w[self._u_row::self._kept, :] *= self._u_weight
+            np.matmul(w.T, w, out=self.hessian)           # 2 Theta' Q Theta
+            self._hessian_diagonal += self._two_r * r_scale(self.cfg, model.built_speed_mps) * share * share
+            self._model_version = model.version
+        yaw = curvature[:-1] if step_curvature is None else step_curvature
+        m.build_free(xi0, model.speed_mps * yaw)
         deviation = np.subtract(m.free, self.reference(model, curvature[1:]), out=self._deviation)
         dev = np.multiply(deviation.reshape(m.n_p, NXI)[:, m.pick], m.scale, out=self._dev)   # sqrt(2 q) dev
-        w = m.theta                                       # sqrt(2 Q) Theta (weighted states)
-        if self._u_row is not None:                       # q_wheel_angle scheduled with V^2
-            f = wheel_angle_weight_scale(self.cfg, model.speed_mps) ** 0.5
-            w[self._u_row::self._kept, :] *= f
-            dev[:, self._u_row] *= f
-        h = self.hessian
-        np.matmul(w.T, w, out=h)                          # 2 Theta' Q Theta
-        self._hessian_diagonal += self._two_r * r_scale(self.cfg, model.speed_mps) * share * share
+        if self._u_row is not None:
+            dev[:, self._u_row] *= self._u_weight
         np.matmul(w.T, dev.reshape(-1), out=self.gradient)            # 2 Theta' Q dev
         # Angle bounds on u(k-1) + cumsum(dU); where u(k-1) already lies outside them
         # (e.g. the rollover bound tightened), they relax to what the rate bound can

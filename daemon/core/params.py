@@ -65,6 +65,7 @@ class MpcParams:
     prediction_horizon: int
     control_horizon: int
     prediction_step_s: float
+    model_rebuild_tolerance: float
     q_lateral_error: float
     q_lateral_error_rate: float
     q_heading_error: float

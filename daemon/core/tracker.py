@@ -333,7 +333,8 @@ class PathTracker:
         mass = self.mass_used_kg
         speed = max(state.speed_mps, self.cfg.mpc.min_speed_mps)
         params = self.model_params(mass)
-        model = self.model.build(mass, speed, params)
+        model = self.model
+        model.follow(mass, speed, params, self.cfg.mpc.model_rebuild_tolerance)
         on_fallback = self.on_fallback_law
         model_based = self.model_based and not on_fallback
         d = self.delay_steps if model_based else 0
