@@ -130,6 +130,10 @@ class MpcConfig(_Section):
     q_wheel_angle_speed_mps: float = Field(
         14.0, ge=0, le=60, description="q_wheel_angle holds at this speed and scales with (V / it)^2 (0 = constant): "
                                        "free to leave the feedforward in a roundabout, damped on a motorway")
+    q_wheel_angle_min_speed_mps: float = Field(
+        14.0, ge=0, le=60, description="below this speed (m/s) the scheduled q_wheel_angle holds its value at it "
+                                       "(0 = it falls with V^2 to 0): at walking pace the INS's cm of noise "
+                                       "otherwise swing the wheel")
     r_wheel_angle_increment: float = Field(8.0, gt=0, le=1e6, description="R on du per step (1/rad^2)")
     r_schedule_speed_mps: float = Field(
         0.0, ge=0, le=60, description="above this speed R grows with (V / it)^2 (0 = R constant): the weights "

@@ -18,10 +18,11 @@ PARAMS = LateralParams.from_vehicle(CFG.vehicle)
 def test_gain_equals_scipy(speed):
     ctrl = LqrController(PARAMS, core("mpc"), 0.01)
     m = ErrorModel(PARAMS, 0.01).build(3030.0, speed)
-    # the weights at this speed, written out: q_wheel_angle x (V / V_q)^2 (R is not scheduled by default)
+    # the weights at this speed, written out: q_wheel_angle x (max(V, V_min) / V_q)^2 (R is not scheduled by default)
     assert core("mpc").r_schedule_speed_mps == 0.0
+    v = max(speed, core("mpc").q_wheel_angle_min_speed_mps)
     q = np.diag([core("mpc").q_lateral_error, 0.0, core("mpc").q_heading_error, 0.0,
-                 core("mpc").q_wheel_angle * (speed / core("mpc").q_wheel_angle_speed_mps) ** 2])
+                 core("mpc").q_wheel_angle * (v / core("mpc").q_wheel_angle_speed_mps) ** 2])
     r = np.array([[core("mpc").r_wheel_angle_increment]])
     x = solve_discrete_are(m.ak, m.bk[:, None], q, r)
     k_ref = np.linalg.solve(r + m.bk[None, :] @ x @ m.bk[:, None], m.bk[None, :] @ x @ m.ak)

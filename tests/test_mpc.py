@@ -45,7 +45,8 @@ def cost(ctrl, model, xi0, kappa, du):
     """The MPC objective evaluated directly by rollout (independent of the QP matrices)."""
     cfg = ctrl.cfg
     v = model.speed_mps                       # the speed schedules, written out (tested on their own below)
-    q_u = cfg.q_wheel_angle * ((v / cfg.q_wheel_angle_speed_mps) ** 2 if cfg.q_wheel_angle_speed_mps else 1.0)
+    v_q = max(v, cfg.q_wheel_angle_min_speed_mps)
+    q_u = cfg.q_wheel_angle * ((v_q / cfg.q_wheel_angle_speed_mps) ** 2 if cfg.q_wheel_angle_speed_mps else 1.0)
     r = cfg.r_wheel_angle_increment * (max(1.0, (v / cfg.r_schedule_speed_mps) ** 2) if cfg.r_schedule_speed_mps else 1.0)
     q = np.array([cfg.q_lateral_error, cfg.q_lateral_error_rate, cfg.q_heading_error,
                   cfg.q_heading_error_rate, q_u])
@@ -227,13 +228,14 @@ def test_prediction_row_scale_scales_each_states_rows():
     np.testing.assert_array_equal(scaled.free, plain.free)         # the free response is never scaled
 
 
-@pytest.mark.parametrize("speed", [5.0, 14.0, 29.0])
-def test_speed_schedules_equal_the_scaled_constant_weights(speed):
-    """q_wheel_angle scheduled with (V / V_q)^2 and R with max(1, (V / V_s)^2) give the QP of an
-    MPC configured with those weights as constants at that speed (built independently)."""
+@pytest.mark.parametrize("speed,floor", [(5.0, 0.0), (5.0, 10.0), (14.0, 0.0), (14.0, 10.0), (29.0, 10.0)])
+def test_speed_schedules_equal_the_scaled_constant_weights(speed, floor):
+    """q_wheel_angle scheduled with (max(V, V_min) / V_q)^2 and R with max(1, (V / V_s)^2) give the
+    QP of an MPC configured with those weights as constants at that speed (built independently)."""
     sched, model, cfg = make(speed=speed, q_wheel_angle=30.0, q_wheel_angle_speed_mps=14.0,
-                             r_schedule_speed_mps=20.0)
-    const, _, _ = make(speed=speed, q_wheel_angle=30.0 * (speed / 14.0) ** 2, q_wheel_angle_speed_mps=0.0,
+                             q_wheel_angle_min_speed_mps=floor, r_schedule_speed_mps=20.0)
+    written_out = 30.0 * (max(speed, floor) / 14.0) ** 2        # at 5 m/s with the floor: 30 (10 / 14)^2, not 30 (5 / 14)^2
+    const, _, _ = make(speed=speed, q_wheel_angle=written_out, q_wheel_angle_speed_mps=0.0,
                        r_wheel_angle_increment=8.0 * max(1.0, (speed / 20.0) ** 2))
     xi0 = np.array([0.3, -0.05, 0.04, 0.01, 0.02])
     kappa = np.linspace(0.0, 0.01, cfg.prediction_horizon + 1)
@@ -251,11 +253,13 @@ def test_speed_schedules_equal_the_scaled_constant_weights(speed):
 def test_daqp_behind_the_seam_gives_piqps_answers():
     """mpc.solver = "daqp": on 200 random problems, with the rate and angle bounds active in
     many, the staged MPC on DAQP returns PIQP's optimal sequence (two independent solvers,
-    an interior-point and an active-set one) and reaches the same stages."""
+    an interior-point and an active-set one) and reaches the same stages, but where an answer
+    touches a bound to within the solvers' tolerance (then one stage ends a cycle earlier than
+    the other, with the same sequence; at most 2 of 200)."""
     rng = np.random.default_rng(17)
     piqp_ctrl, model, cfg = make()
     daqp_ctrl = MpcController(core("mpc", solver="daqp", **CASE_WEIGHTS))
-    stages, worst, first = set(), 0.0, 0.0
+    stages, worst, first, borderline = set(), 0.0, 0.0, 0
     for _ in range(200):
         size = rng.choice([0.01, 1.0])                           # small errors: nothing binds
         xi0 = size * np.array([rng.normal(0, 0.8), rng.normal(0, 0.3), rng.normal(0, 0.1), rng.normal(0, 0.05),
@@ -264,11 +268,15 @@ def test_daqp_behind_the_seam_gives_piqps_answers():
         bounds = Bounds(-rng.uniform(0.02, 0.2), rng.uniform(0.02, 0.2), rng.uniform(0.0005, 0.005))
         a = piqp_ctrl.solve(xi0, model, kappa, bounds)
         b = daqp_ctrl.solve(xi0, model, kappa, bounds)
-        assert a.ok and b.ok and a.stage == b.stage
+        assert a.ok and b.ok
+        if a.stage != b.stage:
+            assert np.abs(piqp_ctrl.last_du - daqp_ctrl.last_du).max() < 1e-8, (a, b)
+            borderline += 1
         worst = max(worst, float(np.abs(piqp_ctrl.last_du - daqp_ctrl.last_du).max()))
         first = max(first, abs(a.du - b.du))
         stages.add(b.stage)
     assert stages == {"unconstrained", "rate_bounds", "full"}
+    assert borderline <= 2
     # both within their tolerances (PIQP eps 1e-7, DAQP's primal tolerance 1e-6) of the optimum
     assert worst < 1e-5 and first < 1e-5, (worst, first)
 

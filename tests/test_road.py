@@ -124,3 +124,26 @@ def test_mpc_beats_the_geometric_baseline_on_the_multibody_lane_change():
     assert mpc["max_lateral_error_m"] <= 0.06
     assert mpc["max_lateral_error_m"] < stanley["max_lateral_error_m"]
     assert mpc["rms_lateral_error_m"] < stanley["rms_lateral_error_m"]
+
+
+def _walking_pace_straight(plant_model, **mpc):
+    """5 m/s on a straight road, field sensors: (steering-wheel rate rms after the first 2 s in
+    rad/s, the largest true lateral error in m)."""
+    r = run(RunOptions("straight", speed_kmh=18.0, sensors="field", constant_speed=True, plant_model=plant_model,
+                       overrides={"mpc": mpc} if mpc else {}))
+    t, sw = r.traces["t"], r.traces["sw_meas"]
+    rate = np.diff(sw) / np.diff(t)
+    return float(np.sqrt(np.mean(rate[t[1:] > 2.0] ** 2))), r.metrics["max_lateral_error_m"]
+
+
+@pytest.mark.parametrize("plant_model", ["own", "mb"])
+def test_at_walking_pace_the_ins_noise_does_not_swing_the_wheel(plant_model):
+    """With the wheel-angle weight falling with V^2 all the way down, 2 cm of INS noise swung the
+    wheel at 1.1 rad/s rms at 5 m/s (0.35 at 29 m/s); held below 14 m/s it is 0.65, the tracking
+    the same (0.020-0.021 m)."""
+    rate, error = _walking_pace_straight(plant_model)
+    assert rate <= 0.8
+    assert error <= 0.025
+    if plant_model == "own":                      # the floor is what does it
+        unfloored, _ = _walking_pace_straight(plant_model, q_wheel_angle_min_speed_mps=0.0)
+        assert unfloored >= 1.0

@@ -72,6 +72,7 @@ class MpcParams:
     q_heading_error_rate: float
     q_wheel_angle: float
     q_wheel_angle_speed_mps: float
+    q_wheel_angle_min_speed_mps: float
     r_wheel_angle_increment: float
     r_schedule_speed_mps: float
     reference: Literal["zero", "steady_state"]
