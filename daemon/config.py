@@ -345,7 +345,8 @@ class ControlConfig(_Section):
 
 class LqrConfig(_Section):
     """The LQR baseline's own weights (control.controller = 'lqr'); its other weights and their
-    speed schedules are [mpc]'s. The LQR acts every 10 ms with no horizon: the MPC's weights of
+    speed schedules are [mpc]'s, but for mpc.q_wheel_angle_min_speed_mps (the LQR's wheel-angle
+    weight falls with V^2 all the way down, as it was tuned). The LQR acts every 10 ms with no horizon: the MPC's weights of
     the 2 s horizon (q_lateral_error 40, q_wheel_angle 10) made it diverge in the lane change
     (11 m) and chatter on the straight (2.9 rad/s), so it keeps the weights it was tuned with."""
 

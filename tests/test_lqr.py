@@ -47,3 +47,22 @@ def test_lqr_gain_scalar_hand_case():
     k = lqr_gain(np.array([[1.0]]), np.array([[1.0]]), np.eye(1), np.eye(1))
     phi = (1 + 5 ** 0.5) / 2
     assert k[0, 0] == pytest.approx(phi / (1 + phi), rel=1e-12)
+
+
+def test_the_lqr_keeps_its_weight_falling_with_v2_below_the_mpcs_floor():
+    """The tracker's LQR (control.controller = 'lqr') at 5 m/s: the gain of scipy's DARE with
+    q_wheel_angle x (V / V_q)^2, not held at the MPC's floor (which took its roundabout from
+    0.059 to 0.099 m); the MPC's own weight is floored (checked in test_mpc)."""
+    from pathtrackd.daemon.config import config_from_dict, tracker_params
+    from pathtrackd.daemon.core.tracker import PathTracker, lqr_weights
+    cfg = tracker_params(config_from_dict({"control": {"controller": "lqr"}}, environ={}))
+    assert cfg.mpc.q_wheel_angle_min_speed_mps > 5.0            # the MPC's floor lies above this speed
+    tracker = PathTracker(cfg)
+    w, speed, mass = lqr_weights(cfg), 5.0, cfg.control.nominal_mass_kg
+    m = ErrorModel(tracker.params, 0.01).build(mass, speed)
+    q = np.diag([w.q_lateral_error, w.q_lateral_error_rate, w.q_heading_error, w.q_heading_error_rate,
+                 w.q_wheel_angle * (speed / w.q_wheel_angle_speed_mps) ** 2])
+    r = np.array([[w.r_wheel_angle_increment]])
+    x = solve_discrete_are(m.ak, m.bk[:, None], q, r)
+    k_ref = np.linalg.solve(r + m.bk[None, :] @ x @ m.bk[:, None], m.bk[None, :] @ x @ m.ak)
+    np.testing.assert_allclose(tracker.controller.gain(mass, speed), k_ref, rtol=1e-8, atol=1e-12)

@@ -41,9 +41,11 @@ from .understeer import UndersteerEstimator
 
 
 def lqr_weights(cfg: TrackerParams) -> MpcParams:
-    """The LQR's weights: [mpc]'s with [lqr]'s own q_lateral_error, q_heading_error and q_wheel_angle."""
+    """The LQR's weights: [mpc]'s with [lqr]'s own q_lateral_error, q_heading_error and q_wheel_angle,
+    and its wheel-angle weight falling with V^2 all the way down, as it was tuned (the MPC's
+    floor, q_wheel_angle_min_speed_mps, took the LQR's roundabout from 0.059 to 0.099 m)."""
     return replace(cfg.mpc, q_lateral_error=cfg.lqr.q_lateral_error, q_heading_error=cfg.lqr.q_heading_error,
-                   q_wheel_angle=cfg.lqr.q_wheel_angle)
+                   q_wheel_angle=cfg.lqr.q_wheel_angle, q_wheel_angle_min_speed_mps=0.0)
 
 
 def controller_model_params(mpc: MpcParams, vehicle: LateralParams) -> LateralParams:
