@@ -172,12 +172,11 @@ class CompiledLayout:
 def compile_layout(message) -> CompiledLayout | None:
     """The message's CompiledLayout, or None when a signal is not a plain little-endian
     integer one (big-endian, float, multiplexed): such a message keeps cantools' codec."""
-    for s in message.signals:
-        if (s.byte_order != "little_endian" or s.conversion.is_float or s.is_multiplexer or s.multiplexer_ids
-                or s.start + s.length > 8 * message.length):
-            return None
     if message.is_container or message.is_multiplexed():
         return None
+    for s in message.signals:
+        if s.byte_order != "little_endian" or s.conversion.is_float or s.start + s.length > 8 * message.length:
+            return None
     return CompiledLayout(message)
 
 

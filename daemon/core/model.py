@@ -291,8 +291,8 @@ class ErrorModel:
         call, or with ``tolerance`` 0; else (False) the last build's matrices stay and only
         this cycle's mass, speed and steady-cornering reference are taken. A relative change
         of an entry is what a change of 1/V, 1/m or a stiffness makes, so one tolerance
-        bounds them all (e1 = a13 - V is judged by a13 and V) (``mpc.model_rebuild_tolerance``; its effect on the command is
-        measured in docs/performance.md)."""
+        bounds them all; e1 = a13 - V is judged by a13 and V (``mpc.model_rebuild_tolerance``;
+        its effect on the command is measured in docs/performance.md)."""
         params = params or self.params
         mass, speed = float(mass_kg), float(speed_mps)
         entries = _continuous_entries(params, mass, speed)
