@@ -503,6 +503,14 @@ class DaemonConfig(_Section):
                                                             "this machine lacks is logged and left unpinned")
     lock_memory: bool = Field(True, description="mlockall the process")
     status_period_s: float = Field(0.1, gt=0, le=5, description="CONTROLLER_STATUS period")
+    cycle_start: Literal["inputs", "timer"] = Field(
+        "inputs", description="'inputs': a cycle starts as soon as every input frame of the period is in (the INS "
+                              "frame fresh when the MPC uses it), on a timer grid that follows the frames' phase and "
+                              "starts the cycle itself cycle_start_slack_s after its tick while a frame is missing; "
+                              "'timer': on the period's tick, whatever the frames' phase")
+    cycle_start_slack_s: float = Field(
+        0.003, ge=0, le=0.004, description="'inputs': how far from its tick a cycle may start (s, either way), and the "
+                                           "most the grid moves in one period: the frames' jitter it waits for")
     state_file: str = Field("", description="where the mass estimate persists across restarts ('' = not persisted)")
     state_save_period_s: float = Field(10.0, ge=1, le=3600, description="how often the state file is rewritten")
 

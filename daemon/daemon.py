@@ -203,6 +203,7 @@ def _run(cfg: Config, db, bus, session, ready: list, stop: StopRequest, warnings
         notifier.stopping()
         loop.shutdown()
         summary = {**loop.stats.summary(), "deadline_misses": loop.deadline_misses,
+                   "starts_on_inputs": loop.starts_on_inputs, "starts_on_timer": loop.starts_on_timer,
                    "max_command_send_gap_ms": loop.max_send_gap_s * 1e3,
                    "max_command_send_gap_at": loop.max_send_gap_where,
                    "telemetry_skipped": loop.telemetry_skipped, "mode": loop.modes.mode,

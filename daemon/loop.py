@@ -33,24 +33,27 @@ STATS_WINDOW = 6000            # cycles kept for percentiles (60 s at 100 Hz)
 
 
 class CycleStats:
-    """Compute time, lateness and STEER_COMMAND send interval of the recent cycles, in seconds
-    (preallocated rings), and a count of every send interval over the thresholds since start."""
+    """Compute time, lateness, the INS frame's age at the cycle's start and STEER_COMMAND send
+    interval of the recent cycles, in seconds (preallocated rings), and a count of every send
+    interval over the thresholds since start."""
 
     GAP_THRESHOLDS_MS = (20, 50, 100)
 
     def __init__(self, size: int = STATS_WINDOW):
         self.compute = np.zeros(size)
         self.lateness = np.zeros(size)
+        self.ins_age = np.zeros(size)
         self.send_interval = np.zeros(size)
         self.n = 0
         self.n_intervals = 0
         self.gaps_over = {ms: 0 for ms in self.GAP_THRESHOLDS_MS}
         self.recent_max = deque(maxlen=100)   # last second, for CycleLoad
 
-    def add(self, compute_s: float, lateness_s: float) -> None:
+    def add(self, compute_s: float, lateness_s: float, ins_age_s: float = 0.0) -> None:
         i = self.n % self.compute.size
         self.compute[i] = compute_s
         self.lateness[i] = lateness_s
+        self.ins_age[i] = ins_age_s
         self.n += 1
         self.recent_max.append(compute_s)
 
@@ -69,6 +72,8 @@ class CycleStats:
         out = {"cycles": self.n, "compute_p50_ms": float(np.percentile(c, 50) * 1e3),
                "compute_p99_ms": float(np.percentile(c, 99) * 1e3), "compute_max_ms": float(c.max() * 1e3),
                "lateness_p99_ms": float(np.percentile(l, 99) * 1e3), "lateness_max_ms": float(l.max() * 1e3),
+               "ins_age_p50_ms": float(np.percentile(self.ins_age[:k], 50) * 1e3),
+               "ins_age_p99_ms": float(np.percentile(self.ins_age[:k], 99) * 1e3),
                "compute_max_at_cycle": int(np.argmax(c)) + (self.n - k),
                "compute_top5_ms": [round(float(v) * 1e3, 2) for v in np.sort(c)[-5:]],
                "send_intervals": self.n_intervals,
@@ -78,6 +83,41 @@ class CycleStats:
             p99, p999 = np.percentile(self.send_interval[:m], [99.0, 99.9]) * 1e3
             out["send_interval_p99_ms"], out["send_interval_p999_ms"] = float(p99), float(p999)
         return out
+
+
+class InputPhaseLock:
+    """The schedule of ``daemon.cycle_start = "inputs"`` (times in s, the loop's clock; no
+    clock or I/O of its own): a timer grid, one tick per period, that follows the phase of
+    the input frames, so that a cycle starts as the period's frames come in.
+
+    The cycle of tick T starts once every input frame has arrived since ``max(last start,
+    T - period/2)`` (a frame of the period before, late, is not this period's), but not
+    before ``max(T - slack, last start + period - slack)`` (a burst cannot run the loop
+    faster), and at the latest at ``T + slack`` (the timer's fallback; while a frame is
+    missing, every period exactly). Then the grid moves towards where the latest complete
+    set of frames came in: half the phase error, at most ``slack`` per period, so one
+    jittered frame moves it little and a sender clock's drift is followed."""
+
+    GAIN = 0.5
+
+    def __init__(self, period_s: float, slack_s: float, first_tick: float):
+        self.period = period_s
+        self.slack = slack_s
+        self.tick = first_tick
+
+    def window(self, last_start: float) -> tuple[float, float, float]:
+        """(since, earliest, fallback) for the cycle of the current tick."""
+        t, p, sl = self.tick, self.period, self.slack
+        return max(last_start, t - 0.5 * p), max(t - sl, last_start + p - sl), t + sl
+
+    def follow(self, completed_at: float | None) -> None:
+        """Move the current tick towards ``completed_at``, when the last input frame of the
+        latest complete set came in (None: no set within the last period)."""
+        if completed_at is None:
+            return
+        p = self.period
+        error = (completed_at - self.tick + 0.5 * p) % p - 0.5 * p
+        self.tick += min(max(self.GAIN * error, -self.slack), self.slack)
 
 
 class ControlLoop:
@@ -105,6 +145,8 @@ class ControlLoop:
         self.max_send_gap_where: dict = {}   # the cycle, the mode and the lateness where it happened
         self.cycle_index = 0
         self.deadline_misses = 0
+        self.starts_on_inputs = 0            # cycles started as the period's input frames came in
+        self.starts_on_timer = 0             # cycles started by the timer's fallback (a frame missing)
         self.telemetry_skipped = 0
         self._last_full_gc = 0
         self.rss_samples: list[int] = []        # resident memory (kB) every 10 s, for soak figures
@@ -261,7 +303,7 @@ class ControlLoop:
         if self.state_writer is not None and self.cycle_index % self._save_every == 0:
             self.save_state()
         mark("bookkeeping")
-        self.stats.add(self.clock() - t_start, lateness_s)
+        self.stats.add(self.clock() - t_start, lateness_s, self.ins_age_s)
         self.cycle_index += 1
 
     def _log_time_ns(self) -> int:
@@ -313,13 +355,18 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ the loop
     def run(self, max_cycles: int | None = None) -> None:
-        """Cycle at the fixed rate until ``stop_requested`` (or ``max_cycles``)."""
+        """Cycle at the fixed rate until ``stop_requested`` (or ``max_cycles``):
+        ``daemon.cycle_start = "inputs"`` as the period's input frames come in, the timer the
+        fallback (:class:`InputPhaseLock`); ``"timer"`` on the period's tick."""
         period = self.period
+        lock = InputPhaseLock(period, self.cfg.daemon.cycle_start_slack_s, self.clock()) \
+            if self.cfg.daemon.cycle_start == "inputs" else None
+        grace = lock.slack if lock is not None else 0.0      # a start at the fallback is on time
         next_t = self.clock()
         n = 0
         while not self.stop_requested and (max_cycles is None or n < max_cycles):
             now = self.clock()
-            lateness = max(0.0, now - next_t)
+            lateness = max(0.0, now - next_t - grace)
             self.cycle(now, lateness)
             n += 1
             if lateness > period:                # woke up late (stopped, starved): the missed
@@ -334,6 +381,16 @@ class ControlLoop:
                 continue
             if next_t - done > 0.004:
                 self._collect_in_slack()
+            if lock is not None:
+                lock.tick = next_t
+                since, earliest, fallback = lock.window(now)
+                if self.can.wait_for_inputs(since, earliest, fallback, self.clock):
+                    self.starts_on_inputs += 1
+                else:
+                    self.starts_on_timer += 1
+                lock.follow(self.can.inputs_complete_at(self.clock() - period))
+                next_t = lock.tick
+                continue
             delay = next_t - self.clock()
             if delay > 0:
                 time.sleep(delay)

@@ -158,38 +158,70 @@ class ChassisCan:
                 break
             if msg is None:
                 break
-            if self.tap is not None:
-                self.tap("rx", msg.arbitration_id, bytes(msg.data), msg.timestamp or 0.0)
-            if msg.is_error_frame:
-                self.bus_errors += 1
-                self.codec.rejected["bus_error"] += 1
-                continue
-            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
-                # only 11-bit classic data frames are inputs: a 29-bit frame whose low bits
-                # match an input id, an FD frame, a remote frame are never decoded
-                self.codec.rejected["format"] += 1
-                continue
-            age = wall - msg.timestamp if msg.timestamp else 0.0
-            received = now - age if 0.0 <= age <= MAX_TRUSTED_AGE_S else now
-            if msg.arbitration_id not in self._input_ids:
-                if msg.arbitration_id in self._own_ids:
-                    self._check_own_id(msg, received)
-                else:
-                    self.codec.rejected["unknown_id"] += 1     # counted without the cost of raising
-                continue
-            try:
-                name, values = self.codec.decode(msg.arbitration_id, msg.data)
-            except FrameRejected:
-                continue
-            if not self.plausibility.accept(name, values, received):
-                # intact but contradicting the vehicle's motion (a jump, a replayed copy): counted, no
-                # freshness, and the live frame after a copy may carry the same counter
-                self.codec.rejected["implausible"] += 1
-                self.codec.allow_repeat(msg.arbitration_id)
-                continue
-            self.inputs.update(name, values, received)
-            accepted += 1
+            accepted += self._take(msg, wall, now)
         return accepted
+
+    def wait_for_inputs(self, since: float, earliest: float, until: float, clock) -> bool:
+        """Block on the bus until every input frame has arrived after ``since``, then return
+        True, but not before ``earliest``; False at ``until`` if one has not (the timer's
+        fallback). Times are ``clock``'s (the loop's, s). Each frame read is taken as
+        :meth:`poll` takes it (stamped, decoded, checked), so the cycle that follows finds it
+        in the inputs; a flood is read until ``until`` and no longer."""
+        arrival = self.inputs.arrival
+        while True:
+            if all(arrival.get(n, -math.inf) > since for n in INPUT_FRAMES):
+                rest = earliest - clock()
+                if rest > 0:
+                    time.sleep(rest)
+                return True
+            rest = until - clock()
+            if rest <= 0:
+                return False
+            try:
+                msg = self.bus.recv(timeout=rest)
+            except can.CanError:
+                self.bus_errors += 1
+                rest = until - clock()
+                if rest > 0:                 # the interface failed: the timer decides, not a busy retry
+                    time.sleep(rest)
+                return False
+            if msg is not None:
+                self._take(msg, time.time(), clock())
+
+    def _take(self, msg, wall: float, now: float) -> int:
+        """One received frame at ``now`` (the loop's clock; ``wall`` the wall clock then): 1 if
+        it updated an input, else 0 (counted by why, or our own echo)."""
+        if self.tap is not None:
+            self.tap("rx", msg.arbitration_id, bytes(msg.data), msg.timestamp or 0.0)
+        if msg.is_error_frame:
+            self.bus_errors += 1
+            self.codec.rejected["bus_error"] += 1
+            return 0
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+            # only 11-bit classic data frames are inputs: a 29-bit frame whose low bits
+            # match an input id, an FD frame, a remote frame are never decoded
+            self.codec.rejected["format"] += 1
+            return 0
+        age = wall - msg.timestamp if msg.timestamp else 0.0
+        received = now - age if 0.0 <= age <= MAX_TRUSTED_AGE_S else now
+        if msg.arbitration_id not in self._input_ids:
+            if msg.arbitration_id in self._own_ids:
+                self._check_own_id(msg, received)
+            else:
+                self.codec.rejected["unknown_id"] += 1     # counted without the cost of raising
+            return 0
+        try:
+            name, values = self.codec.decode(msg.arbitration_id, msg.data)
+        except FrameRejected:
+            return 0
+        if not self.plausibility.accept(name, values, received):
+            # intact but contradicting the vehicle's motion (a jump, a replayed copy): counted, no
+            # freshness, and the live frame after a copy may carry the same counter
+            self.codec.rejected["implausible"] += 1
+            self.codec.allow_repeat(msg.arbitration_id)
+            return 0
+        self.inputs.update(name, values, received)
+        return 1
 
     def _check_own_id(self, msg, received: float) -> None:
         """A frame with an id we write, ``received`` at its bus time (the caller's clock): our
@@ -217,6 +249,15 @@ class ChassisCan:
     def arrived_at(self, name: str) -> float | None:
         """The receive time (s, the loop's clock) of input ``name``'s last good frame; None before one."""
         return self.inputs.arrival.get(name)
+
+    def inputs_complete_at(self, after: float) -> float | None:
+        """When the last of the input frames came in (s, the loop's clock), if every one of
+        them came in after ``after``; else None."""
+        arrival = self.inputs.arrival
+        if len(arrival) < len(INPUT_FRAMES):
+            return None
+        first, last = min(arrival.values()), max(arrival.values())
+        return last if first > after else None
 
     def input_age(self, now: float, name: str) -> float:
         """How old input ``name``'s last good frame is at ``now`` (s, by its bus receive time; 0 before one)."""

@@ -159,6 +159,7 @@ class VirtualVehicle:
         self.late_ins_frames = 0
         self._late_after_s = cfg.plausibility.timing_tolerance_s
         self._last_step: float | None = None
+        self.behind: list[float] = []           # how far each step was behind its slot (s): the frames' jitter
 
     @property
     def t(self) -> float:
@@ -191,6 +192,7 @@ class VirtualVehicle:
         if self._last_step is not None and now - self._last_step > self.STEP_GAP_S and len(self.step_gaps) < 1000:
             self.step_gaps.append((self._last_step, now))     # its frames came late: not the controller's doing
         self._last_step = now
+        self.behind.append(behind_s)
         self._receive(now)
         arrival, angle, request = self.last_command
         s = self.plant.s
@@ -313,7 +315,9 @@ class VirtualVehicle:
                                                  - self.command_stamps[0]) if len(self.command_stamps) > 1 else None),
                 "injected": dict(self.faults.injected),
                 "step_gaps_s": [list(g) for g in self.step_gaps], "late_ins_frames": self.late_ins_frames,
-                "safety_driver_cycles": self.driver_cycles}
+                "safety_driver_cycles": self.driver_cycles,
+                "step_behind_ms": ([round(float(v) * 1e3, 3) for v in np.percentile(self.behind, [50, 90, 99, 100])]
+                                   if self.behind else None)}
 
 
 def main(argv=None) -> int:

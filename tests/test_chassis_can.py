@@ -133,3 +133,47 @@ def test_one_poll_drains_for_its_budget_and_leaves_the_rest_waiting(pair):
     while link.codec.rejected["crc"] < 500:                   # the rest on the next polls, nothing lost
         link.poll(0.0, budget_s=0.003)
     assert link.codec.rejected["crc"] == 500
+
+
+def test_wait_for_inputs_returns_as_the_periods_frames_are_in_and_at_the_fallback_when_one_is_missing(pair):
+    """``wait_for_inputs`` (daemon.cycle_start = "inputs") on a real bus: it returns True once
+    every input frame arrived after ``since`` (not sooner than ``earliest``), takes each frame
+    as ``poll`` would, and returns False at ``until``, not before, while one is missing."""
+    import threading
+    import time
+    link, tx = pair
+    codec = E2ECodec(DB, rx=(), tx=INPUT_FRAMES)
+    frames = chassis_frames(chassis())
+
+    def send(names):
+        for name in names:
+            frame_id, data = codec.encode(name, frames[name])
+            tx.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+    for _ in range(2):                                   # E2E in sync, every input seen once
+        send(INPUT_FRAMES)
+    link.poll(time.monotonic())
+    assert link.seen_all()
+
+    sent_at = []
+
+    def later(names, after_s):
+        time.sleep(after_s)
+        send(names)
+        sent_at.append(time.monotonic())
+    since = time.monotonic()
+    threading.Thread(target=later, args=(INPUT_FRAMES, 0.03)).start()
+    assert link.wait_for_inputs(since, since, since + 5.0, time.monotonic) is True
+    back = time.monotonic()
+    assert sent_at and back >= sent_at[0] - 1e-3 and back - since < 4.0
+    assert all(link.arrived_at(n) > since for n in INPUT_FRAMES)
+
+    since = time.monotonic()                             # all in, but not before earliest
+    send(INPUT_FRAMES)
+    assert link.wait_for_inputs(since - 1e-3, since + 0.05, since + 5.0, time.monotonic) is True
+    assert time.monotonic() >= since + 0.05
+
+    since = time.monotonic()                             # INS_POSITION missing: the fallback
+    threading.Thread(target=later, args=([n for n in INPUT_FRAMES if n != "INS_POSITION"], 0.01)).start()
+    assert link.wait_for_inputs(since, since, since + 0.2, time.monotonic) is False
+    assert time.monotonic() >= since + 0.2
+    assert link.arrived_at("CHASSIS_MOTION") > since and link.arrived_at("INS_POSITION") < since

@@ -406,6 +406,7 @@ def test_run_rephases_after_a_late_wake_up():
     class Loop(ControlLoop):
         def __init__(self):
             self.period, self.clock, self.stop_requested, self.deadline_misses = 0.01, clock, False, 0
+            self.cfg = config_from_dict({"daemon": {"cycle_start": "timer"}})
 
         def cycle(self, now, lateness_s=0.0):
             starts.append(now)
@@ -426,6 +427,102 @@ def test_run_rephases_after_a_late_wake_up():
         loop_mod.time.sleep = real_sleep
     gaps = [b - a for a, b in zip(starts, starts[1:])]
     assert gaps[2] > 0.3 and all(g >= 0.01 - 1e-9 for g in gaps), gaps   # was 0.6 ms after the late one
+
+
+def _run_on_inputs(arrivals, cycles, slack=0.002):
+    """``ControlLoop.run`` with ``daemon.cycle_start = "inputs"`` on a simulated clock: the
+    period's last input frame arrives at the times ``arrivals`` (s). A stand-in for the bus
+    (the real ``ChassisCan.wait_for_inputs`` on a real bus is tested in test_chassis_can.py):
+    what this checks is the loop's schedule, which no real clock can make deterministic.
+    Returns the cycle start times and the loop."""
+    arrivals = sorted(arrivals)
+
+    class Clock:
+        t = 0.0
+
+        def __call__(self):
+            return self.t
+
+    clock, starts = Clock(), []
+
+    class Bus:
+        def wait_for_inputs(self, since, earliest, until, clk):
+            assert clk is clock
+            came = next((a for a in arrivals if a > since), None)
+            if came is not None and came <= until:
+                clock.t = max(clock.t, came, earliest)
+                return True
+            clock.t = max(clock.t, until)
+            return False
+
+        def inputs_complete_at(self, after):
+            return max((a for a in arrivals if after < a <= clock.t), default=None)
+
+    class Loop(ControlLoop):
+        def __init__(self):
+            self.period, self.clock, self.stop_requested, self.deadline_misses = 0.01, clock, False, 0
+            self.cfg = config_from_dict({"daemon": {"cycle_start": "inputs", "cycle_start_slack_s": slack}})
+            self.can, self.starts_on_inputs, self.starts_on_timer = Bus(), 0, 0
+
+        def cycle(self, now, lateness_s=0.0):
+            starts.append(now)
+            clock.t += 0.002                         # the cycle's compute
+
+        def _collect_in_slack(self):
+            pass
+    loop = Loop()
+    loop.run(max_cycles=cycles)
+    return starts, loop
+
+
+def test_a_cycle_starts_as_the_inputs_come_in_and_the_timer_keeps_the_period_while_they_do_not():
+    """daemon.cycle_start = "inputs": the loop locks onto the frames' phase (the INS frame fresh
+    when the MPC uses it), never starts sooner than a period less the slack after the last
+    start (a burst cannot speed it up), and while a frame is missing starts every period on
+    its timer."""
+    p, slack = 0.01, 0.002
+    frames = [0.0063 + p * k for k in range(30)]               # 6.3 ms out of phase with the timer
+    frames += [0.5 + 0.001 * k for k in range(100)]            # then 0.1 s of a 1 kHz burst
+    frames += [0.8 + 0.0007 + p * k for k in range(30)]        # then silence until 0.8 s
+    starts, loop = _run_on_inputs(frames, 110, slack)
+    gaps = [b - a for a, b in zip(starts, starts[1:])]
+    assert min(gaps) >= p - slack - 1e-9, min(gaps)
+    # locked within 5 cycles: each start at its frame's arrival
+    for s in starts[5:25]:
+        age = s - max(a for a in frames if a <= s + 1e-12)
+        assert 0.0 <= age < 1e-9, (s, age)
+    # the burst: every start still a period (less the slack at most) after the last
+    burst = [g for s, g in zip(starts, gaps) if 0.5 <= s < 0.59]
+    assert burst and all(g >= p - slack - 1e-9 for g in burst)
+    # the silence from 0.6 s: on the timer, every period exactly
+    quiet = [g for s, g in zip(starts, gaps) if 0.62 <= s < 0.78]
+    assert len(quiet) >= 14 and all(abs(g - p) < 1e-9 for g in quiet), quiet
+    # and back on the frames once they return
+    after = [s for s in starts if s > 0.9]
+    assert after and all(min(abs(s - a) for a in frames) < 1e-9 for s in after)
+    assert loop.starts_on_inputs > 0 and loop.starts_on_timer >= 14
+
+
+def test_a_slow_sender_clock_is_followed_and_a_late_frame_waited_for_within_the_slack():
+    """The INS's clock 0.5 % slow (a 10.05 ms period): the loop follows it, each cycle at its
+    frame; one frame 1.5 ms late (within the 2 ms slack) is waited for; one 3 ms late is not:
+    the timer starts that cycle at most the slack after the period and the next one is on its
+    frame again (a late frame of the period before is not this period's), no input older than
+    a period and the slack meanwhile."""
+    p, slack = 0.01, 0.002
+    frames = [0.0005 + 0.01005 * k for k in range(60)]
+    frames[30] += 0.0015
+    frames[45] += 0.003
+    starts, loop = _run_on_inputs(frames, 58, slack)
+
+    def age(s):
+        return s - max((a for a in frames if a <= s + 1e-12), default=-1.0)
+    on_frame = [i for i, s in enumerate(starts) if abs(age(s)) < 1e-9]
+    assert on_frame == [i for i in range(1, 58) if i != 45], on_frame    # locked from the first frame
+    assert abs(starts[30] - frames[30]) < 1e-9                           # the 1.5 ms late frame waited for
+    assert p < starts[45] - starts[44] <= p + slack + 1e-9               # the 3 ms late one: the timer
+    assert all(age(s) <= p + slack + 1e-9 for s in starts[1:])
+    assert loop.starts_on_timer == 1
 
 
 def test_cycle_stats_count_send_gaps_and_take_their_percentiles():

@@ -36,6 +36,11 @@ def main():
     ap.add_argument("--rt-priority", type=int, default=50, help="daemon.rt_priority (0 = SCHED_OTHER)")
     ap.add_argument("--record", metavar="DIR", help="the daemon records the drive to MCAP files in DIR")
     ap.add_argument("--stage-timing", action="store_true", help="the daemon times its cycle's stages (exit summary)")
+    ap.add_argument("--cycle-start", choices=["inputs", "timer"], help="daemon.cycle_start (default: the config's)")
+    ap.add_argument("--cycle-start-slack-s", type=float, help="daemon.cycle_start_slack_s (default: the config's)")
+    ap.add_argument("--plant-model", choices=["own", "mb"], default="own", help="the virtual vehicle's plant")
+    ap.add_argument("--sensors", choices=["rtk", "field"], default="rtk", help="the virtual vehicle's sensors")
+    ap.add_argument("--seed", type=int, default=0, help="the virtual vehicle's seed")
     args = ap.parse_args()
     if args.interface == "udp_multicast":
         sh("ip", "link", "set", "lo", "up")
@@ -53,6 +58,10 @@ def main():
             fh.write(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{ZPORT}"]\nmulticast_scouting = false\n')
             fh.write(f'[daemon]\nstate_file = "{os.path.join(tmp, "state.json")}"\nstate_save_period_s = 1.0\n'
                      f'rt_priority = {args.rt_priority}\n')
+            if args.cycle_start:
+                fh.write(f'cycle_start = "{args.cycle_start}"\n')
+            if args.cycle_start_slack_s is not None:
+                fh.write(f'cycle_start_slack_s = {args.cycle_start_slack_s}\n')
         # a hog ends when the harness does, however it ends (a killed test run left two
         # burning both cores for 20 minutes): it watches its parent
         # (it is given the harness's pid: one whose harness died at once would read its
@@ -77,7 +86,8 @@ def main():
                                      stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True)
         vehicle_cmd = [py, "-m", "pathtrackd.sim.virtual_vehicle", "--scenario", args.scenario, "--interface", args.interface,
-                       "--channel", args.channel, *opts]
+                       "--channel", args.channel, "--plant-model", args.plant_model, "--sensors", args.sensors,
+                       "--seed", str(args.seed), *opts]
         if args.duration:
             vehicle_cmd += ["--duration", str(args.duration)]
         vehicle_cmd += [f"--inject={spec}" for spec in args.inject]
