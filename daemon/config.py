@@ -385,6 +385,9 @@ class MonitorConfig(_Section):
         description="oscillation: this share of the window saturated, with a reversal (-)")
     saturation_reversals: int = Field(4, ge=1, le=100,
         description="oscillation: this many reversals of the saturated rate within the window")
+    saturation_min_error_m: float = Field(0.1, ge=0, le=20,
+        description="... while |e_d| reached this within the window (m); below it the command chatters but the van "
+                    "tracks (a slow actuator filters it): counted 'chatter', and the MPC keeps steering")
     overshoot_arm_m: float = Field(0.5, gt=0, le=20, description="an |e_d| this large arms the swing check (m)")
     overshoot_m: float = Field(0.3, gt=0, le=20,
         description="oscillation: after an armed error, this far on the other side of the path (m)")

@@ -46,10 +46,24 @@ def test_bang_bang_steering_with_four_reversals_is_an_oscillation_three_are_a_ma
     assert feed(monitor(), [0.0] * len(manoeuvre), manoeuvre) is None
     chatter = triangle(12, 0.2)               # 11 reversals at the rate bound in 2.4 s
     mon = monitor()
-    assert feed(mon, [0.01] * len(chatter), chatter) == "oscillation"
+    assert feed(mon, [0.12] * len(chatter), chatter) == "oscillation"
     assert mon.fallback and mon.handback is None
     slow = triangle(12, 0.2, rate=0.5 * RATE)  # the same shape below the rate bound: a legitimate weave
-    assert feed(monitor(), [0.01] * len(slow), slow) is None
+    assert feed(monitor(), [0.12] * len(slow), slow) is None
+
+
+def test_a_chattering_command_while_the_van_tracks_is_counted_not_a_fallback():
+    """The same bang-bang command with |e_d| below saturation_min_error_m in the window (a slow
+    actuator filters it; on the geometric law the lane change went 0.6-0.7 m off): counted
+    ``chatter`` once per spell, the MPC keeps steering; the error growing past the bound in
+    the same spell is an oscillation."""
+    chatter = triangle(12, 0.2)
+    mon = monitor()
+    assert feed(mon, [0.09] * len(chatter), chatter) is None
+    assert mon.findings == {"chatter": 1} and not mon.fallback
+    more = [chatter[-1] + c for c in triangle(6, 0.2)]        # the chatter goes on
+    assert feed(mon, [0.09] * len(more), more) is None and mon.findings == {"chatter": 1}
+    assert feed(mon, [0.11] * 5, more[:5]) == "oscillation"
 
 
 def test_an_error_that_swings_through_the_path_is_an_oscillation():
@@ -113,7 +127,7 @@ def test_a_prediction_that_misses_for_0_3_s_is_found_and_a_new_path_forgets_them
 def test_divergence_on_the_fallback_law_asks_for_a_hand_back():
     mon = monitor()
     chatter = triangle(12, 0.2)
-    feed(mon, [0.01] * len(chatter), chatter)
+    feed(mon, [0.2] * len(chatter), chatter)
     assert mon.reason == "oscillation"
     grow = list(np.linspace(0.5, 1.2, 80))
     assert feed(mon, grow, [chatter[-1]] * len(grow)) == "divergence" and mon.handback == "divergence"

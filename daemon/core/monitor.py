@@ -6,7 +6,11 @@ Fed once per cycle in control with what the loop already has, it raises one of:
 
 - ``oscillation``: the steering-wheel command rate sat at its bound for most of the last
   ``window_s`` and reversed there ``saturation_reversals`` times (bang-bang steering: out,
-  and so on; the MPC's own time-optimal manoeuvre to a path re-planned 1 m aside reverses three times), or the lateral error, having been
+  and so on; the MPC's own time-optimal manoeuvre to a path re-planned 1 m aside reverses three
+  times) while |e_d| reached ``saturation_min_error_m`` in that window (below it the van tracks
+  though the command chatters, as the MPC's does on an actuator twice as slow as its model:
+  counted ``chatter`` in :attr:`LoopMonitor.findings`, no fallback; the geometric law there
+  tracked the lane change 0.6-0.7 m off where the MPC kept it within 0.045 m), or the lateral error, having been
   large (``overshoot_arm_m``), swung through the path to beyond ``overshoot_m`` on the other
   side. A new path that moves the error by more than :data:`REPLAN_JUMP_M` in one cycle is a
   re-plan, not a swing: the check starts again from the error it gives (a 0.5 m step of the
@@ -69,6 +73,8 @@ class LoopMonitor:
         self.max_rate_radps = max_rate_radps
         n = max(int(round(cfg.window_s / period_s)), 2)
         self._sat = _SaturationWindow(n)             # +1 / -1 / 0: the command rate at its bound, by sign
+        self._sat_e = deque(maxlen=n)                # |e_d| over the same window
+        self._chattering = False                     # the saturation criterion holds, the error small
         m = max(int(round(cfg.frozen_window_s / period_s)), 2)
         self._cmd = deque(maxlen=m)
         self._meas = deque(maxlen=m)
@@ -87,6 +93,8 @@ class LoopMonitor:
     def reset(self) -> None:
         """A new engagement: forget the history and any finding."""
         self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear(), self._predicted.clear()
+        self._sat_e.clear()
+        self._chattering = False
         self._armed_side, self._gap_cycles, self._last_cmd, self.reason = 0.0, 0, None, None
         self._last_e, self._new_path = None, False
 
@@ -128,6 +136,7 @@ class LoopMonitor:
         self.cycle += 1
         if not inputs_fresh:
             self._sat.clear(), self._cmd.clear(), self._meas.clear(), self._e.clear(), self._predicted.clear()
+            self._sat_e.clear()
             self._last_cmd, self._gap_cycles = None, 0
             return self.reason
         e = lateral_error_m
@@ -140,11 +149,19 @@ class LoopMonitor:
             rate = (command_rad - self._last_cmd) / self.period_s
             self._sat.append((1 if rate > 0 else -1) if abs(rate) >= c.saturation_rate_share * self.max_rate_radps else 0)
         self._last_cmd = command_rad
+        self._sat_e.append(abs(e))
+        chattering = False
         if len(self._sat) == self._sat.maxlen:
             if self._sat.saturated >= c.saturation_share * len(self._sat):
                 signs = [s for s in self._sat if s]
                 if sum(a != b for a, b in zip(signs, signs[1:])) >= self.cfg.saturation_reversals:
-                    self._raise("oscillation")
+                    if max(self._sat_e) >= c.saturation_min_error_m:
+                        self._raise("oscillation")
+                    else:
+                        chattering = True
+                        if not self._chattering:          # once per spell
+                            self.findings["chatter"] = self.findings.get("chatter", 0) + 1
+        self._chattering = chattering
         # -- an error that was large and swung through the path (a re-plan starts it again)
         if self._new_path and self._last_e is not None and abs(e - self._last_e) > REPLAN_JUMP_M:
             self._armed_side = 0.0

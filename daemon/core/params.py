@@ -220,6 +220,7 @@ class MonitorParams:
     saturation_rate_share: float
     saturation_share: float
     saturation_reversals: int
+    saturation_min_error_m: float
     overshoot_arm_m: float
     overshoot_m: float
     prediction_ahead_s: float
