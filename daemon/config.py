@@ -410,10 +410,11 @@ class MonitorConfig(_Section):
     handback_block_s: float = Field(2.0, ge=0, le=60,
         description="after a hand-back of the monitor, no engagement for this long (s): a frozen actuator "
                     "hands back once, not at every engagement")
-    fallback_yaw_rate_damping_s: float = Field(0.3, ge=0, le=2,
-        description="the fallback's Stanley yaw-rate damping (s; [geometric]'s other gains): more than the "
-                    "baseline's, it takes over a loop already swinging")
-    fallback_preview_s: float = Field(0.3, ge=0, le=2, description="the fallback's Stanley preview (s)")
+    fallback_yaw_rate_damping_s: float = Field(0.2, ge=0, le=2,
+        description="the fallback's Stanley yaw-rate damping (s; [geometric]'s other gains): twice the "
+                    "baseline's, it takes over a loop already swinging (the baseline's 0.1 left the paper horizon's "
+                    "swing at 0.40 m; 0.3 swung on an actuator twice as slow: 0.25-0.74 m in the lane change)")
+    fallback_preview_s: float = Field(0.2, ge=0, le=2, description="the fallback's Stanley preview (s)")
     fallback_max_steering_wheel_rate_radps: float = Field(8.0, gt=0, le=50,
         description="the geometric fallback's rate bound (rad/s at the wheel)")
 
