@@ -170,6 +170,9 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     print(f"  loop: {stats.get('cycles', 0)} cycles, compute p50 {stats.get('compute_p50_ms', 0):.2f} ms, "
           f"p99 {stats.get('compute_p99_ms', 0):.2f} ms, max {stats.get('compute_max_ms', 0):.2f} ms, "
           f"lateness p99 {stats.get('lateness_p99_ms', 0):.2f} ms, deadline misses {loop.deadline_misses}")
+    print(f"  cycle starts: {loop.starts_on_inputs} as the input frames came in, {loop.starts_on_timer} on the timer's "
+          f"fallback; INS frame age at the start p50 {stats.get('ins_age_p50_ms', 0):.2f} ms, "
+          f"p99 {stats.get('ins_age_p99_ms', 0):.2f} ms")
     rejected = can_link.rejected_counts()
     print(f"  frames rejected {rejected or 0}, paths rejected {link.rejected_counts() or 0}")
     if rejected.get("implausible") and len(EPISODES) > 1:
