@@ -514,7 +514,8 @@ class DaemonConfig(_Section):
                               "'timer': on the period's tick, whatever the frames' phase")
     cycle_start_slack_s: float = Field(
         0.003, ge=0, le=0.004, description="'inputs': how far from its tick a cycle may start (s, either way), and the "
-                                           "most the grid moves in one period: the frames' jitter it waits for")
+                                           "most the grid moves in one period: the frames' jitter it waits for; at most 0.4 "
+                                           "control.period_s")
     state_file: str = Field("", description="where the mass estimate persists across restarts ('' = not persisted)")
     state_save_period_s: float = Field(10.0, ge=1, le=3600, description="how often the state file is rewritten")
 
@@ -583,6 +584,10 @@ def timing_problem(cfg: "Config") -> str | None:
     for key, value, least, what in checks:
         if value < least - 1e-12:
             return f"{key} = {value:g} s: below {what}, {least:g} s at control.period_s = {t:g} s"
+    slack = cfg.daemon.cycle_start_slack_s
+    if cfg.daemon.cycle_start == "inputs" and slack > 0.4 * t + 1e-12:
+        return (f"daemon.cycle_start_slack_s = {slack:g} s: above 0.4 control.period_s = {0.4 * t:g} s "
+                f"(cycles could start {t - slack:g} s apart)")
     h = cfg.mpc.prediction_step_s
     if 0 < h < t - 1e-12:
         return f"mpc.prediction_step_s = {h:g} s: below control.period_s = {t:g} s (0 = the period)"

@@ -183,6 +183,8 @@ def test_a_cpu_this_machine_lacks_is_logged_not_raised():
     ({"modes": {"degraded_inputs_s": 0.01}}, "modes.degraded_inputs_s"),
     ({"daemon": {"status_period_s": 0.005}}, "daemon.status_period_s"),
     ({"mpc": {"prediction_step_s": 0.005}}, "mpc.prediction_step_s = 0.005 s: below control.period_s"),
+    ({"control": {"period_s": 0.005}, "can": {"input_timeout_s": 0.05}, "daemon": {"cycle_start_slack_s": 0.003}},
+     "daemon.cycle_start_slack_s = 0.003 s: above 0.4 control.period_s"),
 ])
 def test_timings_that_cannot_run_are_refused_naming_the_key(data, needle):
     with pytest.raises(ConfigError) as info:
@@ -212,7 +214,7 @@ def test_a_cycle_over_half_the_period_is_refused_by_measurement(tmp_path):
     from pathtrackd.daemon.warmup import check_runnable, measure_cycle
     # 100 steps solved every 2 ms: the control step costs > 1 ms CPU on any machine we know
     slow = config_from_dict({"mpc": {"prediction_horizon": 100, "control_horizon": 100},
-                             "control": {"period_s": 0.002}}, environ={})
+                             "control": {"period_s": 0.002}, "daemon": {"cycle_start_slack_s": 0.0005}}, environ={})
     found = check_runnable(slow)
     assert found.problem is not None and found.problem.startswith("mpc.prediction_horizon = 100, control.period_s = 0.002")
     assert found.cycle["p99_ms"] > found.budget_ms == 1.0
@@ -220,7 +222,8 @@ def test_a_cycle_over_half_the_period_is_refused_by_measurement(tmp_path):
     fast, big = measure_cycle(config_from_dict({}, environ={})), measure_cycle(slow)
     assert big["p50_ms"] > 1.5 * fast["p50_ms"]          # the measurement sees the horizon's cost
     f = tmp_path / "slow.toml"
-    f.write_text("[mpc]\nprediction_horizon = 100\ncontrol_horizon = 100\n[control]\nperiod_s = 0.002\n")
+    f.write_text("[mpc]\nprediction_horizon = 100\ncontrol_horizon = 100\n[control]\nperiod_s = 0.002\n"
+                 "[daemon]\ncycle_start_slack_s = 0.0005\n")
     out = cli("check-config", str(f), env={})
     assert out.returncode == 2 and "measured p99" in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
