@@ -177,3 +177,15 @@ def test_wait_for_inputs_returns_as_the_periods_frames_are_in_and_at_the_fallbac
     assert link.wait_for_inputs(since, since, since + 0.2, time.monotonic) is False
     assert time.monotonic() >= since + 0.2
     assert link.arrived_at("CHASSIS_MOTION") > since and link.arrived_at("INS_POSITION") < since
+
+
+def test_wait_for_inputs_on_a_failed_interface_counts_the_error_and_leaves_the_timer_to_decide():
+    """The interface fails (a real virtual bus, shut down): the wait counts a bus error and
+    returns False at ``until``, not at once (no busy retry burning the loop's core)."""
+    import time
+    rx = can.Bus(interface="virtual", channel="chassis-can-failed")
+    link = ChassisCan(rx, DB, 0.05)
+    rx.shutdown()
+    start = time.monotonic()
+    assert link.wait_for_inputs(start, start, start + 0.05, time.monotonic) is False
+    assert time.monotonic() >= start + 0.05 and link.bus_errors == 1
