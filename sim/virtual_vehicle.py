@@ -107,13 +107,25 @@ class VirtualVehicle:
     def __init__(self, cfg: Config, bus: can.BusABC, scenario: str = "dlc", load_kg: float | None = None,
                  mu: float | None = None, seed: int = 0, autonomy_after_s: float = 0.5, db=None,
                  outlier_probability: float = 0.0, plant_scale: dict | None = None, sensors: str = "rtk",
-                 plant_model: str = "own", grade_pct: float = 0.0, safety_driver: SafetyDriver | None = None):
+                 plant_model: str = "own", grade_pct: float = 0.0, safety_driver: SafetyDriver | None = None,
+                 command_timing: str = "step"):
         """``cfg`` is the vehicle file of the PLANT (its truth), which need not be the controller's;
         ``plant_scale`` multiplies its parameters (:data:`pathtrackd.sim.plant.PLANT_SCALES`), ``sensors``
         names the sensor profile (:data:`pathtrackd.sim.sensors.SENSOR_PROFILES`), ``plant_model`` the plant
         (:data:`pathtrackd.sim.rig.PLANT_MODELS`: ours or the CommonRoad multi-body model), ``grade_pct``
         the road's grade (%, uphill positive), ``safety_driver`` who holds the lane while the automation
-        does not steer (None: nobody, the wheel holds where it is)."""
+        does not steer (None: nobody, the wheel holds where it is).
+
+        ``command_timing``: ``"step"``, the command in hand at a step drives the next period and the
+        frames sent then are of the state at that period's end (a command that comes within the
+        period acts at the same instant whenever it came: the input's age costs nothing below a
+        period); ``"arrival"``, a step advances the period just past, each command acting from
+        its bus arrival within it (the period's command is their time-weighted mean, a first-order
+        stand-in for a steering actuator that takes a command as it comes), and the frames are of
+        the state now: the age of the frames and the compute add to the delay, as on a vehicle."""
+        if command_timing not in ("step", "arrival"):
+            raise ValueError(f"command_timing must be 'step' or 'arrival', not {command_timing!r}")
+        self.command_timing = command_timing
         self.cfg = cfg
         self.safety_driver = safety_driver
         self.grade_pct = grade_pct
@@ -142,6 +154,7 @@ class VirtualVehicle:
                        plant_model=self.plant_model, grade_pct=self.grade_pct)
         self.params, self.plant = self.rig.params, self.rig.plant
         self.last_command = (None, 0.0, False)    # (arrival, angle, request)
+        self._period_commands: list[tuple[float, float]] = []   # "arrival": (arrival s, angle) this period
         self.errors: list[float] = []
         self.heading_errors: list[float] = []
         self.stations: list[float] = []
@@ -159,6 +172,8 @@ class VirtualVehicle:
         self.late_ins_frames = 0
         self._late_after_s = cfg.plausibility.timing_tolerance_s
         self._last_step: float | None = None
+        self._last_step_at: float | None = None   # "arrival": when the last step ran (the caller's clock)
+        self._in_force = 0.0                       # "arrival": the command acting at the period's start (rad)
         self.behind: list[float] = []           # how far each step was behind its slot (s): the frames' jitter
 
     @property
@@ -183,6 +198,9 @@ class VirtualVehicle:
                 continue
             self.commands_received += 1
             self.command_stamps.append(msg.timestamp or now)
+            age = time.time() - msg.timestamp if msg.timestamp else 0.0
+            arrived = now - age if 0.0 <= age < 1.0 else now          # on the caller's clock
+            self._period_commands.append((arrived, values["SteeringWheelAngleCmd"]))
             self.last_command = (now, values["SteeringWheelAngleCmd"], bool(values["SteerRequest"]))
 
     STEP_GAP_S = 0.04           # a step this much after the last: the vehicle itself was starved
@@ -198,6 +216,13 @@ class VirtualVehicle:
         s = self.plant.s
         controlled = request and arrival is not None and now - arrival <= COMMAND_TIMEOUT_S and math.isfinite(angle)
         sw_cmd = angle if controlled else self._unautomated_steering()
+        if self.command_timing == "arrival":
+            if controlled and self._last_step_at is not None:
+                sw_cmd = self._time_weighted_command(self._last_step_at, now, sw_cmd)
+            else:
+                self._in_force = sw_cmd
+        self._period_commands.clear()
+        self._last_step_at = now
         self.in_control_cycles += controlled
         self._released_at = None if controlled else (self.t if self._released_at is None else self._released_at)
         self.rig.advance(sw_cmd)
@@ -209,6 +234,22 @@ class VirtualVehicle:
         sent = self._send()
         if behind_s > self._late_after_s:
             self.late_ins_frames += sum(m.arbitration_id in self._ins_ids for m in sent)
+
+    def _time_weighted_command(self, start: float, end: float, latest: float) -> float:
+        """The steering-wheel command (rad) over [start, end] when each command acts from its
+        arrival: the one in force at ``start`` until the first arrival, and so on."""
+        span = end - start
+        if span <= 0.0 or not self._period_commands:
+            self._in_force = latest
+            return latest
+        total, value, at = 0.0, self._in_force, start
+        for arrived, angle in self._period_commands:
+            t = min(max(arrived, start), end)
+            total += value * (t - at)
+            value, at = angle, t
+        total += value * (end - at)
+        self._in_force = value
+        return total / span if math.isfinite(total) else latest
 
     def _unautomated_steering(self) -> float:
         """The steering-wheel command while the automation does not steer (rad): the wheel held where
@@ -338,6 +379,9 @@ def main(argv=None) -> int:
     ap.add_argument("--grade", type=float, default=0.0, metavar="PERCENT", help="the road's grade (%%, uphill positive)")
     ap.add_argument("--safety-driver", type=float, metavar="REACTION_S",
                     help="a safety driver holds the lane this long after the automation lets go (default: nobody)")
+    ap.add_argument("--command-timing", choices=["step", "arrival"], default="step",
+                    help="step: the command in hand drives the next period (its age below a period costs "
+                         "nothing); arrival: each command acts from its arrival in the period just past")
     ap.add_argument("--wait-command-s", type=float, default=10.0,
                     help="hold at the start until the first STEER_COMMAND arrives (at most this long)")
     args = ap.parse_args(argv)
@@ -346,7 +390,8 @@ def main(argv=None) -> int:
     vv = VirtualVehicle(cfg, bus, args.scenario, load_kg=args.load, seed=args.seed,
                         plant_scale=parse_plant_scale(args.plant_scale), sensors=args.sensors,
                         plant_model=args.plant_model, grade_pct=args.grade,
-                        safety_driver=None if args.safety_driver is None else SafetyDriver(args.safety_driver))
+                        safety_driver=None if args.safety_driver is None else SafetyDriver(args.safety_driver),
+                        command_timing=args.command_timing)
     vv.faults = FaultPlan(args.inject, args.seed)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))

@@ -119,3 +119,51 @@ def test_the_safety_driver_holds_the_lane_the_automation_let_go(driver):
             assert vv.driver_cycles == 0 and e[-1] > 2.0, e[-1]
     finally:
         bus.shutdown()
+
+
+@pytest.mark.parametrize("timing", ["step", "arrival"])
+def test_the_virtual_vehicle_acts_on_a_command_from_its_arrival_when_asked(timing):
+    """``command_timing = "arrival"``: the period just past is driven by each command from its
+    bus arrival (the time-weighted mean, checked against the frame's own timestamp); "step":
+    the command in hand, whenever it came. On a real python-can bus (the virtual interface),
+    the controller's frames encoded through the DBC."""
+    import time
+
+    import can
+
+    from pathtrackd.drivers.can_codec import E2ECodec, load_dbc
+    from pathtrackd.sim.virtual_vehicle import VirtualVehicle
+    chan = f"command-timing-{timing}"
+    vbus, cbus = can.Bus(interface="virtual", channel=chan), can.Bus(interface="virtual", channel=chan)
+    applied = []
+    try:
+        vv = VirtualVehicle(Config(), vbus, "straight", command_timing=timing)
+        advance = vv.rig.advance
+        vv.rig.advance = lambda sw: (applied.append(sw), advance(sw))[1]      # the real plant still steps
+        codec = E2ECodec(load_dbc(), rx=(), tx=("STEER_COMMAND",))
+        stamps = []
+
+        def command(angle):
+            frame_id, data = codec.encode("STEER_COMMAND", {"SteeringWheelAngleCmd": angle, "SteerRequest": 1})
+            msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+            cbus.send(msg)
+            stamps.append(time.time())
+        for angle in (0.1, 0.1):                        # E2E in sync, 0.1 rad in force
+            command(angle)
+            time.sleep(0.002)
+        start = time.monotonic()
+        vv.step(start)
+        time.sleep(0.004)
+        command(0.5)
+        time.sleep(0.006)
+        end_wall, end = time.time(), time.monotonic()
+        vv.step(end)
+        if timing == "step":
+            assert applied[-1] == pytest.approx(0.5, abs=1e-3)
+        else:                                          # 0.1 until the new one came, 0.5 after
+            share = (end_wall - stamps[-1]) / (end - start)
+            assert share < 0.97                        # the sleeps left it a part of the period
+            assert applied[-1] == pytest.approx(0.1 + 0.4 * share, abs=0.01)
+    finally:
+        vbus.shutdown()
+        cbus.shutdown()

@@ -41,6 +41,8 @@ def main():
     ap.add_argument("--plant-model", choices=["own", "mb"], default="own", help="the virtual vehicle's plant")
     ap.add_argument("--sensors", choices=["rtk", "field"], default="rtk", help="the virtual vehicle's sensors")
     ap.add_argument("--seed", type=int, default=0, help="the virtual vehicle's seed")
+    ap.add_argument("--command-timing", choices=["step", "arrival"], default="step",
+                    help="the virtual vehicle's command timing (sim/virtual_vehicle.py)")
     args = ap.parse_args()
     if args.interface == "udp_multicast":
         sh("ip", "link", "set", "lo", "up")
@@ -87,7 +89,7 @@ def main():
                                      stderr=subprocess.PIPE, text=True)
         vehicle_cmd = [py, "-m", "pathtrackd.sim.virtual_vehicle", "--scenario", args.scenario, "--interface", args.interface,
                        "--channel", args.channel, "--plant-model", args.plant_model, "--sensors", args.sensors,
-                       "--seed", str(args.seed), *opts]
+                       "--seed", str(args.seed), "--command-timing", args.command_timing, *opts]
         if args.duration:
             vehicle_cmd += ["--duration", str(args.duration)]
         vehicle_cmd += [f"--inject={spec}" for spec in args.inject]
