@@ -514,8 +514,8 @@ class DaemonConfig(_Section):
                               "'timer': on the period's tick, whatever the frames' phase")
     cycle_start_slack_s: float = Field(
         0.003, ge=0, le=0.004, description="'inputs': how far from its tick a cycle may start (s, either way), and the "
-                                           "most the grid moves in one period: the frames' jitter it waits for; at most 0.4 "
-                                           "control.period_s")
+                                           "most the grid moves in one period: the frames' jitter it waits for; at "
+                                           "most 0.4 control.period_s")
     state_file: str = Field("", description="where the mass estimate persists across restarts ('' = not persisted)")
     state_save_period_s: float = Field(10.0, ge=1, le=3600, description="how often the state file is rewritten")
 
