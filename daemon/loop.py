@@ -100,24 +100,23 @@ class InputPhaseLock:
 
     GAIN = 0.5
 
-    def __init__(self, period_s: float, slack_s: float, first_tick: float):
+    def __init__(self, period_s: float, slack_s: float):
         self.period = period_s
         self.slack = slack_s
-        self.tick = first_tick
 
-    def window(self, last_start: float) -> tuple[float, float, float]:
-        """(since, earliest, fallback) for the cycle of the current tick."""
-        t, p, sl = self.tick, self.period, self.slack
-        return max(last_start, t - 0.5 * p), max(t - sl, last_start + p - sl), t + sl
+    def window(self, tick: float, last_start: float) -> tuple[float, float, float]:
+        """(since, earliest, fallback) for the cycle of ``tick``."""
+        p, sl = self.period, self.slack
+        return max(last_start, tick - 0.5 * p), max(tick - sl, last_start + p - sl), tick + sl
 
-    def follow(self, completed_at: float | None) -> None:
-        """Move the current tick towards ``completed_at``, when the last input frame of the
-        latest complete set came in (None: no set within the last period)."""
+    def follow(self, tick: float, completed_at: float | None) -> float:
+        """``tick`` moved towards ``completed_at``, when the last input frame of the latest
+        complete set came in (None: no set within the last period; the tick stays)."""
         if completed_at is None:
-            return
+            return tick
         p = self.period
-        error = (completed_at - self.tick + 0.5 * p) % p - 0.5 * p
-        self.tick += min(max(self.GAIN * error, -self.slack), self.slack)
+        error = (completed_at - tick + 0.5 * p) % p - 0.5 * p
+        return tick + min(max(self.GAIN * error, -self.slack), self.slack)
 
 
 class ControlLoop:
@@ -359,7 +358,7 @@ class ControlLoop:
         ``daemon.cycle_start = "inputs"`` as the period's input frames come in, the timer the
         fallback (:class:`InputPhaseLock`); ``"timer"`` on the period's tick."""
         period = self.period
-        lock = InputPhaseLock(period, self.cfg.daemon.cycle_start_slack_s, self.clock()) \
+        lock = InputPhaseLock(period, self.cfg.daemon.cycle_start_slack_s) \
             if self.cfg.daemon.cycle_start == "inputs" else None
         grace = lock.slack if lock is not None else 0.0      # a start at the fallback is on time
         next_t = self.clock()
@@ -382,14 +381,12 @@ class ControlLoop:
             if next_t - done > 0.004:
                 self._collect_in_slack()
             if lock is not None:
-                lock.tick = next_t
-                since, earliest, fallback = lock.window(now)
+                since, earliest, fallback = lock.window(next_t, now)
                 if self.can.wait_for_inputs(since, earliest, fallback, self.clock):
                     self.starts_on_inputs += 1
                 else:
                     self.starts_on_timer += 1
-                lock.follow(self.can.inputs_complete_at(self.clock() - period))
-                next_t = lock.tick
+                next_t = lock.follow(next_t, self.can.inputs_complete_at(self.clock() - period))
                 continue
             delay = next_t - self.clock()
             if delay > 0:

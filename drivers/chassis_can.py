@@ -71,6 +71,14 @@ def _enlarge_receive_buffer(bus, size: int = 4 * 1024 * 1024) -> None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, size)
 
 
+def bus_receive_time(msg, wall: float, now: float, max_age_s: float = MAX_TRUSTED_AGE_S) -> float:
+    """When ``msg`` came in, on the caller's clock: ``now`` less its age (``wall``, the wall
+    clock at ``now``, minus the interface's timestamp); ``now`` itself when the frame has no
+    timestamp or one not to be believed (in the future, or older than ``max_age_s``)."""
+    age = wall - msg.timestamp if msg.timestamp else 0.0
+    return now - age if 0.0 <= age <= max_age_s else now
+
+
 class ChassisInputs:
     """Last good value of each input frame and when it arrived."""
 
@@ -167,9 +175,8 @@ class ChassisCan:
         fallback). Times are ``clock``'s (the loop's, s). Each frame read is taken as
         :meth:`poll` takes it (stamped, decoded, checked), so the cycle that follows finds it
         in the inputs; a flood is read until ``until`` and no longer."""
-        arrival = self.inputs.arrival
         while True:
-            if all(arrival.get(n, -math.inf) > since for n in INPUT_FRAMES):
+            if self.inputs_complete_at(since) is not None:
                 rest = earliest - clock()
                 if rest > 0:
                     time.sleep(rest)
@@ -202,8 +209,7 @@ class ChassisCan:
             # match an input id, an FD frame, a remote frame are never decoded
             self.codec.rejected["format"] += 1
             return 0
-        age = wall - msg.timestamp if msg.timestamp else 0.0
-        received = now - age if 0.0 <= age <= MAX_TRUSTED_AGE_S else now
+        received = bus_receive_time(msg, wall, now)
         if msg.arbitration_id not in self._input_ids:
             if msg.arbitration_id in self._own_ids:
                 self._check_own_id(msg, received)

@@ -30,7 +30,7 @@ from pathtrackd.sim.rig import Rig, tracking_metrics
 from pathtrackd.sim.scenarios import make_scenario
 
 from pathtrackd.drivers.can_codec import INPUT_FRAMES, E2ECodec, FrameRejected, load_dbc
-from pathtrackd.drivers.chassis_can import open_bus, parse_can_options
+from pathtrackd.drivers.chassis_can import bus_receive_time, open_bus, parse_can_options
 
 COMMAND_TIMEOUT_S = 0.05
 UNKNOWN_ID = 0x6F0
@@ -198,8 +198,7 @@ class VirtualVehicle:
                 continue
             self.commands_received += 1
             self.command_stamps.append(msg.timestamp or now)
-            age = time.time() - msg.timestamp if msg.timestamp else 0.0
-            arrived = now - age if 0.0 <= age < 1.0 else now          # on the caller's clock
+            arrived = bus_receive_time(msg, time.time(), now, max_age_s=1.0)
             self._period_commands.append((arrived, values["SteeringWheelAngleCmd"]))
             self.last_command = (now, values["SteeringWheelAngleCmd"], bool(values["SteerRequest"]))
 
