@@ -178,7 +178,8 @@ def run_demo(plot_path: str | None = "out/demo.png", quiet: bool = False, record
     if rejected.get("implausible") and len(EPISODES) > 1:
         print(f"  (implausible: between the episodes the vehicle is moved to the next start, so its INS "
               f"position jumps; the daemon refuses that as it would on a real vehicle, and takes the new "
-              f"position after plausibility.reanchor_s = {cfg.plausibility.reanchor_s:g} s)")
+              f"position after plausibility.reanchor_s = {cfg.plausibility.reanchor_s:g} s; meanwhile the cycles "
+              f"start on the timer's fallback and the last good INS frame ages, which is the p99 above)")
     if plot_path and vt.traces:
         try:
             _plot(plot_path, vt)
